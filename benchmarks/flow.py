@@ -1,32 +1,25 @@
-"""Benchmark: Poiseuille network flow and a 10 s dye run, on the phantom tree and a 2047-segment tree.
+"""Benchmark: Poiseuille network flow and a 10 s dye run on the chris_MRA tree, the phantom and a 2047-segment tree.
 
 Prints one JSON object. Targets (issue 7): flow solve <= 1 s, dye run (10 s in 0.1 s steps)
 <= 10 s on 2 cores. Side by side with two textbook peers on the same networks: a dense
 numpy solve of the same nodal system, and a first-order finite-volume upwind transport
 (4 cells per segment, explicit, CFL = 1), reporting their time, mass error and arrival error.
 
-Usage: .venv/bin/python benchmarks/flow.py [--centerlines FILE.vtp]
-(without --centerlines, the phantom is written at 2 mm into a temporary folder).
+Usage: .venv/bin/python benchmarks/flow.py [--centerlines FILE.vtp] [--no-phantom]
+(the real tree: the centerlines.vtp given, else the vessel stage is run on chris_MRA; the
+phantom is written at 2 mm into a temporary folder).
 """
 
 import argparse
-import json
-import resource
-import sys
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 from scipy.sparse import coo_matrix
 
-ROOT = Path(__file__).resolve().parents[1]
-for sub in ("BrainMeshModule", "VesselModule"):
-    sys.path.insert(0, str(ROOT / sub))
-
+from _measure import chris_graph, phantom_graph, report, timed  # noqa: E402  (also sets sys.path)
 from VesselLib.dye import run_dye  # noqa: E402
 from VesselLib.flow import MMHG_PA, ML_MIN_M3_S, solve_flow  # noqa: E402
-from VesselLib.graph import VesselGraph, read_graph, synthetic_tree  # noqa: E402
+from VesselLib.graph import VesselGraph, synthetic_tree  # noqa: E402
 
 
 def dense_peer(graph, flow):
@@ -113,12 +106,8 @@ def upwind_peer(graph, flow, duration_s=10.0, bolus_s=1.0, cells_per_segment=4):
 
 
 def bench(name, graph):
-    t0 = time.perf_counter()
-    flow = solve_flow(graph)
-    t_flow = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    dye = run_dye(flow, duration_s=10.0, dt_s=0.1)
-    t_dye = time.perf_counter() - t0
+    flow, t_flow = timed(solve_flow, graph)
+    dye, t_dye = timed(run_dye, flow, duration_s=10.0, dt_s=0.1)
     peer_solve = dense_peer(graph, flow)
     peer_fv = upwind_peer(graph, flow)
     # arrival at arterial outlets: exact (ours) vs the finite-volume peer
@@ -138,20 +127,18 @@ def bench(name, graph):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--centerlines", default=None)
+    ap.add_argument("--centerlines", default=None, help="centerlines.vtp of the real tree (default: run the "
+                                                          "vessel stage on chris_MRA)")
+    ap.add_argument("--no-phantom", action="store_true", help="leave out the phantom tree")
     args = ap.parse_args()
     results = []
-    if args.centerlines:
-        results.append(bench(Path(args.centerlines).name, read_graph(args.centerlines)))
-    else:
-        from BrainMeshLib.phantom import write_phantom
-        from BrainMeshLib.progress import silent
-        with tempfile.TemporaryDirectory() as tmp:
-            write_phantom(Path(tmp), seed=0, spacing_mm=2.0, progress=silent())
-            results.append(bench("phantom", read_graph(Path(tmp) / "truth" / "centerlines.vtp")))
+    name, graph, vessel_seconds = chris_graph(args.centerlines)
+    if graph is not None:
+        results.append({**bench(name, graph), "vessel_stage_seconds": vessel_seconds})
+    if not args.no_phantom:
+        results.append(bench("phantom", phantom_graph()))
     results.append(bench("synthetic_2047", VesselGraph.from_polydata(synthetic_tree(generations=10, bend_mm=1.0))))
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    print(json.dumps({"benchmark": "flow", "results": results, "peak_rss_mb": round(peak, 1)}, indent=1, default=float))
+    report("flow", results)
 
 
 if __name__ == "__main__":
