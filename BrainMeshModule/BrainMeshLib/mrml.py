@@ -37,7 +37,7 @@ import os
 import shutil
 import tempfile
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Dict, Iterable, List, Optional, Sequence, Tuple, Union
 
@@ -83,7 +83,27 @@ def new_scene():
     markups_logic = slicer.vtkSlicerMarkupsLogic()
     markups_logic.SetMRMLScene(scene)
     scene._brainmesh_logics = [markups_logic]  # keep the logic alive with the scene
+    _add_sequences_support(scene)
     return scene
+
+
+def _add_sequences_support(scene) -> None:
+    """What the Slicer application gives every scene for sequences, outside it: the
+    sequences logic (registers the browser node class and moves the proxy nodes when the
+    selected item changes) and a data I/O manager with a cache folder (the sequence
+    storage node unpacks a .seq.mrb there), both kept alive with the scene."""
+    slicer = _slicer()
+    sequences_logic = slicer.vtkSlicerSequencesLogic()
+    sequences_logic.SetMRMLScene(scene)
+    scene._brainmesh_logics.append(sequences_logic)
+    cache_dir = tempfile.TemporaryDirectory(prefix="brainmesh-cache-")
+    cache = slicer.vtkCacheManager()
+    cache.SetRemoteCacheDirectory(cache_dir.name)
+    io_manager = slicer.vtkDataIOManager()
+    io_manager.SetCacheManager(cache)
+    scene.SetCacheManager(cache)
+    scene.SetDataIOManager(io_manager)
+    scene._brainmesh_io = (cache_dir, cache, io_manager)
 
 
 def load_scene(path: PathLike):
@@ -322,6 +342,354 @@ def polydata_from_model_node(node):
     return ras_lps_flip(node.GetPolyData())
 
 
+# ---------------------------------------------------------------- scalars on models; the dye as a sequence
+#
+# Flow and pressure are data arrays of the centerline model (VesselLib.flow.flow_polydata):
+# the model's display node shows one of them through a color table over a fixed range.
+# The dye run (VesselLib.dye) is a time series: a sequence node holds one centerline model
+# per time step with the concentration on it, and a sequence browser node plays it through
+# a proxy model node (Slicer's time slider, in the Sequences toolbar).
+
+#: cell data of centerlines_flow.vtp: volume flow per segment, mL/min, positive from the
+#: segment's start node to its end node
+FLOW_ARRAY = "Flow_mL_min"
+#: point data of centerlines_flow.vtp: blood pressure along the centerline, mmHg (gauge:
+#: the outlets are at 0 mmHg)
+PRESSURE_ARRAY = "Pressure_mmHg"
+#: point data of each dye-sequence item: dye concentration along the centerline (fraction
+#: of the bolus concentration at the inlets, 0..1)
+CONCENTRATION_ARRAY = "Concentration"
+#: cell data of each dye-sequence item: mean concentration in the segment's lumen, the
+#: value dye.tsv gives for that time and branch
+SEGMENT_CONCENTRATION_ARRAY = "SegmentConcentration"
+#: the continuous color table BrainMesh puts in a scene for scalars (Slicer's own "Viridis"
+#: table is loaded from a file by the application and is not in a bare scene)
+SCALAR_COLOR_NODE_NAME = "BrainMesh viridis"
+_SCALAR_COLOR_FILE = "BrainMeshViridis.ctbl"
+#: viridis (van der Walt and Smith, matplotlib 2015) at nine evenly spaced anchors, RGB 0-1;
+#: the table interpolates between them
+_VIRIDIS_ANCHORS = (
+    (0.267004, 0.004874, 0.329415), (0.282623, 0.140926, 0.457517),
+    (0.229739, 0.322361, 0.545706), (0.172719, 0.448791, 0.557885),
+    (0.127568, 0.566949, 0.550556), (0.157851, 0.683765, 0.501686),
+    (0.369214, 0.788888, 0.382914), (0.678489, 0.863742, 0.189503),
+    (0.993248, 0.906157, 0.143936),
+)
+
+
+def scalar_color_node(scene, name: str = SCALAR_COLOR_NODE_NAME):
+    """The scene's continuous color table for scalars (256 viridis colors), created once.
+
+    Returns the vtkMRMLColorTableNode named *name* (an existing one is reused).
+    """
+    import vtk
+
+    for node in nodes_by_class(scene, "vtkMRMLColorTableNode"):
+        if node.GetName() == name:
+            return node
+    ramp = vtk.vtkColorTransferFunction()
+    for k, rgb in enumerate(_VIRIDIS_ANCHORS):
+        ramp.AddRGBPoint(k / (len(_VIRIDIS_ANCHORS) - 1), *rgb)
+    node = scene.AddNewNodeByClass("vtkMRMLColorTableNode", name)
+    node.SetTypeToUser()
+    node.SetNumberOfColors(256)
+    for i in range(256):
+        node.SetColor(i, *ramp.GetColor(i / 255.0), 1.0)
+    node.SetHideFromEditors(False)  # a hidden storable node would be saved in a "_Private" folder
+    return node
+
+
+def _find_array(dataset, array_name: str, what: str):
+    """(location, vtkDataArray) of *array_name* in the point data, else the cell data."""
+    import vtk
+
+    for location, data in ((vtk.vtkAssignAttribute.POINT_DATA, dataset.GetPointData()),
+                           (vtk.vtkAssignAttribute.CELL_DATA, dataset.GetCellData())):
+        array = data.GetArray(array_name)
+        if array is not None:
+            return location, array
+    names = sorted({d.GetArrayName(i) for d in (dataset.GetPointData(), dataset.GetCellData())
+                    for i in range(d.GetNumberOfArrays())} - {None})
+    raise InputError(f"{what}: no data array {array_name!r} (it has {', '.join(names) or 'none'})")
+
+
+def _data_range(array, scalar_range) -> Tuple[float, float]:
+    if scalar_range is not None:
+        lo, hi = (float(v) for v in scalar_range)
+    else:
+        lo, hi = array.GetRange(0) if array.GetNumberOfTuples() else (0.0, 1.0)
+    if not np.isfinite(lo) or not np.isfinite(hi) or hi < lo:
+        raise InputError(f"scalar range ({lo}, {hi}): two finite values, low <= high, are needed")
+    if hi == lo:  # a constant array: a small range around it keeps the color table defined
+        pad = max(abs(lo) * 1e-6, 1e-9)
+        lo, hi = lo - pad, hi + pad
+    return lo, hi
+
+
+def _show_scalars(display, array_name: str, location: int, scalar_range, color_node_id: str) -> None:
+    display.SetActiveScalar(array_name, location)
+    display.SetAndObserveColorNodeID(color_node_id)
+    display.SetScalarRangeFlag(display.UseManualScalarRange)
+    display.SetScalarRange(*scalar_range)
+    display.SetScalarVisibility(True)
+
+
+def show_scalars_on_model(model_node, array_name: str, color_node=None,
+                          scalar_range: Optional[Tuple[float, float]] = None):
+    """Color a model by one of its data arrays (point data first, else cell data).
+
+    For the centerline model of a flow run: :data:`FLOW_ARRAY` (``Flow_mL_min``, cell data,
+    mL/min) or :data:`PRESSURE_ARRAY` (``Pressure_mmHg``, point data, mmHg).
+
+    Parameters
+    ----------
+    model_node : vtkMRMLModelNode holding polydata with the array.
+    array_name : name of the point or cell data array.
+    color_node : a vtkMRMLColorNode; default the scene's :func:`scalar_color_node` (viridis).
+    scalar_range : (low, high) in the array's unit mapped to the ends of the color table;
+        default the array's data range (fixed: the colors do not rescale with the data).
+
+    Returns
+    -------
+    The model's display node (created if the model had none): active scalar *array_name*,
+    scalar visibility on, the color table, a manual scalar range.
+    """
+    if model_node.GetPolyData() is None:
+        raise InputError(f"model {model_node.GetName()!r}: holds no polydata")
+    location, array = _find_array(model_node.GetPolyData(), array_name, f"model {model_node.GetName()!r}")
+    scene = model_node.GetScene()
+    color_node = color_node if color_node is not None else scalar_color_node(scene)
+    display = model_node.GetDisplayNode()
+    if display is None:
+        model_node.CreateDefaultDisplayNodes()
+        display = model_node.GetDisplayNode()
+    _show_scalars(display, array_name, location, _data_range(array, scalar_range), color_node.GetID())
+    return display
+
+
+@dataclass
+class DyeSequence:
+    """The nodes of a dye animation in a scene.
+
+    Attributes
+    ----------
+    sequence : vtkMRMLSequenceNode, one centerline model per time step (index "time", s).
+    browser : vtkMRMLSequenceBrowserNode playing *sequence* (the time slider).
+    proxy : vtkMRMLModelNode the browser fills with the selected item, colored by
+        :data:`CONCENTRATION_ARRAY`.
+    times_s : the index values (s).
+    """
+    sequence: object
+    browser: object
+    proxy: object
+    times_s: np.ndarray
+
+
+def _dye_matrix(dye, branch_ids: np.ndarray, what: str) -> Tuple[np.ndarray, np.ndarray]:
+    """(times_s (n_times,), concentration (n_times, n_cells)) from dye.tsv or a DyeResult."""
+    if hasattr(dye, "segment_concentration") and hasattr(dye, "times_s"):  # VesselLib.dye.DyeResult
+        ids = np.array([s.id for s in dye.flow.graph.segments])
+        times, values = np.asarray(dye.times_s, float), np.asarray(dye.segment_concentration, float)
+        columns = {"time_s": np.repeat(times, len(ids)), "branch_id": np.tile(ids, len(times)),
+                   "concentration": values.ravel()}
+    elif isinstance(dye, (str, os.PathLike)):
+        from .tables import read_table_tsv
+        columns = read_table_tsv(dye, what).columns
+    elif isinstance(dye, dict):
+        columns = dye
+    else:  # rows
+        rows = list(dye)
+        columns = {k: [r[k] for r in rows] for k in ("time_s", "branch_id", "concentration")
+                   if rows and k in rows[0]}
+    missing = [k for k in ("time_s", "branch_id", "concentration") if k not in columns]
+    if missing:
+        raise InputError(f"{what}: columns {missing} missing (dye.tsv has time_s, branch_id, concentration)")
+    t = np.asarray(columns["time_s"], dtype=float)
+    b = np.asarray(columns["branch_id"], dtype=np.int64)
+    c = np.asarray(columns["concentration"], dtype=float)
+    times = np.unique(t)
+    cell_of = {int(bid): k for k, bid in enumerate(branch_ids)}
+    unknown = sorted(set(np.unique(b).tolist()) - set(cell_of))
+    if unknown:
+        raise InputError(f"{what}: branch_id {unknown[:5]} not on the centerline model")
+    matrix = np.full((len(times), len(branch_ids)), np.nan)
+    matrix[np.searchsorted(times, t), [cell_of[int(v)] for v in b]] = c
+    if np.isnan(matrix).any():
+        k = int(np.argwhere(np.isnan(matrix))[0][0])
+        raise InputError(f"{what}: no concentration for some branches at time {times[k]:g} s")
+    return times, matrix
+
+
+def _point_concentrations(poly, times: np.ndarray) -> Optional[List[np.ndarray]]:
+    """The per-time point arrays ``Concentration_tNNN`` of dye.vtp, when they match *times*."""
+    from vtk.util import numpy_support
+
+    field_times = poly.GetFieldData().GetArray("TimeValues")
+    if field_times is None:
+        return None
+    tv = numpy_support.vtk_to_numpy(field_times).astype(float)
+    if len(tv) != len(times) or not np.allclose(tv, times, atol=1e-6):
+        raise InputError("dye: the time steps of the centerline model (TimeValues) and of the "
+                         "concentration table differ")
+    width = max(3, len(str(len(times) - 1)))
+    arrays = []
+    for i in range(len(times)):
+        array = poly.GetPointData().GetArray(f"Concentration_t{i:0{width}d}")
+        if array is None:
+            return None
+        arrays.append(numpy_support.vtk_to_numpy(array).astype(float))
+    return arrays
+
+
+def dye_sequence_node(scene, centerlines, dye, name: str = "dye", color_node=None,
+                      concentration_range: Optional[Tuple[float, float]] = None) -> DyeSequence:
+    """The dye run as a sequence of centerline models and a browser to play it.
+
+    Parameters
+    ----------
+    scene : the vtkMRMLScene.
+    centerlines : vtkPolyData in LPS (or a .vtp path) with cell data ``BranchId``: dye.vtp
+        of ``brainmesh flow`` (its point arrays ``Concentration_tNNN`` and field data
+        ``TimeValues`` give the concentration along each centerline), or any centerline
+        model of the same branches (then each segment shows its mean concentration).
+    dye : dye.tsv (path), its columns (dict: time_s, branch_id, concentration), its rows,
+        or a ``VesselLib.dye.DyeResult``.
+    name : name of the proxy model; the sequence is "<name> sequence", the browser
+        "<name> browser".
+    color_node : default the scene's :func:`scalar_color_node` (viridis).
+    concentration_range : fixed color range; default 0 to the largest concentration of
+        the run (fixed over time, so the colors compare between frames).
+
+    Returns
+    -------
+    :class:`DyeSequence`. Items: index name "time", unit "s", numeric, one per time of the
+    table (0.0, 0.1, ..., 10.0 s: 101 items for the defaults), each a model node with point
+    data :data:`CONCENTRATION_ARRAY` and cell data :data:`SEGMENT_CONCENTRATION_ARRAY`
+    (= dye.tsv). The browser plays at 10 items/s (0.1 s steps: real time), looped.
+    """
+    import vtk
+    from vtk.util import numpy_support
+
+    from .vtkio import ras_lps_flip, read_mesh
+
+    slicer = _slicer()
+    poly = read_mesh(centerlines, "dye centerlines") if isinstance(centerlines, (str, os.PathLike)) else centerlines
+    branch = poly.GetCellData().GetArray("BranchId")
+    if branch is None:
+        raise InputError("dye: the centerline model has no cell data 'BranchId'")
+    branch_ids = numpy_support.vtk_to_numpy(branch).astype(np.int64).ravel()
+    times, segment_c = _dye_matrix(dye, branch_ids, "dye table")
+    point_c = _point_concentrations(poly, times)
+    if point_c is None:  # no values along the centerlines: each point shows its segment's mean
+        cell_of_point = np.zeros(poly.GetNumberOfPoints(), dtype=np.int64)
+        lines = poly.GetLines()
+        ids = vtk.vtkIdList()
+        lines.InitTraversal()
+        k = 0
+        while lines.GetNextCell(ids):
+            cell_of_point[[ids.GetId(j) for j in range(ids.GetNumberOfIds())]] = k
+            k += 1
+        point_c = [row[cell_of_point] for row in segment_c]
+
+    # the geometry every item shares (RAS, as model nodes hold it), with radius and branch
+    base = vtk.vtkPolyData()
+    base.SetPoints(poly.GetPoints())
+    base.SetLines(poly.GetLines())
+    for source, target, names in ((poly.GetPointData(), base.GetPointData(), ("Radius",)),
+                                  (poly.GetCellData(), base.GetCellData(), ("BranchId", "Type"))):
+        for array_name in names:
+            if source.GetArray(array_name) is not None:
+                target.AddArray(source.GetArray(array_name))
+    base = ras_lps_flip(base)
+
+    def named(values, array_name):
+        array = numpy_support.numpy_to_vtk(np.ascontiguousarray(values, dtype=np.float32), deep=True)
+        array.SetName(array_name)
+        return array
+
+    sequence = scene.AddNewNodeByClass("vtkMRMLSequenceNode", f"{name} sequence")
+    sequence.SetIndexName("time")
+    sequence.SetIndexUnit("s")
+    sequence.SetIndexType(sequence.NumericIndex)
+    item = slicer.vtkMRMLModelNode()
+    for i, t in enumerate(times):
+        frame = vtk.vtkPolyData()
+        frame.ShallowCopy(base)
+        frame.GetPointData().AddArray(named(point_c[i], CONCENTRATION_ARRAY))
+        frame.GetCellData().AddArray(named(segment_c[i], SEGMENT_CONCENTRATION_ARRAY))
+        frame.GetPointData().SetActiveScalars(CONCENTRATION_ARRAY)
+        item.SetAndObservePolyData(frame)
+        sequence.SetDataNodeAtValue(item, _index_value(t))
+
+    browser = scene.AddNewNodeByClass("vtkMRMLSequenceBrowserNode", f"{name} browser")
+    if browser is None:
+        raise RuntimeError("dye: the scene knows no sequence browser node (use new_scene())")
+    browser.SetAndObserveMasterSequenceNodeID(sequence.GetID())
+    browser.SetPlaybackRateFps(1.0 / float(np.median(np.diff(times))) if len(times) > 1 else 1.0)
+    browser.SetPlaybackLooped(True)
+    browser.SetSaveChanges(sequence, False)  # edits of the proxy never write into the run
+    browser.SetOverwriteProxyName(sequence, False)
+    browser.SetSelectedItemNumber(0)
+    proxy = browser.GetProxyNode(sequence)
+    if proxy is None:  # the sequences logic makes it; Slicer and new_scene() have one
+        raise RuntimeError("dye: no proxy node: the scene has no sequences logic (use new_scene())")
+    proxy.SetName(name)
+    storage = proxy.GetStorageNode()
+    if storage is not None and not storage.GetFileName():
+        # the logic gives the proxy an empty storage node, which a scene file cannot import;
+        # the proxy's content comes from the sequence, and a save makes a storage node anyway
+        proxy.SetAndObserveStorageNodeID(None)
+        scene.RemoveNode(storage)
+    if concentration_range is None:
+        top = max(float(np.max([np.max(p) if len(p) else 0.0 for p in point_c])),
+                  float(np.max(segment_c)) if segment_c.size else 0.0)
+        concentration_range = (0.0, top if top > 0 else 1.0)
+    show_scalars_on_model(proxy, CONCENTRATION_ARRAY, color_node, concentration_range)
+    proxy.GetDisplayNode().SetVisibility2D(True)
+    return DyeSequence(sequence, browser, proxy, times)
+
+
+def _index_value(t: float) -> str:
+    """A sequence index value for time *t* (s), written as dye.tsv writes it (``%.6g``)."""
+    return f"{float(t):.6g}"
+
+
+def write_sequence_file(sequence_node, path: PathLike) -> Path:
+    """Write a sequence node as a Slicer sequence bundle (.seq.mrb) through a sequence
+    storage node, which the node keeps (the scene then refers to the file); returns *path*."""
+    path = Path(path)
+    if not path.name.endswith(".seq.mrb"):
+        raise InputError(f"{path}: a sequence file ends in .seq.mrb")
+    if sequence_node.GetStorageNode() is None:
+        storage = sequence_node.GetScene().AddNewNodeByClass("vtkMRMLSequenceStorageNode")
+        sequence_node.SetAndObserveStorageNodeID(storage.GetID())
+    return _write_with_storage(sequence_node, path)
+
+
+def _write_with_storage(node, path: Path) -> Path:
+    """Write *node* with its storage node to *path*, atomically: MRML writes into a
+    temporary folder next to *path* under the final name (a bundle names its inner folder
+    after the file), then the file is renamed into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    storage = node.GetStorageNode()
+    with tempfile.TemporaryDirectory(prefix="brainmesh-writing-", dir=path.parent) as tmp:
+        tmp_path = Path(tmp) / path.name
+        storage.SetFileName(str(tmp_path))
+        if not storage.WriteData(node) or not tmp_path.is_file():
+            storage.SetFileName(str(path.resolve()))
+            raise RuntimeError(f"{path}: Slicer could not write {node.GetName()!r}")
+        os.replace(tmp_path, path)
+    storage.SetFileName(str(path.resolve()))
+    return path
+
+
+def _file_stem(name: str) -> str:
+    """A file name stem for a node name (letters, digits, '-', '_', '.')."""
+    import re
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") or "node"
+
+
 def curve_nodes_from_centerlines(scene, centerlines, control_point_spacing_mm: float = 2.0) -> list:
     """Add one markups curve per centerline branch, with its Radius measurement; returns
     the nodes (named ``artery_007``, colored by system), exactly as the .mrk.json reads."""
@@ -385,6 +753,9 @@ class _Item:
     applies_to: Tuple[str, ...] = ()
     labelmap: bool = False
     folder: Optional[str] = None
+    scalars: Optional[str] = None
+    scalar_range: Optional[Tuple[float, float]] = None
+    source: Optional[Path] = None
 
 
 def _color01(color) -> Optional[Color]:
@@ -431,13 +802,31 @@ class SceneBuilder:
         self.items.append(_Item("segmentation", name, Path(path), reference=reference_volume))
         return self
 
-    def add_model(self, name: str, path: PathLike, color=None,
-                  folder: Optional[str] = None) -> "SceneBuilder":
+    def add_model(self, name: str, path: PathLike, color=None, folder: Optional[str] = None,
+                  scalars: Optional[str] = None,
+                  scalar_range: Optional[Tuple[float, float]] = None) -> "SceneBuilder":
         """A surface (.vtp/.vtk/.stl/.vtu in LPS). *color*: RGB 0-255 or 0-1; default: the
-        label-table color of *name* (``skull`` is white), else light grey."""
+        label-table color of *name* (``skull`` is white), else light grey.
+
+        *scalars*: a point or cell data array of the file to color the model by, through the
+        scene's viridis table over *scalar_range* (default the array's range), e.g.
+        :data:`FLOW_ARRAY` (mL/min) or :data:`PRESSURE_ARRAY` (mmHg) on centerlines_flow.vtp;
+        see :func:`show_scalars_on_model`. The file is read at build time to find the array.
+        """
         self.items.append(_Item("model", name, Path(path),
                                 color=_color01(color) or _label_color(name) or (0.8, 0.8, 0.8),
-                                folder=folder))
+                                folder=folder, scalars=scalars,
+                                scalar_range=tuple(scalar_range) if scalar_range is not None else None))
+        return self
+
+    def add_dye_sequence(self, name: str, dye_tsv: PathLike, centerlines: PathLike,
+                         folder: Optional[str] = None) -> "SceneBuilder":
+        """The dye run as a sequence with a time slider (see :func:`dye_sequence_node`):
+        *dye_tsv* (time_s, branch_id, concentration) on *centerlines* (dye.vtp, or any
+        centerline .vtp with cell data BranchId). :meth:`build` writes the sequence as
+        ``<name>.seq.mrb`` next to the scene (Slicer's sequence bundle) and adds the
+        sequence, its browser and the proxy model colored by concentration."""
+        self.items.append(_Item("sequence", name, Path(dye_tsv), folder=folder, source=Path(centerlines)))
         return self
 
     def add_curves(self, name: str, path: PathLike) -> "SceneBuilder":
@@ -464,8 +853,9 @@ class SceneBuilder:
     def _check(self) -> None:
         names = [it.name for it in self.items if it.kind != "curves"]
         for item in self.items:
-            if not item.path.is_file():
-                raise InputError(f"scene: {item.kind} {item.name!r}: {item.path}: no such file")
+            for path in (item.path, item.source):
+                if path is not None and not path.is_file():
+                    raise InputError(f"scene: {item.kind} {item.name!r}: {path}: no such file")
             for target in item.applies_to:
                 if target not in names:
                     raise InputError(f"scene: transform {item.name!r} applies to {target!r}, "
@@ -510,6 +900,18 @@ class SceneBuilder:
             sh.CreateItem(parent, node, plugin or None)
             return node, display
 
+        scalar_colors = []
+
+        def viridis():
+            """The scene's scalar color table, with its file in *data_dir* (written once)."""
+            if not scalar_colors:
+                node = scalar_color_node(scene)
+                storage = scene.AddNewNodeByClass("vtkMRMLColorTableStorageNode")
+                node.SetAndObserveStorageNodeID(storage.GetID())
+                _write_with_storage(node, data_dir / _SCALAR_COLOR_FILE)
+                scalar_colors.append(node)
+            return scalar_colors[0]
+
         color_node = None
         if any(it.kind == "volume" and it.labelmap for it in self.items):
             from .segio import write_color_table
@@ -548,7 +950,25 @@ class SceneBuilder:
                                          parent=folder_for(item.folder))
                 display.SetColor(*item.color)
                 display.SetVisibility2D(True)
+                if item.scalars:
+                    from .vtkio import read_mesh
+                    location, array = _find_array(read_mesh(item.path, f"model {item.name!r}"),
+                                                  item.scalars, f"scene: model {item.name!r}")
+                    _show_scalars(display, item.scalars, location,
+                                  _data_range(array, item.scalar_range), viridis().GetID())
                 nodes[item.name] = node
+            elif item.kind == "sequence":
+                dye = dye_sequence_node(scene, item.source, item.path, item.name, color_node=viridis())
+                write_sequence_file(dye.sequence, data_dir / f"{_file_stem(item.name)}.seq.mrb")
+                # the proxy keeps the first frame in a file of its own, as Slicer saves it, so
+                # the model shows before the slider first moves
+                storage = scene.AddNewNodeByClass("vtkMRMLModelStorageNode")
+                dye.proxy.SetAndObserveStorageNodeID(storage.GetID())
+                _write_with_storage(dye.proxy, data_dir / f"{_file_stem(item.name)}_frame.vtk")
+                parent = folder_for(item.folder)
+                for node in (dye.proxy, dye.sequence, dye.browser):
+                    sh.CreateItem(parent, node)
+                nodes[item.name] = dye.proxy
             elif item.kind == "table":
                 node, _ = storable("vtkMRMLTableNode", item.name, "vtkMRMLTableStorageNode",
                                    item.path, None, "Tables")
@@ -648,6 +1068,7 @@ def _zip_bundle(top_parent: Path, top: Path, path: Path) -> None:
                 info = zipfile.ZipInfo(str(f.relative_to(top_parent)), date_time=(1980, 1, 1, 0, 0, 0))
                 # text files deflate well; volumes, .seg.nrrd, .vtp are compressed already
                 info.compress_type = (zipfile.ZIP_DEFLATED if f.suffix.lower() in _TEXT_SUFFIXES
+                                      or f.name.endswith(".seq.mrb")
                                       else zipfile.ZIP_STORED)
                 info.external_attr = 0o644 << 16
                 zf.writestr(info, f.read_bytes())
@@ -678,14 +1099,17 @@ def save_mrb(scene_or_builder, path: PathLike) -> Path:
             used: set = set()
             copy = SceneBuilder(builder.folder_name)
             for item in builder.items:
+                if item.kind == "sequence":  # built from its sources into data/<name>.seq.mrb
+                    used.add(f"{_file_stem(item.name)}.seq.mrb")
+                    copy.items.append(item)
+                    continue
                 target = data / _bundle_name(item.path, used)
                 shutil.copyfile(item.path, target)
                 if item.kind == "table":
                     from .tables import schema_path
                     if schema_path(item.path).is_file():
                         shutil.copyfile(schema_path(item.path), schema_path(target))
-                copy.items.append(_Item(item.kind, item.name, target, item.color, item.reference,
-                                        item.applies_to, item.labelmap, item.folder))
+                copy.items.append(replace(item, path=target))
             _commit(copy.build(data), top / f"{stem}.mrml")
         else:
             _save_live_scene_bundle(scene_or_builder, top)
@@ -726,8 +1150,8 @@ def _save_live_scene_bundle(scene, top: Path) -> None:
             scene.RemoveNode(node)
         for node_id, file_name in storage_files.items():
             node = scene.GetNodeByID(node_id)
-            if node is not None:
-                node.SetFileName(file_name)
+            if node is not None:  # (a storage node made without a file name gets back "")
+                node.SetFileName(file_name if file_name is not None else "")
         scene.SetURL(url or "")
         scene.SetRootDirectory(root or "")
 
@@ -752,20 +1176,26 @@ def write_rigid_tfm(matrix, path: PathLike) -> Path:
     return Path(path)
 
 
-def demo_scene(phantom_dir: PathLike, out_dir: PathLike, mrb: bool = True) -> Dict[str, Path]:
+def demo_scene(phantom_dir: PathLike, out_dir: PathLike, mrb: bool = True,
+               flow_dir: Optional[PathLike] = None) -> Dict[str, Path]:
     """The scene of issue 2's demo: phantom volumes (each under its true transform to the
     T1, so they show aligned), truth labels as a segmentation, true centerlines as curves
-    (and as a model), written into *out_dir*.
+    (and as a model), written into *out_dir*; with *flow_dir*, the flow run on them too.
 
     Parameters
     ----------
     phantom_dir : folder written by ``brainmesh phantom`` (T1/T2/MRA/MRV.nii.gz, truth/).
     out_dir : where truth_labels.seg.nrrd, centerlines.mrk.json, scene.mrml (and
         scene.mrb) go.
+    flow_dir : optional output folder of ``brainmesh flow`` (``VesselLib.pipeline.run_flow``):
+        its centerlines_flow.vtp becomes a model colored by flow (mL/min), dye.tsv with
+        dye.vtp the dye sequence with its time slider (``dye.seq.mrb`` in *out_dir*), and
+        flow.tsv / dye.tsv tables, in a "flow" folder.
 
     Returns
     -------
-    dict of the files written: ``segmentation``, ``curves``, ``mrml`` (and ``mrb``).
+    dict of the files written: ``segmentation``, ``curves``, ``mrml`` (and ``mrb``; with
+    *flow_dir*: ``dye sequence``, ``dye frame``, ``colors``).
     """
     from .imageio import read_image
     from .markups import write_centerlines_mrk_json
@@ -801,6 +1231,20 @@ def demo_scene(phantom_dir: PathLike, out_dir: PathLike, mrb: bool = True) -> Di
                                                        out_dir / "centerlines.mrk.json")
         builder.add_curves("centerlines", written["curves"])
         builder.add_model("centerlines model", centerlines, color=(255, 255, 0))
+    if flow_dir is not None:
+        flow_dir = Path(flow_dir)
+        if (flow_dir / "centerlines_flow.vtp").is_file():
+            builder.add_model("centerlines with flow", flow_dir / "centerlines_flow.vtp", folder="flow",
+                              scalars=FLOW_ARRAY)
+        if (flow_dir / "dye.tsv").is_file() and (flow_dir / "dye.vtp").is_file():
+            builder.add_dye_sequence("dye", flow_dir / "dye.tsv", flow_dir / "dye.vtp", folder="flow")
+            written["dye sequence"] = out_dir / "dye.seq.mrb"
+            written["dye frame"] = out_dir / "dye_frame.vtk"
+        for table in ("flow", "dye"):
+            if (flow_dir / f"{table}.tsv").is_file():
+                builder.add_table(table, flow_dir / f"{table}.tsv")
+        if any(it.scalars or it.kind == "sequence" for it in builder.items):
+            written["colors"] = out_dir / _SCALAR_COLOR_FILE
     written["mrml"] = builder.write(out_dir / "scene.mrml",
                                     out_dir / "scene.mrb" if mrb else None)
     if mrb:
