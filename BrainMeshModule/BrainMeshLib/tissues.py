@@ -58,6 +58,24 @@ def _init_kmeans(x: np.ndarray, k: int = 3, iterations: int = 20) -> np.ndarray:
     return np.argmin(np.abs(x[:, :1] - c[None, :]), axis=1)
 
 
+def _mrf_posteriors(logp: np.ndarray, post_vol: np.ndarray, mask: np.ndarray, beta: float) -> np.ndarray:
+    """Mean-field E-step of the Potts prior: add ``beta`` times each class's neighbour
+    posterior sum (26 neighbours, scaled by 6 / 26 so that beta is a 6-neighbour Potts
+    weight) to the log-likelihoods *logp* (n_voxels, k), normalise, and write the
+    posteriors back into *post_vol* (k, z, y, x) at *mask*. Returns the (n_voxels, k)
+    posteriors; *logp* is modified in place."""
+    if beta > 0:
+        for j in range(logp.shape[1]):
+            nb = ndi.uniform_filter(post_vol[j], size=3, mode="constant") * 27.0 - post_vol[j]
+            logp[:, j] += beta * (6.0 / 26.0) * nb[mask]
+    logp -= logp.max(axis=1, keepdims=True)
+    p = np.exp(logp)
+    p /= p.sum(axis=1, keepdims=True)
+    for j in range(logp.shape[1]):
+        post_vol[j][mask] = p[:, j]
+    return p
+
+
 def classify_tissues(t1: sitk.Image, mask: sitk.Image, t2: Optional[sitk.Image] = None, *,
                      mrf_beta: float = 0.35, iterations: int = 12, tolerance: float = 1e-3,
                      pv_majority: bool = True, pv_iterations: int = 3,
@@ -111,14 +129,7 @@ def classify_tissues(t1: sitk.Image, mask: sitk.Image, t2: Optional[sitk.Image] 
             diff = xn - means[j]
             maha = np.einsum("ni,ij,nj->n", diff, inv, diff)
             logp[:, j] = -0.5 * maha - 0.5 * np.log(np.linalg.det(covs[j])) + np.log(props[j] + 1e-12)
-            if mrf_beta > 0:
-                nb = ndi.uniform_filter(post_vol[j], size=3, mode="constant") * 27.0 - post_vol[j]
-                logp[:, j] += mrf_beta * (6.0 / 26.0) * nb[m]
-        logp -= logp.max(axis=1, keepdims=True)
-        p = np.exp(logp)
-        p /= p.sum(axis=1, keepdims=True)
-        for j in range(k):
-            post_vol[j][m] = p[:, j]
+        p = _mrf_posteriors(logp, post_vol, m, mrf_beta)
         # M-step
         w = p.sum(axis=0) + 1e-12
         new_means = (p.T @ xn) / w[:, None]
@@ -145,14 +156,7 @@ def classify_tissues(t1: sitk.Image, mask: sitk.Image, t2: Optional[sitk.Image] 
             for j in range(k):
                 diff = xn - means[j]
                 logp[:, j] = -0.5 * np.einsum("ni,ij,nj->n", diff, inv, diff)
-                if mrf_beta > 0:
-                    nb = ndi.uniform_filter(post_vol[j], size=3, mode="constant") * 27.0 - post_vol[j]
-                    logp[:, j] += mrf_beta * (6.0 / 26.0) * nb[m]
-            logp -= logp.max(axis=1, keepdims=True)
-            p = np.exp(logp)
-            p /= p.sum(axis=1, keepdims=True)
-            for j in range(k):
-                post_vol[j][m] = p[:, j]
+            _mrf_posteriors(logp, post_vol, m, mrf_beta)
     posteriors = np.zeros((3,) + m_full.shape, np.float32)
     for out_index, j in enumerate(rank):
         posteriors[out_index][box] = post_vol[j]
