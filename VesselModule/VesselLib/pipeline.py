@@ -23,21 +23,14 @@ def run_vessels(mra, mrv, out_dir: Path, reference=None, progress: Optional[Prog
         mapping reference points to MRA / MRV points (``brainmesh register`` output); when
         given, that registration is not repeated.
     """
-    import json
-
     import numpy as np
     import SimpleITK as sitk
 
     from BrainMeshLib import labels as L
-    from BrainMeshLib.atomic import write_text
-    from BrainMeshLib.imageio import read_image, validate_image, write_image
+    from BrainMeshLib.imageio import read_image, validate_image
     from BrainMeshLib.progress import silent
-    from BrainMeshLib.vtkio import write_mesh
 
-    from .branches import branch_rows, system_volumes_ml, write_branches_tsv
-    from .centerlines import ARTERY, VEIN, CenterlineReport, branches_to_polydata, extract_centerlines
     from .vessel_segmentation import segment_arteries_and_veins
-    from .vessel_surfaces import mask_surface, transform_polydata, wall_surface
 
     progress = progress or silent()
     out_dir = Path(out_dir)
@@ -91,20 +84,139 @@ def run_vessels(mra, mrv, out_dir: Path, reference=None, progress: Optional[Prog
     labels = sitk.GetImageFromArray(lab)
     labels.CopyInformation(grid)
 
-    # surfaces and centerlines per system, on the grid it was segmented on, then mapped
-    # into the output frame (inverse of output -> segmentation-grid transform)
-    progress(0.6, "surfaces")
+    systems = [("arteries", both.arteries.mask, both.arteries, to_mra),
+               ("veins", both.veins, both.vein_segmentation, vein_grid_to)]
+    extra = {"notes": both.notes, "dropped_artery_pieces": [d.__dict__ for d in both.arteries.dropped[:50]]}
+    result = _vessel_outputs(labels, systems, out_dir, progress.sub("surfaces and centerlines", 0.6, 1.0), extra)
+    result.update(segmentation=both, to_mra=to_mra, to_mrv=to_mrv)
+    return result
+
+
+def run_vessels_from_labels(labels, out_dir: Path, reference=None, progress: Optional[Progress] = None) -> dict:
+    """The review loop: an edited vessel label map -> the same outputs as :func:`run_vessels`.
+
+    Everything downstream of the segmentation is redone from the label map (label 9
+    arteries, 10 veins; other values are ignored): surfaces/arteries.vtp and veins.vtp
+    (contoured from the masks, :func:`VesselLib.vessel_surfaces.mask_surface`), centerlines
+    with radii, the graph, branches.tsv, vessel_labels.nii.gz, vessels.seg.nrrd,
+    centerlines.mrk.json and vessels.json, all under *out_dir* with the names of
+    :func:`run_vessels`. No image intensity is needed, so an erased branch disappears and a
+    painted tube becomes a branch exactly as drawn.
+
+    Parameters
+    ----------
+    labels : path or sitk.Image
+        The edited vessel label map (e.g. vessel_labels.nii.gz after editing), in LPS mm of
+        the output frame.
+    out_dir : path
+        Output folder (files are replaced atomically).
+    reference : path or sitk.Image, optional
+        Grid for vessel_labels.nii.gz and vessels.seg.nrrd (nearest-neighbour resampling);
+        surfaces and centerlines are always computed on the grid of *labels*. Both must be in
+        the same physical (LPS) space.
+    progress : Progress, optional
+
+    Returns
+    -------
+    dict with "paths" (same keys as :func:`run_vessels`: labels, seg, arteries, veins,
+    centerlines, markups, branches, report), "labels", "centerlines", "surfaces", "rows",
+    "centerline_report", "summary". Raises InputError when the map holds no voxel of label
+    9 or 10, or when no centerline can be extracted.
+    """
+    import numpy as np
+    import SimpleITK as sitk
+
+    from BrainMeshLib import labels as L
+    from BrainMeshLib.errors import InputError
+    from BrainMeshLib.imageio import read_image, validate_image
+    from BrainMeshLib.progress import silent
+
+    progress = progress or silent()
+    what = "vessel labels"
+    if isinstance(labels, sitk.Image):
+        lab_img = validate_image(labels, what, allow_constant=True)
+    else:
+        lab_img = read_image(labels, what, allow_constant=True, pixel_type=None)
+    arr = sitk.GetArrayFromImage(lab_img)
+    if not np.all(np.isfinite(arr)) or not np.allclose(arr, np.round(arr)):
+        raise InputError(f"{what}: values are not whole numbers; give a label map (9 arteries, 10 veins)")
+    arr = np.round(arr).astype(np.int64)
+    if not np.any((arr == L.ARTERIES) | (arr == L.VEINS)):
+        raise InputError(f"{what}: no voxel has label {L.ARTERIES} (arteries) or {L.VEINS} (veins)")
+    progress(0.02, "reading the edited vessel labels")
+
+    def system_mask(value):
+        m = sitk.GetImageFromArray((arr == value).astype(np.uint8))
+        m.CopyInformation(lab_img)
+        return m if np.any(arr == value) else None
+
+    clean = sitk.GetImageFromArray(np.where(np.isin(arr, (L.ARTERIES, L.VEINS)), arr, 0).astype(np.uint8))
+    clean.CopyInformation(lab_img)
+    notes = []
+    ignored = sorted(set(np.unique(arr).tolist()) - {0, L.ARTERIES, L.VEINS})
+    if ignored:
+        notes.append(f"labels {ignored} ignored (only {L.ARTERIES} arteries and {L.VEINS} veins are vessels)")
+    out_labels = clean
+    if reference is not None:
+        ref_img = (validate_image(reference, "--reference", allow_constant=True) if isinstance(reference, sitk.Image)
+                   else read_image(reference, "--reference", allow_constant=True))
+        out_labels = sitk.Resample(clean, ref_img, sitk.Transform(3, sitk.sitkIdentity),
+                                   sitk.sitkNearestNeighbor, 0, sitk.sitkUInt8)
+    systems = [("arteries", system_mask(L.ARTERIES), None, None), ("veins", system_mask(L.VEINS), None, None)]
+    extra = {"notes": notes + ["recomputed from an edited vessel label map"]}
+    return _vessel_outputs(out_labels, systems, out_dir, progress.sub("surfaces and centerlines", 0.05, 1.0), extra)
+
+
+def _vessel_outputs(labels, systems, out_dir: Path, progress: Progress, summary_extra: dict) -> dict:
+    """The common tail of :func:`run_vessels` and :func:`run_vessels_from_labels`.
+
+    Surfaces and centerlines per system on the grid it was segmented on, mapped into the
+    output frame; the branch table; then every output file, written only once everything
+    is computed.
+
+    Parameters
+    ----------
+    labels : sitk.Image
+        uint8 label map (9 arteries, 10 veins) on the output grid.
+    systems : list of (name, mask, segmentation, to_grid)
+        name "arteries" or "veins"; mask on its segmentation grid (None: system absent);
+        segmentation a VesselSegmentation whose intensity and wall level give a sub-voxel
+        wall (None: the mask is contoured); to_grid maps output-frame points to the
+        segmentation grid's points (None: identity).
+    summary_extra : dict
+        Added to vessels.json.
+    """
+    import json
+
+    import numpy as np
+    import SimpleITK as sitk
+
+    from BrainMeshLib import labels as L
+    from BrainMeshLib.atomic import write_text
+    from BrainMeshLib.errors import InputError
+    from BrainMeshLib.imageio import write_image
+    from BrainMeshLib.markups import write_centerlines_mrk_json
+    from BrainMeshLib.segio import write_label_seg_nrrd
+    from BrainMeshLib.vtkio import write_mesh
+
+    from .branches import branch_rows, system_volumes_ml, write_branches_tsv
+    from .centerlines import ARTERY, VEIN, CenterlineReport, branches_to_polydata, extract_centerlines
+    from .vessel_surfaces import mask_surface, transform_polydata, wall_surface
+
+    out_dir = Path(out_dir)
+    progress(0.0, "surfaces")
     report = CenterlineReport()
-    systems, surfaces = [], {}
-    for name, vtype, mask, seg, to_grid, lo, hi in (
-            ("arteries", ARTERY, both.arteries.mask, both.arteries, to_mra, 0.62, 0.85),
-            ("veins", VEIN, both.veins, both.vein_segmentation, vein_grid_to, 0.85, 0.97)):
+    vtypes = {"arteries": ARTERY, "veins": VEIN}
+    spans = {"arteries": (0.05, 0.7), "veins": (0.7, 0.93)}
+    out_systems, surfaces = [], {}
+    for name, mask, seg, to_grid in systems:
         if mask is None or not np.any(sitk.GetArrayViewFromImage(mask)):
             continue
         if seg is not None and seg.wall_map is not None and seg.image is not None:
             surf = wall_surface(seg.image, seg.wall_map, mask, seg.width)
         else:
             surf = mask_surface(mask)
+        lo, hi = spans[name]
         pieces = extract_centerlines(surf, mask, progress=progress.sub(f"{name} centerlines", lo, hi), report=report)
         inverse = to_grid.GetInverse() if to_grid is not None else None
         if inverse is not None:
@@ -114,16 +226,13 @@ def run_vessels(mra, mrv, out_dir: Path, reference=None, progress: Optional[Prog
                        np.array([inverse.TransformPoint(tuple(map(float, p))) for p in npts]).reshape(-1, 3), nr)
                       for br, rad, ends, npts, nr in pieces]
         surfaces[name] = surf
-        systems.append((vtype, pieces))
-    centerlines = branches_to_polydata(systems)
+        out_systems.append((vtypes[name], pieces))
+    centerlines = branches_to_polydata(out_systems)
     if centerlines.GetNumberOfCells() == 0:
-        from BrainMeshLib.errors import InputError
         raise InputError("no vessels found: no centerline could be extracted from the vessel segmentation")
     rows = branch_rows(centerlines)
 
-    progress(0.97, "writing")
-    from BrainMeshLib.markups import write_centerlines_mrk_json
-    from BrainMeshLib.segio import write_label_seg_nrrd
+    progress(0.95, "writing")
     paths = {"labels": write_image(labels, out_dir / "vessel_labels.nii.gz"),
              "seg": write_label_seg_nrrd(labels, out_dir / "vessels.seg.nrrd", label_values=[L.ARTERIES, L.VEINS])}
     for name, surf in surfaces.items():
@@ -132,15 +241,13 @@ def run_vessels(mra, mrv, out_dir: Path, reference=None, progress: Optional[Prog
     paths["markups"] = write_centerlines_mrk_json(centerlines, out_dir / "centerlines.mrk.json")
     paths["branches"] = write_branches_tsv(rows, out_dir / "branches.tsv")
     volumes = system_volumes_ml(labels)
-    summary = {"volumes_ml": volumes, "n_branches": len(rows), "notes": both.notes,
-               "dropped_artery_pieces": [d.__dict__ for d in both.arteries.dropped[:50]],
+    summary = {"volumes_ml": volumes, "n_branches": len(rows), **summary_extra,
                "centerline_pieces_done": report.pieces_done, "centerline_failures": report.failures,
                "centerline_recovered": report.recovered}
     paths["report"] = write_text(out_dir / "vessels.json", json.dumps(summary, indent=2, default=str) + "\n")
     progress(1.0, f"arteries {volumes['artery']:.1f} mL, veins {volumes['vein']:.1f} mL, {len(rows)} branches")
     return {"paths": paths, "labels": labels, "centerlines": centerlines, "surfaces": surfaces,
-            "rows": rows, "segmentation": both, "centerline_report": report, "summary": summary,
-            "to_mra": to_mra, "to_mrv": to_mrv}
+            "rows": rows, "centerline_report": report, "summary": summary}
 
 
 # ---- hex mesh and flow (owner: hex mesh and hemodynamics) ----
