@@ -44,10 +44,10 @@ def flow_run(phantom_dir, tmp_path_factory):
     """``brainmesh flow`` on the phantom's true centerlines: flow.tsv, dye.tsv, centerlines_flow.vtp, dye.vtp."""
     from VesselLib.pipeline import run_flow
     out = tmp_path_factory.mktemp("flow")
-    run_flow(phantom_dir / "truth" / "centerlines.vtp", out)
+    result = run_flow(phantom_dir / "truth" / "centerlines.vtp", out)
     flow = read_tsv(out / "flow.tsv")
     dye = read_tsv(out / "dye.tsv")
-    return {"dir": out, "flow": {k: np.array(v, dtype=float) for k, v in flow.items() if k != "system"},
+    return {"dir": out, "result": result, "flow": {k: np.array(v, dtype=float) for k, v in flow.items() if k != "system"},
             "dye": {k: np.array(v, dtype=float) for k, v in dye.items()}}
 
 
@@ -197,6 +197,18 @@ def test_moving_the_time_slider_changes_the_shown_model(live):
                             for i in range(dye.sequence.GetNumberOfDataNodes())])
     check_colored_by(dye.proxy, mrml.CONCENTRATION_ARRAY, every, cell=False)
     assert dye.browser.GetPlaybackRateFps() == pytest.approx(10.0), "playback is not real time (0.1 s per item)"
+
+
+def test_the_in_memory_dye_run_gives_the_same_sequence_as_its_files(flow_run):
+    """The Slicer module holds the dye run in memory (no files yet): built from it, the
+    sequence must show what dye.tsv says."""
+    from VesselLib.dye import dye_polydata
+    scene = mrml.new_scene()
+    dye = flow_run["result"]["dye"]
+    made = mrml.dye_sequence_node(scene, dye_polydata(dye), dye, name="dye in memory")
+    assert made.sequence.GetNumberOfDataNodes() == 101, f"{made.sequence.GetNumberOfDataNodes()} items in memory"
+    check_items_match_dye_tsv(made.sequence, flow_run)
+    assert made.proxy.GetName() == "dye in memory", f"the shown model is named {made.proxy.GetName()!r}"
 
 
 def test_a_dye_table_missing_a_branch_is_refused_before_any_node_is_made(flow_run):

@@ -18,12 +18,21 @@ zipped with every file it references, as Slicer bundles it.
     builder.add_curves("centerlines", "centerlines.mrk.json")  # one curve per branch
     builder.add_table("branches", "branches.tsv")
     builder.add_transform("T2 to T1", "registration/T2.tfm", applies_to=["T2"])
+    builder.add_model("centerlines with flow", "centerlines_flow.vtp", scalars=FLOW_ARRAY)
+    builder.add_dye_sequence("dye", "dye.tsv", "dye.vtp")     # writes dye.seq.mrb
     builder.write("scene.mrml", "scene.mrb")
+
+Flow (mL/min) and pressure (mmHg) are shown as colors on the centerline model (a display
+node's active scalar through a viridis color table over a fixed range). The dye run is a
+sequence node of centerline models, one per time step (index "time" in s), played by a
+sequence browser node through a proxy model colored by concentration: Slicer's time
+slider. Sequences are stored as Slicer's sequence bundles (.seq.mrb).
 
 In memory (the Slicer modules' Logic): ``volume_node_from_image`` / ``image_from_volume_node``,
 ``segmentation_node_from_labels`` / ``labels_from_segmentation_node``,
 ``model_node_from_polydata`` / ``polydata_from_model_node``, ``curve_nodes_from_centerlines``,
-``table_node_from_table``, ``place_in_folder``; ``save_mrb(scene, path)`` bundles a live scene.
+``table_node_from_table``, ``place_in_folder``, ``show_scalars_on_model``,
+``dye_sequence_node``; ``save_mrb(scene, path)`` bundles a live scene.
 Outside Slicer, ``new_scene()`` and ``load_scene(path)`` give slicer-core scenes.
 
 References
@@ -570,7 +579,7 @@ def dye_sequence_node(scene, centerlines, dye, name: str = "dye", color_node=Non
     import vtk
     from vtk.util import numpy_support
 
-    from .vtkio import ras_lps_flip, read_mesh
+    from .vtkio import read_mesh
 
     slicer = _slicer()
     poly = read_mesh(centerlines, "dye centerlines") if isinstance(centerlines, (str, os.PathLike)) else centerlines
@@ -591,16 +600,17 @@ def dye_sequence_node(scene, centerlines, dye, name: str = "dye", color_node=Non
             k += 1
         point_c = [row[cell_of_point] for row in segment_c]
 
-    # the geometry every item shares (RAS, as model nodes hold it), with radius and branch
+    # the geometry every item shares (RAS, as model nodes hold it; single precision, as
+    # each of the ~100 items stores it again) with the branch of each line
+    ras = numpy_support.vtk_to_numpy(poly.GetPoints().GetData()).astype(np.float32) * np.float32([-1, -1, 1])
+    points = vtk.vtkPoints()
+    points.SetData(numpy_support.numpy_to_vtk(np.ascontiguousarray(ras), deep=True))
     base = vtk.vtkPolyData()
-    base.SetPoints(poly.GetPoints())
+    base.SetPoints(points)
     base.SetLines(poly.GetLines())
-    for source, target, names in ((poly.GetPointData(), base.GetPointData(), ("Radius",)),
-                                  (poly.GetCellData(), base.GetCellData(), ("BranchId", "Type"))):
-        for array_name in names:
-            if source.GetArray(array_name) is not None:
-                target.AddArray(source.GetArray(array_name))
-    base = ras_lps_flip(base)
+    for array_name in ("BranchId", "Type"):
+        if poly.GetCellData().GetArray(array_name) is not None:
+            base.GetCellData().AddArray(poly.GetCellData().GetArray(array_name))
 
     def named(values, array_name):
         array = numpy_support.numpy_to_vtk(np.ascontiguousarray(values, dtype=np.float32), deep=True)
@@ -1067,11 +1077,12 @@ def _zip_bundle(top_parent: Path, top: Path, path: Path) -> None:
             for f in files:
                 info = zipfile.ZipInfo(str(f.relative_to(top_parent)), date_time=(1980, 1, 1, 0, 0, 0))
                 # text files deflate well; volumes, .seg.nrrd, .vtp are compressed already
-                info.compress_type = (zipfile.ZIP_DEFLATED if f.suffix.lower() in _TEXT_SUFFIXES
-                                      or f.name.endswith(".seq.mrb")
+                # a sequence bundle holds its items uncompressed: deflate it, fast (tens of MB)
+                sequence = f.name.endswith(".seq.mrb")
+                info.compress_type = (zipfile.ZIP_DEFLATED if f.suffix.lower() in _TEXT_SUFFIXES or sequence
                                       else zipfile.ZIP_STORED)
                 info.external_attr = 0o644 << 16
-                zf.writestr(info, f.read_bytes())
+                zf.writestr(info, f.read_bytes(), compresslevel=1 if sequence else None)
 
 
 def save_mrb(scene_or_builder, path: PathLike) -> Path:
