@@ -8,6 +8,8 @@ slicer-core's real MRML on the phantom's true vessel tree, against the flow.tsv 
 dye.tsv the same run wrote (the files the user can read).
 """
 
+import zipfile
+
 import numpy as np
 import pytest
 from vtk.util import numpy_support
@@ -267,3 +269,7 @@ def test_the_demo_scene_shows_flow_and_plays_the_dye(demo, flow_run, kind):
     if kind == "mrml":
         missing = [k for k, p in demo["written"].items() if not p.is_file()]
         assert not missing, f"demo_scene reports files it did not write: {missing}"
+        inner = zipfile.ZipFile(demo["written"]["dye sequence"]).namelist()
+        assert all(name.startswith("dye.seq/") for name in inner), f"the sequence bundle holds {inner[:3]}"
+        header = demo["written"]["colors"].read_text(encoding="utf-8").splitlines()[0]
+        assert "writing" not in header and "/" not in header, f"the color table names a temporary file: {header}"

@@ -53,7 +53,7 @@ from typing import Dict, Iterable, List, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from . import labels as label_table
-from .atomic import atomic_path
+from .atomic import atomic_path, write_text
 from .errors import InputError
 
 PathLike = Union[str, os.PathLike]
@@ -918,7 +918,12 @@ class SceneBuilder:
                 node = scalar_color_node(scene)
                 storage = scene.AddNewNodeByClass("vtkMRMLColorTableStorageNode")
                 node.SetAndObserveStorageNodeID(storage.GetID())
-                _write_with_storage(node, data_dir / _SCALAR_COLOR_FILE)
+                path = _write_with_storage(node, data_dir / _SCALAR_COLOR_FILE)
+                # Slicer's writer names the (temporary) file in its first line: name the real one
+                lines = path.read_text(encoding="utf-8").splitlines()
+                if lines and lines[0].startswith("# Color table file"):
+                    lines[0] = f"# Color table file {path.name}"
+                    write_text(path, "\n".join(lines) + "\n")
                 scalar_colors.append(node)
             return scalar_colors[0]
 
