@@ -395,8 +395,10 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         """Called when the logic class is instantiated. Can be used for initializing member variables."""
         ScriptedLoadableModuleLogic.__init__(self)
         self.cancelRequested = False
-        #: (stage, seconds) of the last run, for the review-loop test and the status line
+        #: (stage, seconds) of the stages the last run (or Update) ran, for the review-loop test and the status line
         self.stageLog = []
+        #: (stage, "ran" | "reused") of every stage the last Update considered (the stage cache's log)
+        self.cacheLog = []
 
     def getParameterNode(self):
         return BrainMeshModuleParameterNode(super().getParameterNode())
@@ -616,33 +618,94 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         return run
 
     def update(self, parameters, progressCallback=None) -> dict:
-        """Review loop: the edited compartments segmentation -> the stages downstream of it (surfaces, meshes).
+        """Review loop: the edited compartments segmentation -> only the stages downstream of it.
 
-        The segmentation node is written to review/labels.nii.gz in the results folder and the
-        surfaces stage runs on it; the core's stage cache (keyed by the content of each stage's
-        inputs) recomputes only what changed. Nodes of files that were rewritten re-read them.
+        The segmentation node is written to review/compartments.seg.nrrd and read back as a label
+        map on the grid of the computed labels (review/labels.nii.gz); the computed compartments
+        (labels.nii.gz, compartments.seg.nrrd) and the registration are left as they are. Then,
+        through the core's stage cache (:class:`BrainMeshLib.cache.StageCache`, keyed by the content
+        of each stage's inputs), the downstream stages run only when their inputs changed:
+
+        - "surfaces": surfaces/, head_mesh.vtu (tetrahedra), mesh_quality.tsv,
+          surface_biometrics.tsv (:func:`BrainMeshLib.pipeline.run_surfaces` on the edited labels);
+        - "biometrics": biometrics.tsv of the edited labels (volumes, and the arteries and veins
+          when vessel_labels.nii.gz is there) with the surface rows (review/volume_biometrics.tsv).
+
+        The stages keep the names and keys of ``brainmesh run`` (:func:`BrainMeshLib.pipeline.run_all`),
+        so an edit that changes nothing reuses what the run made. Nodes that show a rewritten file
+        re-read it. :attr:`stageLog` holds (stage, seconds) of the stages that ran, :attr:`cacheLog`
+        (stage, "ran" | "reused") of every stage considered.
         """
-        from BrainMeshLib import segio
+        from BrainMeshLib import pipeline, segio
+        from BrainMeshLib.cache import StageCache
         from BrainMeshLib.errors import InputError
         from BrainMeshLib.imageio import read_image, write_image
-        from BrainMeshLib import pipeline
         segmentation = parameters.outputSegmentation
         if segmentation is None or not self.hasResults(parameters):
             raise InputError("no compartments to update from: run the compartments first")
         outDir = self.resultsDirectory(parameters)
-        edited = outDir / "review" / "compartments.seg.nrrd"
-        edited.parent.mkdir(parents=True, exist_ok=True)
+        review = outDir / "review"
+        edited = review / "compartments.seg.nrrd"
+        review.mkdir(parents=True, exist_ok=True)
         if not slicer.util.exportNode(segmentation, str(edited), {}, world=True):
             raise InputError(f"segmentation '{segmentation.GetName()}': could not be written to {edited}")
         reference = read_image(outDir / "labels.nii.gz", "compartment labels")
         labels, _segments = segio.read_seg_nrrd(edited, reference=reference, what="edited segmentation")
-        labelsPath = write_image(labels, outDir / "review" / "labels.nii.gz")
+        labelsPath = write_image(labels, review / "labels.nii.gz")
         progress = self._reporter(progressCallback)
-        started = time.perf_counter()
-        results = {"surfaces": pipeline.run_surfaces(labelsPath, outDir, progress=progress.sub("surfaces", 0, 1))}
-        self.stageLog = [("surfaces", time.perf_counter() - started)]
+        cache, results, self.stageLog = StageCache(outDir), {}, []
+
+        def stage(name, inputs, compute, lo, hi):
+            sub = progress.sub(name, lo, hi)
+            started = time.perf_counter()
+            found = {}
+
+            def run():
+                found[name] = compute(sub)
+                return resultFiles(found[name])
+            if cache.run(name, inputs, {}, run):
+                results[name] = found[name]
+                self.stageLog.append((name, time.perf_counter() - started))
+            else:
+                sub(1.0, "unchanged: reused")
+
+        stage("surfaces", [labelsPath],
+              lambda sub: pipeline.run_surfaces(labelsPath, outDir, progress=sub), 0.0, 0.95)
+        vessels = outDir / "vessel_labels.nii.gz"
+        stage("biometrics", [labelsPath, outDir / "surface_biometrics.tsv"] + ([vessels] if vessels.is_file() else []),
+              lambda sub: {"paths": {"biometrics": self._reviewBiometrics(labels, outDir, sub)}}, 0.95, 1.0)
+        self.cacheLog = list(cache.log)
+        progress(1.0, ("recomputed " + ", ".join(s for s, _t in self.stageLog)) if self.stageLog
+                 else "nothing changed: every result reused")
         self.addResultsToScene(parameters, results, outDir)
         return results
+
+    @staticmethod
+    def _reviewBiometrics(labels, outDir: pathlib.Path, progress) -> pathlib.Path:
+        """biometrics.tsv of the edited *labels*: volume rows (and the vessels' when vessel_labels.nii.gz is there)
+        with the surface rows of surface_biometrics.tsv; written whole under review/, then put in place atomically."""
+        import SimpleITK as sitk
+        from BrainMeshLib.atomic import atomic_path
+        from BrainMeshLib.biometrics import volume_biometrics, write_biometrics_tsv
+        from BrainMeshLib.surface_metrics import merge_biometrics_tsv
+        from BrainMeshLib.tables import read_table_tsv
+        progress(0.0, "biometrics of the edited compartments")
+        rows = volume_biometrics(labels)
+        vessels = outDir / "vessel_labels.nii.gz"
+        if vessels.is_file():
+            rows += [r for r in volume_biometrics(sitk.ReadImage(str(vessels), sitk.sitkUInt8))
+                     if r["structure"] in ("arteries", "veins")]
+        merged = write_biometrics_tsv(rows, outDir / "review" / "volume_biometrics.tsv")
+        surface = outDir / "surface_biometrics.tsv"
+        if surface.is_file():
+            merged = outDir / "review" / "biometrics.tsv"
+            shutil.copyfile(outDir / "review" / "volume_biometrics.tsv", merged)
+            merge_biometrics_tsv(read_table_tsv(surface).rows(), merged)
+        target = outDir / "biometrics.tsv"
+        with atomic_path(target) as tmp:
+            shutil.copyfile(merged, tmp)
+        progress(1.0, "biometrics.tsv written")
+        return target
 
     # ---- results to nodes
 
@@ -845,6 +908,8 @@ def resultKind(path: pathlib.Path, resultsDir: pathlib.Path):
         return "transform", f"{name.split('.')[0]} to T1"
     if name.endswith((".nii.gz", ".nrrd", ".nii")) and relative.startswith("registration/"):
         return "volume", f"{_modality(name)} on T1"   # registration/<M>_on_T1.nii.gz (pipeline.run_all's name)
+    if path.suffix == ".stl" and path.with_suffix(".vtp").is_file():
+        return None   # the STL export of a surface that is there as .vtp: one model per surface
     if path.suffix in (".vtp", ".vtu", ".vtk", ".stl") and name != "centerlines.vtp":
         return "model", name.split(".")[0]
     return None

@@ -23,6 +23,8 @@ from pathlib import Path
 import pytest
 import vtk
 
+from slicer_harness import module_functions
+
 ROOT = Path(__file__).resolve().parents[1]
 
 #: module folder -> (module file stem, core package)
@@ -527,19 +529,6 @@ def test_the_shim_says_what_to_install_when_vmtk_is_missing():
 
 
 # ------------------------------------------------------------------ the Logic's scene step, on real MRML
-
-def module_functions(module: str, names, namespace: dict) -> dict:
-    """Compile functions (or classes) of a module file from its source alone (the file itself imports Slicer's application
-    classes, which slicer-core lacks) into *namespace*, with the file's line numbers for tracebacks."""
-    source = module_file(module).read_text(encoding="utf-8")
-    namespace.setdefault("__file__", str(module_file(module)))
-    for node in ast.parse(source).body:
-        if isinstance(node, (ast.FunctionDef, ast.ClassDef)) and node.name in names:
-            exec(compile(ast.Module(body=[node], type_ignores=[]), str(module_file(module)), "exec"), namespace)
-    missing = set(names) - set(namespace)
-    assert not missing, f"{module}.py has no function {sorted(missing)}"
-    return namespace
-
 
 @pytest.fixture(scope="module")
 def scene_step():

@@ -2,71 +2,25 @@
 and "Harden transforms".
 
 The module file imports Slicer's application classes, which slicer-core lacks, so its Logic
-class and scene functions are compiled from the source (as test_slicer_module_static.py does)
+class and scene functions are compiled from the source (slicer_harness.py)
 and run against a real vtkMRMLScene that stands in for ``slicer.mrmlScene``. The Logic's own
 exportInputs, _runStage and addResultsToScene do the work: the same calls the Apply button
 makes (in a child process, through the same ``commands`` and the same scene step).
 """
 
 import json
-import logging
-import os
-import pathlib
-import re
-import tempfile
-import time
-import types
 
 import numpy as np
 import pytest
 import SimpleITK as sitk
 import vtk
 
-from test_slicer_module_static import module_functions
-
 slicer = pytest.importorskip("slicer")
 
-#: what the compiled Logic needs besides slicer-core (ScriptedLoadableModuleLogic is the application's base class)
-MODULE_NAMES = ["BrainMeshModuleLogic", "volumesToRegister", "addResultFilesToScene", "resultFiles", "resultKind",
-                "_modality", "rereadChangedFiles"]
+import slicer_harness as harness  # noqa: E402 (after the skip: the harness needs slicer-core)
+
 #: the two extra volumes' node names: a space and a dot, which file names must survive
 EXTRA = {"T2": "phantom T2", "MRA": "phantom MRA.nii"}
-
-
-class _SlicerCore(types.ModuleType):
-    """slicer-core's ``slicer`` with the application's two pieces the Logic reaches for: ``slicer.mrmlScene``
-    (a real vtkMRMLScene) and ``slicer.util.exportNode`` (which needs ``slicer.app``: here a real
-    vtkMRMLVolumeArchetypeStorageNode writes the volume, as exportNode does for an untransformed volume)."""
-
-    def __init__(self):
-        super().__init__("slicer")
-        self.mrmlScene = None
-        self.util = types.SimpleNamespace(exportNode=self._exportNode)
-
-    def __getattr__(self, name):
-        return getattr(slicer, name)
-
-    @staticmethod
-    def _exportNode(node, filename, properties=None, world=False):
-        assert node.GetParentTransformNode() is None, "this stand-in exports untransformed volumes only"
-        storage = slicer.vtkMRMLVolumeArchetypeStorageNode()
-        storage.SetFileName(filename)
-        return bool(storage.WriteData(node))
-
-
-SLICER = _SlicerCore()
-
-
-def _module():
-    from typing import Optional
-    namespace = {"slicer": SLICER, "vtk": vtk, "pathlib": pathlib, "os": os, "json": json, "re": re, "time": time,
-                 "logging": logging, "tempfile": tempfile, "Optional": Optional,
-                 "ScriptedLoadableModuleLogic": object}
-    source = module_functions("BrainMeshModule", [], {})["__file__"]
-    text = pathlib.Path(source).read_text(encoding="utf-8")
-    for constant in ("CREATED_BY_RUN", "VOLUME_NAMES_FILE"):
-        namespace[constant] = re.search(rf'^{constant} = "([^"]+)"', text, re.M).group(1)
-    return module_functions("BrainMeshModule", MODULE_NAMES, namespace)
 
 
 def _scene_with_phantom(phantom):
@@ -79,20 +33,15 @@ def _scene_with_phantom(phantom):
 
 
 def _parameters(volumes, out, harden):
-    """The parameter node's fields, as plain values (slicer-core has no parameterNodeWrapper)."""
-    return types.SimpleNamespace(t1Volume=volumes["T1"], t2Volume=None, mraVolume=None, mrvVolume=None,
-                                 runRegistration=True, registerAllLoaded=True, hardenTransforms=harden,
-                                 registrationOptimizer="auto", outputSegmentation=None, outputDirectory=out)
+    """The parameter node (its fields and defaults from the module file) with "Register all loaded volumes"."""
+    return harness.parameters("BrainMeshModule", t1Volume=volumes["T1"], registerAllLoaded=True,
+                              hardenTransforms=harden, outputDirectory=out)
 
 
 @pytest.fixture(scope="module")
 def phantom(tmp_path_factory):
-    """The digital phantom at 4 mm (T1 plus T2 and MRA rotated and shifted by known amounts)."""
-    from BrainMeshLib.phantom import write_phantom
-    from BrainMeshLib.progress import silent
-    out = tmp_path_factory.mktemp("phantom4mm")
-    write_phantom(out, seed=0, spacing_mm=4.0, progress=silent())
-    return out
+    """The digital phantom at 4 mm (T1 plus T2 and MRA rotated and shifted by known amounts), shared per session."""
+    return harness.phantom(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
@@ -100,19 +49,19 @@ def runs(phantom, tmp_path_factory):
     """One registration run with "Register all loaded volumes" through the Logic, its results added to two
     scenes: as they come (transforms kept) and with "Harden transforms"."""
     from BrainMeshLib.progress import silent
-    ns = _module()
+    module = harness.brainmesh_module()
     out = tmp_path_factory.mktemp("results")
     found = {}
     for harden in (False, True):
         scene, volumes = _scene_with_phantom(phantom)
-        SLICER.mrmlScene = scene
-        logic = ns["BrainMeshModuleLogic"]()
-        p = _parameters(volumes, out, harden)
-        inputs = logic.exportInputs(p, out)
-        if not harden:   # the registration itself runs once; the second scene gets the same files
-            results = {"registration": logic._runStage("registration", p, inputs, out, silent())}
-        added = logic.addResultsToScene(p, results, out)
-        again = [node.GetName() for _stem, node in ns["volumesToRegister"](scene, [volumes["T1"]])]
+        with harness.installed(scene):
+            logic = module.BrainMeshModuleLogic()
+            p = _parameters(volumes, out, harden)
+            inputs = logic.exportInputs(p, out)
+            if not harden:   # the registration itself runs once; the second scene gets the same files
+                results = {"registration": logic._runStage("registration", p, inputs, out, silent())}
+            added = logic.addResultsToScene(p, results, out)
+            again = [node.GetName() for _stem, node in module.volumesToRegister(scene, [volumes["T1"]])]
         found[harden] = {"scene": scene, "volumes": volumes, "inputs": inputs, "added": added, "again": again}
     return found
 

@@ -221,7 +221,10 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
     def __init__(self) -> None:
         ScriptedLoadableModuleLogic.__init__(self)
         self.cancelRequested = False
+        #: (stage, seconds) of the stages the last run (or Update) ran
         self.stageLog = []
+        #: (stage, "ran" | "reused") of every stage the last Update considered (the stage cache's log)
+        self.cacheLog = []
 
     def getParameterNode(self):
         return VesselModuleParameterNode(super().getParameterNode())
@@ -332,10 +335,23 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         return results
 
     def update(self, parameters, progressCallback=None) -> dict:
-        """Review loop: the edited vessel segmentation -> centerlines, graph, hex mesh and flow."""
+        """Review loop: the edited vessel segmentation -> centerlines, graph and branches, hex mesh and flow.
+
+        The segmentation node is written to review/vessels.seg.nrrd and read back as a label map
+        (review/vessel_labels.nii.gz, on the grid of the computed vessel labels when they are
+        there). Through the core's stage cache (:class:`BrainMeshLib.cache.StageCache`, keyed by
+        the content of each stage's inputs) each stage runs only when its inputs changed:
+        "vessels" (:func:`VesselLib.pipeline.run_vessels_from_labels`: surfaces, centerlines,
+        branches), then "hexmesh" and "flow" on the new centerlines (when switched on). The
+        compartments and the registration are not touched. The stages keep the names of ``brainmesh
+        run`` (hexmesh and flow also its keys: unchanged centerlines reuse its meshes and flow).
+        :attr:`stageLog` holds (stage, seconds)
+        of the stages that ran, :attr:`cacheLog` (stage, "ran" | "reused") of every stage considered.
+        """
         from BrainMeshLib import segio
+        from BrainMeshLib.cache import StageCache
         from BrainMeshLib.errors import InputError
-        from BrainMeshLib.imageio import write_image
+        from BrainMeshLib.imageio import read_image, write_image
         from VesselLib import pipeline as vessel_pipeline
         if not self.canUpdate():
             raise InputError("the vessel review loop is not available in this version of the core")
@@ -347,15 +363,38 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         edited.parent.mkdir(parents=True, exist_ok=True)
         if not slicer.util.exportNode(segmentation, str(edited), {}, world=True):
             raise InputError(f"segmentation '{segmentation.GetName()}': could not be written to {edited}")
-        labels, _segments = segio.read_seg_nrrd(edited, what="edited vessel segmentation")
+        computed = outDir / "vessel_labels.nii.gz"
+        reference = read_image(computed, "vessel labels", allow_constant=True) if computed.is_file() else None
+        labels, _segments = segio.read_seg_nrrd(edited, reference=reference, what="edited vessel segmentation")
         labelsPath = write_image(labels, outDir / "review" / "vessel_labels.nii.gz")
         progress = self._reporter(progressCallback)
-        results = {"vessels": vessel_pipeline.run_vessels_from_labels(labelsPath, outDir, progress=progress.sub("vessels", 0, 0.5))}
+        cache, results, self.stageLog = StageCache(outDir), {}, []
         centerlines = outDir / "centerlines.vtp"
+
+        def stage(name, compute, lo, hi):
+            from BrainMeshModule import resultFiles
+            inputs = [labelsPath] if name == "vessels" else [centerlines]
+            sub = progress.sub(name, lo, hi)
+            started = time.perf_counter()
+            found = {}
+
+            def run():
+                found[name] = compute(sub)
+                return resultFiles(found[name])
+            if cache.run(name, inputs, {}, run):
+                results[name] = found[name]
+                self.stageLog.append((name, time.perf_counter() - started))
+            else:
+                sub(1.0, "unchanged: reused")
+
+        stage("vessels", lambda sub: vessel_pipeline.run_vessels_from_labels(labelsPath, outDir, progress=sub), 0.0, 0.6)
         if parameters.runHexMesh:
-            results["hexmesh"] = vessel_pipeline.run_hexmesh(centerlines, outDir, progress=progress.sub("hexmesh", 0.5, 0.75))
+            stage("hexmesh", lambda sub: vessel_pipeline.run_hexmesh(centerlines, outDir, progress=sub), 0.6, 0.95)
         if parameters.runFlow:
-            results["flow"] = vessel_pipeline.run_flow(centerlines, outDir, progress=progress.sub("flow", 0.75, 1.0))
+            stage("flow", lambda sub: vessel_pipeline.run_flow(centerlines, outDir, progress=sub), 0.95, 1.0)
+        self.cacheLog = list(cache.log)
+        progress(1.0, ("recomputed " + ", ".join(s for s, _t in self.stageLog)) if self.stageLog
+                 else "nothing changed: every result reused")
         self._addResultsToScene(parameters, results, outDir)
         return results
 

@@ -1,0 +1,380 @@
+"""Run the Slicer modules' Logic classes headless, on real MRML (slicer-core), in pytest.
+
+The module files (BrainMeshModule.py, VesselModule.py) import Slicer's application classes
+(qt, ScriptedLoadableModule, parameterNodeWrapper), which slicer-core lacks. So the Logic
+classes and the scene functions are compiled from the source
+(:func:`module_functions`) into a namespace whose ``slicer`` is
+slicer-core with the two application pieces the Logic reaches for: ``slicer.mrmlScene`` (a
+real vtkMRMLScene) and ``slicer.util.exportNode`` (here real MRML storage nodes write the
+node, as exportNode does for an untransformed volume or a segmentation). The parameter node
+is a plain namespace with the fields and defaults of the module's @parameterNodeWrapper class,
+read from the source, so a field the Logic reads that the wrapper lacks fails here too.
+
+Used by test_slicer_registration_options.py, test_slicer_logic.py and test_slicer_review.py.
+The expensive runs (phantom, Logic runs) are made once per session (:func:`shared_run`) and
+copied by the tests that change them.
+"""
+
+import ast
+import json
+import logging
+import os
+import pathlib
+import re
+import shutil
+import sys
+import tempfile
+import time
+import types
+from contextlib import contextmanager
+from typing import Optional
+
+import numpy as np
+import vtk
+
+#: the repository root (the module folders are under it)
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+#: what the compiled BrainMeshModuleLogic needs from its module file besides slicer-core
+BRAINMESH_NAMES = ["BrainMeshModuleLogic", "volumesToRegister", "addResultFilesToScene", "resultFiles",
+                   "resultKind", "_modality", "rereadChangedFiles", "corePythonPath", "BackgroundRun"]
+#: the same for VesselModuleLogic (it imports its helpers from BrainMeshModule)
+VESSEL_NAMES = ["VesselModuleLogic"]
+#: the phantom the Logic tests run on (mm): the coarsest the phantom allows, to stay within the test budget
+PHANTOM_SPACING_MM = 4.0
+
+
+def _slicer():
+    import slicer
+    return slicer
+
+
+class SlicerCore(types.ModuleType):
+    """slicer-core's ``slicer`` plus ``slicer.mrmlScene`` and ``slicer.util.exportNode`` of the application."""
+
+    def __init__(self):
+        super().__init__("slicer")
+        self.mrmlScene = None
+        self.util = types.SimpleNamespace(exportNode=self._exportNode)
+        self.app = types.SimpleNamespace(temporaryPath=tempfile.gettempdir())
+
+    def __getattr__(self, name):
+        return getattr(_slicer(), name)
+
+    @staticmethod
+    def _exportNode(node, filename, properties=None, world=False):
+        """Write *node* with the storage node Slicer would use (volumes: archetype; segmentations: .seg.nrrd)."""
+        slicer = _slicer()
+        assert node.GetParentTransformNode() is None, "this stand-in exports untransformed nodes only"
+        if node.IsA("vtkMRMLSegmentationNode"):
+            storage = slicer.vtkMRMLSegmentationStorageNode()
+        elif node.IsA("vtkMRMLVolumeNode"):
+            storage = slicer.vtkMRMLVolumeArchetypeStorageNode()
+        else:
+            raise AssertionError(f"this stand-in does not export {node.GetClassName()}")
+        storage.SetFileName(filename)
+        return bool(storage.WriteData(node))
+
+
+SLICER = SlicerCore()
+
+
+def module_file(module: str) -> pathlib.Path:
+    return ROOT / module / f"{module}.py"
+
+
+def module_functions(module: str, names, namespace: dict) -> dict:
+    """Compile functions (or classes) of a module file from its source alone (the file itself imports Slicer's application
+    classes, which slicer-core lacks) into *namespace*, with the file's line numbers for tracebacks."""
+    source = module_file(module).read_text(encoding="utf-8")
+    namespace.setdefault("__file__", str(module_file(module)))
+    for node in ast.parse(source).body:
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef)) and node.name in names:
+            exec(compile(ast.Module(body=[node], type_ignores=[]), str(module_file(module)), "exec"), namespace)
+    missing = set(names) - set(namespace)
+    assert not missing, f"{module}.py has no function {sorted(missing)}"
+    return namespace
+
+
+def _namespace():
+    return {"slicer": SLICER, "vtk": vtk, "pathlib": pathlib, "os": os, "json": json, "re": re, "time": time,
+            "logging": logging, "tempfile": tempfile, "shutil": shutil, "sys": sys, "Optional": Optional,
+            "queue": __import__("queue"), "threading": __import__("threading"),
+            "subprocess": __import__("subprocess"), "ScriptedLoadableModuleLogic": object}
+
+
+def _constants(module: str, names) -> dict:
+    text = module_file(module).read_text(encoding="utf-8")
+    found = {}
+    for constant in names:
+        match = re.search(rf'^{constant} = "([^"]+)"', text, re.M)
+        if match:
+            found[constant] = match.group(1)
+    return found
+
+
+_COMPILED = {}
+
+
+def brainmesh_module() -> types.ModuleType:
+    """BrainMeshModule.py's Logic and scene functions, compiled against slicer-core, as a module object."""
+    if "BrainMeshModule" not in _COMPILED:
+        namespace = _namespace()
+        namespace.update(_constants("BrainMeshModule", ("CREATED_BY_RUN", "VOLUME_NAMES_FILE", "README_URL")))
+        namespace["PIP_PACKAGES"] = {}
+        module_functions("BrainMeshModule", BRAINMESH_NAMES, namespace)
+        module = types.ModuleType("BrainMeshModule")
+        module.__dict__.update(namespace)
+        _COMPILED["BrainMeshModule"] = module
+    return _COMPILED["BrainMeshModule"]
+
+
+def vessel_module() -> types.ModuleType:
+    """VesselModule.py's Logic compiled against slicer-core (its ``from BrainMeshModule import ...`` gets
+    :func:`brainmesh_module` while :func:`installed` is active)."""
+    if "VesselModule" not in _COMPILED:
+        namespace = _namespace()
+        module_functions("VesselModule", VESSEL_NAMES, namespace)
+        module = types.ModuleType("VesselModule")
+        module.__dict__.update(namespace)
+        _COMPILED["VesselModule"] = module
+    return _COMPILED["VesselModule"]
+
+
+@contextmanager
+def installed(scene):
+    """Within: ``slicer.mrmlScene`` is *scene* and ``import BrainMeshModule`` gives the compiled module."""
+    previous_scene, previous_module = SLICER.mrmlScene, sys.modules.get("BrainMeshModule")
+    SLICER.mrmlScene = scene
+    sys.modules["BrainMeshModule"] = brainmesh_module()
+    try:
+        yield
+    finally:
+        SLICER.mrmlScene = previous_scene
+        if previous_module is None:
+            sys.modules.pop("BrainMeshModule", None)
+        else:
+            sys.modules["BrainMeshModule"] = previous_module
+
+
+def parameters(module: str, **values) -> types.SimpleNamespace:
+    """The module's parameter node as a namespace: every @parameterNodeWrapper field with its default
+    (None for node fields and fields without one), then *values*. An unknown field name is an error."""
+    source = module_file(module).read_text(encoding="utf-8")
+    wrapper = next(c for c in ast.parse(source).body if isinstance(c, ast.ClassDef)
+                   and any(ast.unparse(d).endswith("parameterNodeWrapper") for d in c.decorator_list))
+    fields = {}
+    for statement in wrapper.body:
+        if isinstance(statement, ast.AnnAssign):
+            fields[statement.target.id] = (ast.literal_eval(statement.value) if statement.value is not None
+                                           else None)
+    unknown = set(values) - set(fields)
+    assert not unknown, f"{module}'s parameter node has no field {sorted(unknown)}"
+    fields.update(values)
+    return types.SimpleNamespace(**fields)
+
+
+# ------------------------------------------------------------------ data
+
+def new_scene():
+    from BrainMeshLib import mrml
+    return mrml.new_scene()
+
+
+def volume_nodes(scene, phantom: pathlib.Path, modalities=("T1", "T2", "MRA", "MRV")) -> dict:
+    """Volume nodes of the phantom's images (named T1, T2, ...), as "Add data" would make them."""
+    import SimpleITK as sitk
+    from BrainMeshLib import mrml
+    return {m: mrml.volume_node_from_image(scene, sitk.ReadImage(str(phantom / f"{m}.nii.gz"), sitk.sitkFloat32), m)
+            for m in modalities}
+
+
+_RUNS = {}
+
+
+def shared_run(name: str, tmp_path_factory, make):
+    """*make(folder)* once per session under a fresh temporary folder; later calls return its result.
+
+    Tests that change what a run wrote must copy it first (:func:`copy_results`).
+    """
+    if name not in _RUNS:
+        _RUNS[name] = make(tmp_path_factory.mktemp(name.replace(" ", "_")))
+    return _RUNS[name]
+
+
+def phantom(tmp_path_factory) -> pathlib.Path:
+    """The digital head phantom (seed 0) at :data:`PHANTOM_SPACING_MM`, written once per session."""
+    def make(folder):
+        from BrainMeshLib.phantom import write_phantom
+        from BrainMeshLib.progress import silent
+        write_phantom(folder, seed=0, spacing_mm=PHANTOM_SPACING_MM, progress=silent())
+        return folder
+    return shared_run("phantom 4 mm", tmp_path_factory, make)
+
+
+def result_files(folder: pathlib.Path) -> list:
+    """Every file of a results folder (what BackgroundRun.outputFiles gives the Apply button's scene step)."""
+    return sorted(p for p in pathlib.Path(folder).rglob("*") if p.is_file() and not p.name.startswith(".tmp-"))
+
+
+def copy_results(*folders, to: pathlib.Path) -> pathlib.Path:
+    """Copy results folders into one folder *to* (later folders add their files)."""
+    for folder in folders:
+        shutil.copytree(folder, to, dirs_exist_ok=True)
+    return to
+
+
+def digests(folder: pathlib.Path, relative_paths) -> dict:
+    """relative path -> SHA-256 of the file's bytes (None when missing)."""
+    import hashlib
+    out = {}
+    for rel in relative_paths:
+        p = pathlib.Path(folder) / rel
+        out[rel] = hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else None
+    return out
+
+
+# ------------------------------------------------------------------ scene queries
+
+def subject_hierarchy(scene):
+    return _slicer().vtkMRMLSubjectHierarchyNode.GetSubjectHierarchyNode(scene)
+
+
+def top_folder(scene, node) -> str:
+    """Name of the top-level subject-hierarchy item *node* lies under ("" when at the scene level)."""
+    sh = subject_hierarchy(scene)
+    item, top = sh.GetItemByDataNode(node), None
+    while item and item != sh.GetSceneItemID():
+        top, item = item, sh.GetItemParent(item)
+    return sh.GetItemName(top) if top and top != sh.GetItemByDataNode(node) else ""
+
+
+def parent_folder(scene, node) -> str:
+    sh = subject_hierarchy(scene)
+    parent = sh.GetItemParent(sh.GetItemByDataNode(node))
+    return sh.GetItemName(parent) if parent and parent != sh.GetSceneItemID() else ""
+
+
+def nodes(scene, class_name: str) -> list:
+    """Every node that IsA *class_name*, in scene order."""
+    return [scene.GetNthNode(i) for i in range(scene.GetNumberOfNodes()) if scene.GetNthNode(i).IsA(class_name)]
+
+
+def segment_names(segmentation_node) -> list:
+    segmentation = segmentation_node.GetSegmentation()
+    return [segmentation.GetNthSegment(i).GetName() for i in range(segmentation.GetNumberOfSegments())]
+
+
+def model_points_lps(model) -> np.ndarray:
+    """The model's points in LPS millimetres (the scene holds RAS)."""
+    from vtk.util.numpy_support import vtk_to_numpy
+    mesh = model.GetMesh()
+    ras = vtk_to_numpy(mesh.GetPoints().GetData()).astype(float)
+    return ras * np.array([-1.0, -1.0, 1.0])
+
+
+def segment_array(segmentation_node, segment_name: str, reference_image):
+    """The segment's binary labelmap as a numpy (k, j, i) array on the grid of the SimpleITK *reference_image*,
+    as the Segment Editor holds it (Slicer's own export)."""
+    import SimpleITK as sitk
+    from vtk.util.numpy_support import vtk_to_numpy
+    from BrainMeshLib import mrml
+    slicer = _slicer()
+    scene = segmentation_node.GetScene()
+    grid = sitk.Image(reference_image.GetSize(), sitk.sitkUInt8)
+    grid.CopyInformation(reference_image)
+    reference = mrml.volume_node_from_image(scene, grid, "reference grid")
+    labelmap = scene.AddNewNodeByClass("vtkMRMLLabelMapVolumeNode")
+    try:
+        ids = vtk.vtkStringArray()
+        ids.InsertNextValue(segmentation_node.GetSegmentation().GetSegmentIdBySegmentName(segment_name))
+        assert slicer.vtkSlicerSegmentationsModuleLogic.ExportSegmentsToLabelmapNode(
+            segmentation_node, ids, labelmap, reference), f"Slicer could not export segment {segment_name}"
+        data = labelmap.GetImageData()
+        return vtk_to_numpy(data.GetPointData().GetScalars()).reshape(data.GetDimensions()[::-1]) > 0
+    finally:
+        scene.RemoveNode(labelmap)
+        scene.RemoveNode(reference)
+
+
+def set_segment_array(segmentation_node, segment_name: str, mask, reference_image) -> None:
+    """Replace the segment's binary labelmap by *mask* ((k, j, i) on *reference_image*'s grid), as the Segment
+    Editor's effects do (vtkSlicerSegmentationsModuleLogic.SetBinaryLabelmapToSegment, mode replace)."""
+    import SimpleITK as sitk
+    from BrainMeshLib import mrml
+    slicer = _slicer()
+    scene = segmentation_node.GetScene()
+    image = sitk.GetImageFromArray(np.asarray(mask, np.uint8))
+    image.CopyInformation(reference_image)
+    volume = mrml.volume_node_from_image(scene, image, "edit", labelmap=True)
+    try:
+        oriented = slicer.vtkSlicerSegmentationsModuleLogic.CreateOrientedImageDataFromVolumeNode(volume) \
+            if hasattr(slicer.vtkSlicerSegmentationsModuleLogic, "CreateOrientedImageDataFromVolumeNode") \
+            else _oriented_image(volume)
+        segment_id = segmentation_node.GetSegmentation().GetSegmentIdBySegmentName(segment_name)
+        assert slicer.vtkSlicerSegmentationsModuleLogic.SetBinaryLabelmapToSegment(
+            oriented, segmentation_node, segment_id,
+            slicer.vtkSlicerSegmentationsModuleLogic.MODE_REPLACE), f"Slicer refused the edit of {segment_name}"
+    finally:
+        scene.RemoveNode(volume)
+
+
+def _oriented_image(volume):
+    slicer = _slicer()
+    oriented = slicer.vtkOrientedImageData()
+    oriented.ShallowCopy(volume.GetImageData())
+    m = vtk.vtkMatrix4x4()
+    volume.GetIJKToRASMatrix(m)
+    oriented.SetImageToWorldMatrix(m)
+    return oriented
+
+
+# ------------------------------------------------------------------ the runs the Logic tests share
+
+def brainmesh_run(tmp_path_factory) -> dict:
+    """BrainMeshModuleLogic.process on the phantom's T1 and T2 volume nodes with the stages the Apply button
+    would run for them (registration, compartments, surfaces and tetrahedra), once per session.
+
+    Returns "scene", "volumes", "parameters", "logic", "added" (the new nodes), "out" (results folder),
+    "phantom", "seconds".
+    """
+    def make(out):
+        folder = phantom(tmp_path_factory)
+        scene = new_scene()
+        volumes = volume_nodes(scene, folder, ("T1", "T2"))
+        module = brainmesh_module()
+        with installed(scene):
+            logic = module.BrainMeshModuleLogic()
+            p = parameters("BrainMeshModule", t1Volume=volumes["T1"], t2Volume=volumes["T2"], outputDirectory=out)
+            before = {scene.GetNthNode(i).GetID() for i in range(scene.GetNumberOfNodes())}
+            started = time.perf_counter()
+            logic.process(p, logic.checkedStages(p))
+            seconds = time.perf_counter() - started
+            added = [scene.GetNthNode(i) for i in range(scene.GetNumberOfNodes())
+                     if scene.GetNthNode(i).GetID() not in before]
+        return {"scene": scene, "volumes": volumes, "parameters": p, "logic": logic, "added": added, "out": out,
+                "phantom": folder, "seconds": seconds}
+    return shared_run("brainmesh run", tmp_path_factory, make)
+
+
+def vessel_run(tmp_path_factory) -> dict:
+    """VesselModuleLogic.process on the phantom's MRA and MRV (reference: the T1) with vessels, hex mesh and
+    flow, once per session. Returns the same keys as :func:`brainmesh_run`."""
+    def make(out):
+        folder = phantom(tmp_path_factory)
+        scene = new_scene()
+        volumes = volume_nodes(scene, folder, ("T1", "MRA", "MRV"))
+        module = vessel_module()
+        with installed(scene):
+            logic = module.VesselModuleLogic()
+            p = parameters("VesselModule", mraVolume=volumes["MRA"], mrvVolume=volumes["MRV"],
+                           referenceVolume=volumes["T1"], outputDirectory=out)
+            before = {scene.GetNthNode(i).GetID() for i in range(scene.GetNumberOfNodes())}
+            started = time.perf_counter()
+            logic.process(p, logic.checkedStages(p))
+            seconds = time.perf_counter() - started
+            added = [scene.GetNthNode(i) for i in range(scene.GetNumberOfNodes())
+                     if scene.GetNthNode(i).GetID() not in before]
+        return {"scene": scene, "volumes": volumes, "parameters": p, "logic": logic, "added": added, "out": out,
+                "phantom": folder, "seconds": seconds}
+    return shared_run("vessel run", tmp_path_factory, make)
