@@ -45,6 +45,97 @@ def corner_scaled_jacobian(points: np.ndarray, hexes: np.ndarray) -> np.ndarray:
     return sj.min(axis=1)
 
 
+def _corner_terms(points: np.ndarray, hexes: np.ndarray):
+    p = points[hexes]                                            # (H, 8, 3)
+    e = p[:, _CORNER_EDGES, :] - p[:, :, None, :]                # (H, 8, 3, 3)
+    c23 = np.cross(e[:, :, 1], e[:, :, 2])
+    c31 = np.cross(e[:, :, 2], e[:, :, 0])
+    c12 = np.cross(e[:, :, 0], e[:, :, 1])
+    det = np.einsum("hci,hci->hc", e[:, :, 0], c23)
+    n2 = np.maximum(np.einsum("hcki,hcki->hck", e, e), 1e-30)
+    norm = np.sqrt(np.prod(n2, axis=2))
+    sj = det / norm
+    # d sj / d e_k = (e_(k+1) x e_(k+2)) / |e1||e2||e3| - sj e_k / |e_k|^2
+    grad_e = np.stack([c23, c31, c12], axis=2) / norm[..., None, None] - sj[..., None, None] * e / n2[..., None]
+    return sj, grad_e
+
+
+def improve_hex_quality(points: np.ndarray, hexes: np.ndarray, fixed: np.ndarray, length_mm: float,
+                        target: float = 0.35, anchor_weight: float = 1e-3, max_iterations: int = 200) -> np.ndarray:
+    """Move the free nodes of a hexahedral block so its worst corners get a scaled Jacobian above *target*.
+
+    Minimizes sum over hexahedron corners of max(0, target - sj)^2 (the corner scaled
+    Jacobians, analytic gradient) plus ``anchor_weight`` times the squared displacement of
+    each node in units of *length_mm* (so the block keeps its shape), by nonlinear conjugate gradients; the
+    Jacobian-based optimization of Knupp 2000. Nodes flagged *fixed* (shared with
+    neighbouring blocks) do not move, so conformity is kept.
+
+    Parameters
+    ----------
+    points : ndarray (P, 3)
+        Node coordinates (mm).
+    hexes : ndarray (H, 8)
+        Positively oriented hexahedra (VTK node order).
+    fixed : ndarray (P,) of bool
+        Nodes that must not move.
+    length_mm : float
+        Length scale of the block (e.g. its radius) for the anchoring term.
+
+    Returns
+    -------
+    ndarray (P, 3)
+        The improved coordinates (the input when nothing could be improved).
+
+    References
+    ----------
+    Knupp PM. Achieving finite element mesh quality via optimization of the Jacobian matrix
+    norm and associated quantities. Part II. Int J Numer Methods Eng 2000, 48(8):1165-1185.
+    doi:10.1002/1097-0207(20000730)48:8<1165::AID-NME940>3.0.CO;2-Y
+    """
+    from scipy.optimize import minimize
+    free = np.flatnonzero(~np.asarray(fixed, bool))
+    if len(free) == 0:
+        return points
+    x0 = points.copy()
+    scale = float(length_mm) ** 2
+    nbr_ids = hexes[:, _CORNER_EDGES].reshape(-1)                # (H * 8 * 3,) edge ends
+    own_ids = np.repeat(hexes, 3, axis=1).reshape(-1)            # the corner of each edge
+
+    def fun(xf):
+        x = x0.copy()
+        x[free] = xf.reshape(-1, 3)
+        sj, ge = _corner_terms(x, hexes)
+        viol = np.maximum(0.0, target - sj)
+        f = float(np.sum(viol ** 2))
+        dphi = -2.0 * viol                                        # d f / d sj per corner
+        g_e = dphi[..., None, None] * ge                          # (H, 8, 3 edges, 3)
+        g_e = g_e.reshape(-1, 3)
+        grad = np.stack([np.bincount(nbr_ids, g_e[:, i], len(x)) - np.bincount(own_ids, g_e[:, i], len(x))
+                         for i in range(3)], axis=1)
+        d = x[free] - x0[free]
+        f += anchor_weight * float(np.sum(d * d)) / scale
+        return f, (grad[free] + 2 * anchor_weight * d / scale).ravel()
+
+    best = {"x": x0[free].ravel(), "q": corner_scaled_jacobian(x0, hexes).min()}
+
+    def stop_when_good(intermediate_result):
+        x = x0.copy()
+        x[free] = intermediate_result.x.reshape(-1, 3)
+        q = corner_scaled_jacobian(x, hexes).min()
+        if q > best["q"]:
+            best.update(x=intermediate_result.x.copy(), q=q)
+        if q >= target:
+            raise StopIteration
+
+    minimize(fun, x0[free].ravel(), jac=True, method="CG", callback=stop_when_good,
+             options={"maxiter": max_iterations, "gtol": 1e-10})
+    x = x0.copy()
+    x[free] = best["x"].reshape(-1, 3)
+    if corner_scaled_jacobian(x, hexes).min() > corner_scaled_jacobian(x0, hexes).min():
+        return x
+    return x0
+
+
 def _measure(grid, setter: str) -> np.ndarray:
     q = vtk.vtkMeshQuality()
     q.SetInputData(grid)

@@ -62,7 +62,9 @@ H_BASE = 0.5
 SEARCH_SHIFT = (0.0, 1.0, 2.0, 3.0, 4.0)
 SEARCH_SEP = (1.0, 1.5, 2.0)
 SEP_CAP = 0.45
+TERMINAL_SEP_CAP = 0.8
 H_REACH = 0.8
+CONTRACT_RADII = 1.5
 INLET, OUTLET, LUMEN_WALL, OUTER_WALL, WALL_END, OPEN = 1, 2, 3, 4, 5, 6
 BOUNDARY_NAMES = {INLET: "inlet", OUTLET: "outlet", LUMEN_WALL: "lumen_wall", OUTER_WALL: "outer_wall",
                   WALL_END: "wall_end", OPEN: "open_junction"}
@@ -98,6 +100,9 @@ class HexMeshOptions:
         angles where they meet at the junction's central line.
     drop_bad_blocks : bool
         Leave out blocks with a hexahedron of scaled Jacobian <= 0.2 (False: keep them, to inspect).
+    contract_radii : float
+        A segment between two junctions shorter than this many radii is absorbed into one
+        junction block (:func:`contract_short_segments`); 0 turns this off.
     """
 
     core_cells: int = 4
@@ -109,6 +114,7 @@ class HexMeshOptions:
     separation_factor: float = 1.0
     junction_spread: float = 0.0
     drop_bad_blocks: bool = True
+    contract_radii: float = CONTRACT_RADII
 
 
 @dataclass
@@ -246,6 +252,7 @@ class _End:
     steps: int = 2
     arrive: np.ndarray = None       # direction of the branch's sheet where it meets the central line
     theta_arrive: float = 0.0
+    to_terminal: bool = False       # the segment's other end is a terminal (no junction shares it)
 
 
 class _Builder:
@@ -335,13 +342,120 @@ def merge_connections(graph: VesselGraph):
     return merged, [[graph.segments[i].id for i in ids] for _, _, ids in chains]
 
 
+def trim_terminal_hooks(points_mm: np.ndarray, radii_mm: np.ndarray, start_is_terminal: bool,
+                        end_is_terminal: bool) -> Tuple[np.ndarray, np.ndarray]:
+    """Drop the last points of a centerline at a terminal end where it turns back on itself.
+
+    Centerline extractors often end a branch with a hook: the last point lies behind the one
+    before (the step turns by more than 90 degrees). No tube can be swept through such a
+    turn; the hook (well under a radius long) is cut off. Junction ends are never touched.
+    """
+    p, r = np.asarray(points_mm, float), np.asarray(radii_mm, float)
+    for at_end, terminal in ((True, end_is_terminal), (False, start_is_terminal)):
+        if not terminal:
+            continue
+        if not at_end:
+            p, r = p[::-1], r[::-1]
+        while len(p) > 4:
+            a, b = p[-2] - p[-3], p[-1] - p[-2]
+            if np.dot(a, b) >= 0:
+                break
+            p, r = p[:-1], r[:-1]
+        if not at_end:
+            p, r = p[::-1], r[::-1]
+    return p, r
+
+
+def contract_short_segments(graph: VesselGraph, members: List[List[int]], min_length_radii: float = CONTRACT_RADII):
+    """Join the two junctions of every segment shorter than *min_length_radii* radii into one.
+
+    Two bifurcations closer than about two radii leave no room for two separation planes and
+    a segment part between them; their blocks would overlap. Such a segment is absorbed into
+    one multifurcation block at the midpoint (the k-branch junction of :func:`build_hexmesh`),
+    whose half-tubes cover its lumen. A contraction that would turn another segment into a
+    loop is not made.
+
+    Returns
+    -------
+    graph : VesselGraph
+        The contracted graph (nodes at the centroid of the junctions they join).
+    members : list of list of int
+        Per segment of the new graph, the BranchIds it stands for.
+    node_groups : list of list of int
+        Per node of the new graph, the nodes of the input graph it stands for.
+    absorbed : list of list of int
+        Per node of the new graph, the BranchIds of the segments absorbed into its junction.
+    """
+    from .graph import Node, Segment, segment_metrics
+    nodes, segs = graph.nodes, graph.segments
+    parent = list(range(len(nodes)))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    contracted = set()
+    cand = []
+    for k, s in enumerate(segs):
+        if s.start_node == s.end_node or nodes[s.start_node].degree < 3 or nodes[s.end_node].degree < 3:
+            continue
+        r = max(float(s.radii[0]), float(s.radii[-1]))
+        if s.length_mm < min_length_radii * r:
+            cand.append((s.length_mm / r, k))
+    for _, k in sorted(cand):
+        s = segs[k]
+        a, b = find(s.start_node), find(s.end_node)
+        if a == b:
+            continue
+        # another segment between the two groups would become a loop
+        if any(j != k and j not in contracted and {find(segs[j].start_node), find(segs[j].end_node)} == {a, b}
+               for j in range(len(segs))):
+            continue
+        parent[b] = a
+        contracted.add(k)
+    if not contracted:
+        return graph, members, [[n.id] for n in nodes], [[] for _ in nodes]
+    roots = sorted({find(i) for i in range(len(nodes))})
+    new_of_root = {r: i for i, r in enumerate(roots)}
+    groups = [[] for _ in roots]
+    for i in range(len(nodes)):
+        groups[new_of_root[find(i)]].append(i)
+    absorbed = [[] for _ in roots]
+    for k in contracted:
+        absorbed[new_of_root[find(segs[k].start_node)]].extend(members[k])
+    new_nodes = []
+    for i, grp in enumerate(groups):
+        pos = np.mean([nodes[j].position for j in grp], axis=0)
+        new_nodes.append(Node(i, pos, system=nodes[grp[0]].system,
+                              radius_mm=max(nodes[j].radius_mm for j in grp)))
+    new_segs, new_members = [], []
+    for k, s in enumerate(segs):
+        if k in contracted:
+            continue
+        a, b = new_of_root[find(s.start_node)], new_of_root[find(s.end_node)]
+        p, r = s.points.copy(), s.radii.copy()
+        if len(groups[a]) > 1:
+            p, r = np.vstack([new_nodes[a].position, p]), np.concatenate([[r[0]], r])
+        if len(groups[b]) > 1:
+            p, r = np.vstack([p, new_nodes[b].position]), np.concatenate([r, [r[-1]]])
+        m = segment_metrics(p, r)
+        new_segs.append(Segment(s.id, a, b, p, r, system=s.system, name=s.name, length_mm=m["length_mm"],
+                                mean_radius_mm=m["mean_radius_mm"], min_radius_mm=m["min_radius_mm"],
+                                tortuosity=m["tortuosity"], cell_id=s.cell_id))
+        new_members.append(members[k])
+    return VesselGraph(new_nodes, new_segs), new_members, groups, absorbed
+
+
 def _junction_ends(graph: VesselGraph, node_id: int, curves) -> Optional[List[_End]]:
     ends = []
     for k in graph.incident_segments(node_id):
         s = graph.segments[k]
         if curves[k] is None or s.start_node == s.end_node:
             return None
-        ends.append(_End(k, s.start_node == node_id))
+        other = s.end_node if s.start_node == node_id else s.start_node
+        ends.append(_End(k, s.start_node == node_id, to_terminal=graph.nodes[other].degree == 1))
     return ends
 
 
@@ -352,7 +466,7 @@ def _place_ends(ends0: List[_End], o: np.ndarray, curves, separation_factor: flo
     node moved by *shift* times the smaller radius along the bisector of the narrowest pair
     of branches (towards their carina, so that a narrow bifurcation gets wider wedges).
     """
-    ends = [_End(e.seg, e.at_start) for e in ends0]
+    ends = [_End(e.seg, e.at_start, to_terminal=e.to_terminal) for e in ends0]
     rmax = 0.0
     for e in ends:
         c = curves[e.seg]
@@ -373,7 +487,10 @@ def _place_ends(ends0: List[_End], o: np.ndarray, curves, separation_factor: flo
         gap_prev = (e.theta - ends[(i - 1) % k_].theta) % (2 * np.pi)
         gap = min(gap_next, gap_prev, np.pi)
         want = separation_factor * rmax / max(np.sin(gap / 2), 0.25)
-        e.sep_mm = float(min(max(want, rmax), SEP_CAP * curves[e.seg].length_mm))
+        # a branch shared with another junction gives each at most SEP_CAP of its length; a
+        # branch to a terminal may give its junction all but a thin end part
+        cap = (TERMINAL_SEP_CAP if e.to_terminal else SEP_CAP) * curves[e.seg].length_mm
+        e.sep_mm = float(min(max(want, rmax), cap))
     # the frame again from the chords node -> separation points, along which the half-tubes run
     for e in ends:
         c = curves[e.seg]
@@ -413,7 +530,7 @@ def _place_ends(ends0: List[_End], o: np.ndarray, curves, separation_factor: flo
 
 
 def _junction_tubes(o, placed, spread: float, h_cap: float, tpl, axial_step_radii: float,
-                    h_base: float = H_BASE) -> List[np.ndarray]:
+                    h_base: float = H_BASE, bend: float = 1.0) -> List[np.ndarray]:
     """Sections (m, P, 3) of the k half-tubes of a junction (see the module docstring)."""
     n, ends, p_ax, q_ax, o = placed
     k_ = len(ends)
@@ -446,7 +563,9 @@ def _junction_tubes(o, placed, spread: float, h_cap: float, tpl, axial_step_radi
         for half, arr, sign in ((x_end, arrive[i], 1.0), (y_end, arrive[j], -1.0)):
             t = np.linspace(0.0, 1.0, half.steps + 1)[:, None]
             dist = np.linalg.norm(half.point - o)
-            ctrl = [half.point, half.point - dist / 3 * half.e, o + dist / 3 * arr, o]
+            # bend 1: leave along the branch, arrive along the sheet; 0: a straight path
+            ctrl = [half.point, half.point - bend * dist / 3 * half.e + (1 - bend) * (o - half.point) / 3,
+                    o + bend * dist / 3 * arr + (1 - bend) * (half.point - o) / 3, o]
             center = ((1 - t) ** 3 * ctrl[0] + 3 * (1 - t) ** 2 * t * ctrl[1]
                       + 3 * (1 - t) * t ** 2 * ctrl[2] + t ** 3 * ctrl[3])
             u = _unit((1 - t) * half.u + t * n)
@@ -480,6 +599,38 @@ def _tubes_quality(tubes: List[np.ndarray], quads: np.ndarray) -> float:
     return worst
 
 
+def _optimize_junction(tubes: List[np.ndarray], quads: np.ndarray, radius_mm: float) -> List[np.ndarray]:
+    """Untangle and improve a junction's half-tubes by moving their inner nodes (hex_quality.improve_hex_quality).
+
+    The nodes of the half-disks at the separation planes (first and last section of each
+    half-tube, shared with the segment parts) stay fixed; nodes shared between half-tubes
+    (sheets, central line) move together, so the junction stays conformal.
+    """
+    from .hex_quality import improve_hex_quality
+    pts, hexes, fixed, slices = [], [], [], []
+    start = 0
+    for sec in tubes:
+        m, p = sec.shape[:2]
+        ids = start + np.arange(m * p).reshape(m, p)
+        hx = np.concatenate([ids[:-1][:, quads], ids[1:][:, quads]], axis=2).reshape(-1, 8)
+        f = np.zeros((m, p), bool)
+        f[0] = f[-1] = True
+        pts.append(sec.reshape(-1, 3))
+        hexes.append(hx)
+        fixed.append(f.ravel())
+        slices.append((start, m, p))
+        start += m * p
+    pts, fixed = np.vstack(pts), np.concatenate(fixed)
+    uniq, inv = _merge_points(pts, 1e-4 * radius_mm)
+    hexes = [inv[h] for h in hexes]
+    # orient each tube's cells positively
+    hexes = [h if np.sum(_signed_volume(uniq, h)) > 0 else h[:, [4, 5, 6, 7, 0, 1, 2, 3]] for h in hexes]
+    fixed_u = np.zeros(len(uniq), bool)
+    fixed_u[inv[fixed]] = True
+    new = improve_hex_quality(uniq, np.vstack(hexes), fixed_u, radius_mm)
+    return [new[inv[s0:s0 + m * p]].reshape(m, p, 3) for s0, m, p in slices]
+
+
 # ---------------------------------------------------------------- the mesher
 
 def build_hexmesh(graph: VesselGraph, options: Optional[HexMeshOptions] = None,
@@ -507,6 +658,9 @@ def build_hexmesh(graph: VesselGraph, options: Optional[HexMeshOptions] = None,
     orig_xyz = np.array([n.position for n in original.nodes])
     node_ids = cKDTree(orig_xyz).query(np.array([n.position for n in graph.nodes]))[1] \
         if len(graph.nodes) else np.zeros(0, int)
+    graph, members, groups, absorbed = contract_short_segments(graph, members, opt.contract_radii)
+    node_groups = [[int(node_ids[j]) for j in grp] for grp in groups]
+    node_ids = np.array([grp[0] for grp in node_groups], dtype=int)
     tpl, quads, region = disk_template(opt.core_cells, opt.ring_layers, opt.wall_layers, opt.wall_fraction)
     upper = np.flatnonzero(tpl[quads].mean(axis=1)[:, 1] > 0)
     segs = graph.segments
@@ -516,7 +670,9 @@ def build_hexmesh(graph: VesselGraph, options: Optional[HexMeshOptions] = None,
     curves: List[Optional[SegmentCurve]] = []
     for k, s in enumerate(segs):
         try:
-            curves.append(fit_segment_for_sweep(s.points, s.radii, opt.max_deviation_fraction))
+            pts, rad = trim_terminal_hooks(s.points, s.radii, graph.nodes[s.start_node].degree == 1,
+                                           graph.nodes[s.end_node].degree == 1)
+            curves.append(fit_segment_for_sweep(pts, rad, opt.max_deviation_fraction))
         except Exception as exc:            # a degenerate centerline: leave it out, say so
             curves.append(None)
             notes.append(f"segment {s.id}: no spline fit ({type(exc).__name__})")
@@ -546,6 +702,13 @@ def build_hexmesh(graph: VesselGraph, options: Optional[HexMeshOptions] = None,
                     break
             if best[2] > 1.5 * MIN_SCALED_JACOBIAN:
                 break
+        if best[2] <= 1.5 * MIN_SCALED_JACOBIAN:
+            # no placement gives well-shaped cells: optimize the inner nodes of the best one
+            r_ref = float(np.mean([e.radius for e in best[0][1]]))
+            tubes = _optimize_junction(best[1], quads[upper], r_ref)
+            q = _tubes_quality(tubes, quads[upper])
+            if q > best[2]:
+                best = (best[0], tubes, q)
         junctions[node.id] = best
         for e in best[0][1]:
             sep[(e.seg, e.at_start)] = e.sep_mm
@@ -622,7 +785,7 @@ def build_hexmesh(graph: VesselGraph, options: Optional[HexMeshOptions] = None,
     b.separation_ids = np.concatenate(sep_ids) if sep_ids else np.zeros(0, int)
     b.separation_mm = dict(sep)
     return _assemble(graph, b, seg_block, junction_block, junctions, curves, notes, progress,
-                     opt.drop_bad_blocks, members, n_original, node_ids)
+                     opt.drop_bad_blocks, members, n_original, node_ids, node_groups, absorbed, original)
 
 
 def _inside_swept_disks(x: np.ndarray, pts: np.ndarray, rad: np.ndarray) -> np.ndarray:
@@ -751,7 +914,8 @@ def _signed_volume(points, hexes):
 
 
 def _assemble(graph, b: _Builder, seg_block, junction_block, junctions, curves, notes, progress,
-              drop_bad_blocks=True, members=None, n_original=None, node_ids=None):
+              drop_bad_blocks=True, members=None, n_original=None, node_ids=None, node_groups=None,
+              absorbed=None, original=None):
     segs = graph.segments
     pts = np.vstack(b.points) if b.points else np.zeros((0, 3))
     hexes = np.vstack(b.hexes) if b.hexes else np.zeros((0, 8), int)
@@ -838,8 +1002,15 @@ def _assemble(graph, b: _Builder, seg_block, junction_block, junctions, curves, 
     tube = tube_union_volume_mm3(graph)
     members = members or [[s.id] for s in segs]
     segments_meshed = sum(len(members[k]) for k in seg_block if seg_block[k] not in bad_blocks)
-    big = [nid for nid in range(len(graph.nodes)) if graph.nodes[nid].degree >= 3]   # merging keeps these
-    junctions_meshed = len([nid for nid in big if nid in junction_block and junction_block[nid] not in bad_blocks])
+    # coverage in terms of the caller's graph: a junction block stands for the junctions it
+    # joins and the short segments it absorbs
+    original = original or graph
+    node_groups = node_groups or [[int(i)] for i in node_ids]
+    absorbed = absorbed or [[] for _ in graph.nodes]
+    big = [n.id for n in original.nodes if n.degree >= 3]
+    kept = [nid for nid in junction_block if junction_block[nid] not in bad_blocks]
+    segments_meshed += sum(len(absorbed[nid]) for nid in kept)
+    junctions_meshed = sum(1 for nid in kept for j in node_groups[nid] if original.nodes[j].degree >= 3)
     return HexMeshResult(grid=grid, boundary=boundary, segments_meshed=segments_meshed, segments_total=n_original or len(segs),
                          junctions_meshed=junctions_meshed, junctions_total=len(big), lumen_volume_mm3=lumen,
                          tube_volume_mm3=tube, tube_sum_volume_mm3=tube_sum, separation_mm=b.separation_mm,
