@@ -49,7 +49,8 @@ def flow_run(phantom_dir, tmp_path_factory):
     result = run_flow(phantom_dir / "truth" / "centerlines.vtp", out)
     flow = read_tsv(out / "flow.tsv")
     dye = read_tsv(out / "dye.tsv")
-    return {"dir": out, "result": result, "flow": {k: np.array(v, dtype=float) for k, v in flow.items() if k != "system"},
+    numeric_flow = {k: np.array(v, dtype=float) for k, v in flow.items() if k != "system"}
+    return {"dir": out, "result": result, "flow": numeric_flow,
             "dye": {k: np.array(v, dtype=float) for k, v in dye.items()}}
 
 
@@ -177,8 +178,8 @@ def test_each_item_carries_the_concentrations_of_dye_tsv(live, flow_run):
         i = int(round(t / 0.1))
         along = array_of(live["dye"].sequence.GetNthDataNode(i).GetPolyData(), mrml.CONCENTRATION_ARRAY)
         expected = array_of(dye_vtp, f"Concentration_t{i:03d}")
-        assert np.allclose(along, expected, atol=1e-6), \
-            f"at {t} s the concentration along the centerlines differs from dye.vtp by {np.max(np.abs(along - expected)):.2e}"
+        worst = np.max(np.abs(along - expected))
+        assert worst <= 1e-6, f"at {t} s the concentration along the centerlines differs from dye.vtp by {worst:.2e}"
 
 
 def test_moving_the_time_slider_changes_the_shown_model(live):
@@ -224,6 +225,17 @@ def test_a_dye_table_missing_a_branch_is_refused_before_any_node_is_made(flow_ru
     with pytest.raises(InputError, match="no concentration for some branches"):
         mrml.dye_sequence_node(scene, flow_run["dir"] / "dye.vtp", partial)
     assert scene.GetNumberOfNodes() == n_nodes, "a refused dye table left nodes in the scene"
+
+
+def test_a_scene_asking_for_a_missing_array_is_refused_before_any_file_is_written(flow_run, tmp_path):
+    """A run scene that names an array the model lacks (an older centerlines file) must
+    fail in one line and leave no partial scene, sequence or color file behind."""
+    builder = (mrml.SceneBuilder("flow")
+               .add_dye_sequence("dye", flow_run["dir"] / "dye.tsv", flow_run["dir"] / "dye.vtp")
+               .add_model("centerlines with flow", flow_run["dir"] / "centerlines_flow.vtp", scalars="Speed"))
+    with pytest.raises(InputError, match="no data array 'Speed'"):
+        builder.write(tmp_path / "scene.mrml", tmp_path / "scene.mrb")
+    assert not any(tmp_path.iterdir()), f"a refused scene left {sorted(p.name for p in tmp_path.iterdir())}"
 
 
 # ---------------------------------------------------------------- saved and reopened

@@ -408,6 +408,16 @@ def scalar_color_node(scene, name: str = SCALAR_COLOR_NODE_NAME):
     return node
 
 
+#: Slicer's own viridis table, which the application loads into every scene
+SLICER_VIRIDIS_NODE_ID = "vtkMRMLColorTableNodeFileViridis.txt"
+
+
+def _default_scalar_colors(scene):
+    """Slicer's Viridis table when the scene has it (inside Slicer), else :func:`scalar_color_node`."""
+    node = scene.GetNodeByID(SLICER_VIRIDIS_NODE_ID)
+    return node if node is not None else scalar_color_node(scene)
+
+
 def _find_array(dataset, array_name: str, what: str):
     """(location, vtkDataArray) of *array_name* in the point data, else the cell data."""
     import vtk
@@ -454,7 +464,8 @@ def show_scalars_on_model(model_node, array_name: str, color_node=None,
     ----------
     model_node : vtkMRMLModelNode holding polydata with the array.
     array_name : name of the point or cell data array.
-    color_node : a vtkMRMLColorNode; default the scene's :func:`scalar_color_node` (viridis).
+    color_node : a vtkMRMLColorNode; default Slicer's Viridis table inside Slicer, else the
+        scene's :func:`scalar_color_node` (the same colors).
     scalar_range : (low, high) in the array's unit mapped to the ends of the color table;
         default the array's data range (fixed: the colors do not rescale with the data).
 
@@ -467,7 +478,7 @@ def show_scalars_on_model(model_node, array_name: str, color_node=None,
         raise InputError(f"model {model_node.GetName()!r}: holds no polydata")
     location, array = _find_array(model_node.GetPolyData(), array_name, f"model {model_node.GetName()!r}")
     scene = model_node.GetScene()
-    color_node = color_node if color_node is not None else scalar_color_node(scene)
+    color_node = color_node if color_node is not None else _default_scalar_colors(scene)
     display = model_node.GetDisplayNode()
     if display is None:
         model_node.CreateDefaultDisplayNodes()
@@ -565,7 +576,7 @@ def dye_sequence_node(scene, centerlines, dye, name: str = "dye", color_node=Non
         or a ``VesselLib.dye.DyeResult``.
     name : name of the proxy model; the sequence is "<name> sequence", the browser
         "<name> browser".
-    color_node : default the scene's :func:`scalar_color_node` (viridis).
+    color_node : default as in :func:`show_scalars_on_model` (viridis).
     concentration_range : fixed color range; default 0 to the largest concentration of
         the run (fixed over time, so the colors compare between frames).
 
@@ -860,12 +871,26 @@ class SceneBuilder:
         return self
 
     # ---- building and writing
-    def _check(self) -> None:
+    def _check(self) -> Dict[int, Tuple[int, Tuple[float, float]]]:
+        """Refuse a scene that cannot be built, before anything is written; returns, per
+        model item with scalars (by id), the array's location and color range."""
         names = [it.name for it in self.items if it.kind != "curves"]
+        scalars: Dict[int, Tuple[int, Tuple[float, float]]] = {}
         for item in self.items:
             for path in (item.path, item.source):
                 if path is not None and not path.is_file():
                     raise InputError(f"scene: {item.kind} {item.name!r}: {path}: no such file")
+            if item.kind == "model" and item.scalars:
+                from .vtkio import read_mesh
+                location, array = _find_array(read_mesh(item.path, f"model {item.name!r}"),
+                                              item.scalars, f"scene: model {item.name!r}")
+                scalars[id(item)] = (location, _data_range(array, item.scalar_range))
+            if item.kind == "sequence":
+                with open(item.path, encoding="utf-8") as f:
+                    header = f.readline().rstrip("\n").split("\t")
+                missing = [c for c in ("time_s", "branch_id", "concentration") if c not in header]
+                if missing:
+                    raise InputError(f"scene: dye {item.name!r}: {item.path}: columns {missing} missing")
             for target in item.applies_to:
                 if target not in names:
                     raise InputError(f"scene: transform {item.name!r} applies to {target!r}, "
@@ -873,6 +898,7 @@ class SceneBuilder:
             if item.reference and item.reference not in names:
                 raise InputError(f"scene: segmentation {item.name!r} refers to volume "
                                  f"{item.reference!r}, which is not in the scene")
+        return scalars
 
     def build(self, data_dir: PathLike, scene=None):
         """Create the nodes in *scene* (default: a new one); curve files go to *data_dir*.
@@ -882,7 +908,7 @@ class SceneBuilder:
         from .markups import read_markups_document, write_curve_mrk_json
 
         slicer = _slicer()
-        self._check()
+        scalars = self._check()
         data_dir = Path(data_dir)
         scene = scene if scene is not None else new_scene()
         sh = slicer.vtkMRMLSubjectHierarchyNode.ResolveSubjectHierarchy(scene)
@@ -966,11 +992,8 @@ class SceneBuilder:
                 display.SetColor(*item.color)
                 display.SetVisibility2D(True)
                 if item.scalars:
-                    from .vtkio import read_mesh
-                    location, array = _find_array(read_mesh(item.path, f"model {item.name!r}"),
-                                                  item.scalars, f"scene: model {item.name!r}")
-                    _show_scalars(display, item.scalars, location,
-                                  _data_range(array, item.scalar_range), viridis().GetID())
+                    location, scalar_range = scalars[id(item)]
+                    _show_scalars(display, item.scalars, location, scalar_range, viridis().GetID())
                 nodes[item.name] = node
             elif item.kind == "sequence":
                 dye = dye_sequence_node(scene, item.source, item.path, item.name, color_node=viridis())
