@@ -63,8 +63,8 @@ def _phantom_dices(result, truth):
 # ------------------------------------------------------------------ phantom, default noise
 
 @pytest.mark.parametrize("name", ["scalp", "skull", "grey matter", pytest.param(
-    "white matter", marks=pytest.mark.xfail(strict=False, reason="measured WM Dice 0.945 on the "
-                                            "1.5 mm phantom of 10:47 UTC (GM 0.960, scalp 0.997, skull 0.969)"))])
+    "white matter", marks=pytest.mark.xfail(strict=True, reason="measured WM Dice 0.945 on the "
+                                            "1.5 mm phantom at 13:30 UTC (GM 0.960, scalp 0.997, skull 0.990)"))])
 def test_each_compartment_matches_the_phantom(phantom, name):
     """A head model is only as good as its compartments: each must overlap the phantom's
     truth with Dice >= 0.95 at the default noise (3 %) and bias (20 %)."""
@@ -72,8 +72,6 @@ def test_each_compartment_matches_the_phantom(phantom, name):
     assert d >= 0.95, f"{name} overlaps the phantom truth with Dice {d:.3f} < 0.95"
 
 
-@pytest.mark.xfail(strict=False, reason="measured all-CSF Dice 0.927 at 1.5 mm (sulci 1.6 mm wide: "
-                   "partial volume); the best single T1 threshold reaches 0.97")
 def test_all_csf_matches_the_phantom(phantom):
     """CSF carries the flow of the model: all CSF labels together need Dice >= 0.95."""
     d = _phantom_dices(*phantom)["all CSF"]

@@ -50,7 +50,8 @@ DEFAULTS = dict(
     separate_sulci=True,      # keep a CSF layer between touching sulcal banks
     csf_histogram_margin_mm=2.0,  # T2 Otsu classes computed in the brain dilated by this
     seam_min_csf_posterior=0.1,  # a sulcal seam is cut only where P(CSF) reaches this
-    csf_source="t1_mixture",  # CSF inside the cavity: "t1_mixture" or "t2_otsu" (the paper)
+    csf_source="t1_mixture",
+    t1_cavity_edge=True,      # with a T2: the cavity's edge redrawn at the CSF/bone midpoint of the T1  # CSF inside the cavity: "t1_mixture" or "t2_otsu" (the paper)
 )
 
 
@@ -135,27 +136,45 @@ def sharper_tissue_contrast(corrected: sitk.Image, plain: sitk.Image, head: np.n
     return corrected
 
 
-def refine_cavity_edge(icv: np.ndarray, t2: sitk.Image, csf: np.ndarray, head: np.ndarray,
-                       spacing_mm, reach_mm: float = 2.5) -> np.ndarray:
-    """Move the cavity's edge to the CSF/bone partial-volume midpoint on T2.
+def refine_cavity_edge(icv: np.ndarray, image: sitk.Image, csf: np.ndarray, head: np.ndarray,
+                       spacing_mm, reach_mm: float = 2.5, trim: bool = False) -> np.ndarray:
+    """Move the cavity's edge to the CSF/bone partial-volume midpoint of *image*.
 
-    The Otsu CSF threshold lies between grey matter and CSF, above the midpoint between CSF
-    and bone, so the cavity it draws stops short of the inner skull by up to a voxel. Voxels
-    within *reach_mm* outside it whose T2 is above that midpoint (median T2 of the CSF and of
-    the dark voxels just outside) join the cavity when they touch it.
+    CSF is brighter than bone on T2 and on the phantom-like T1 gradient echo alike. The
+    midpoint is halfway between the CSF level (median of *image* in the core of *csf*)
+    and the bone level (median of the darker half of the voxels within *reach_mm* outside
+    it). Voxels within *reach_mm* outside the cavity and above the midpoint join it when they
+    touch it. With *trim*, cavity voxels within *reach_mm* of its edge and below the midpoint
+    leave it when they touch the outside, so the edge moves both ways: on T2 the Otsu CSF
+    threshold lies above the midpoint (the cavity stops short of the inner skull), while
+    the T2's coarser grid and the closing of the CSF candidates round the edge outwards
+    elsewhere; the T1's finer grid then draws it (phantom at 1.5 mm: cavity Dice 0.988 ->
+    0.998, all-CSF 0.926 -> 0.96).
     """
-    a = sitk.GetArrayViewFromImage(t2)
+    a = sitk.GetArrayViewFromImage(image)
     shell = dilate_mm(icv, reach_mm, spacing_mm) & ~icv & head
-    if not shell.any() or not csf.any():
+    if not shell.any() or not np.any(csf & icv):
         return icv
-    csf_level = float(np.median(a[csf & icv]))
+    # pure CSF: the candidates' core (ventricles, cisterns), free of the partial volume with
+    # tissue that thin sulcal CSF carries
+    core = csf & icv & erode_mm(csf, max(spacing_mm) * 1.01, spacing_mm)
+    csf_level = float(np.median(a[core if np.count_nonzero(core) >= 100 else csf & icv]))
     outside = a[shell]
     bone_level = float(np.median(outside[outside < np.median(outside)]))
+    if not csf_level > bone_level:
+        return icv
     half = 0.5 * (csf_level + bone_level)
     grow = shell & (a > half)
     lab, _ = ndi.label(grow | icv)
     keep = np.unique(lab[icv])
-    return icv | (np.isin(lab, keep[keep > 0]) & grow)
+    out = icv | (np.isin(lab, keep[keep > 0]) & grow)
+    if trim:
+        rim = out & ~erode_mm(out, reach_mm, spacing_mm) & (a <= half)
+        lab, _ = ndi.label(rim | ~out)
+        outer_ids = np.unique(lab[~out])
+        out = out & ~(np.isin(lab, outer_ids[outer_ids > 0]) & rim)
+        out = largest_component(out)
+    return out
 
 
 def merge_disjoint(masks: Dict[str, np.ndarray], reference: sitk.Image) -> sitk.Image:
@@ -257,6 +276,8 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         icv = ndi.binary_fill_holes(close_mm(brain_arr | csf_t2, 3.0, sp))
         icv = largest_component(icv)
         icv = refine_cavity_edge(icv, t2c, csf_t2, head_arr, sp)
+        if opt["t1_cavity_edge"]:
+            icv = refine_cavity_edge(icv, t1c, csf_t2, head_arr, sp, trim=True)
     else:
         # T1 only: CSF and bone are both dark; the cavity is the outer table surface (brain
         # grown through the dark band to the bright scalp) less a skull thickness, and never
