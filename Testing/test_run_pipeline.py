@@ -114,3 +114,94 @@ def test_the_run_scene_opens_in_slicer_with_the_results(coarse_run):
     assert count["vtkMRMLSegmentationNode"] == 2, f"compartments and vessels segmentations expected: {count}"
     assert count["vtkMRMLModelNode"] >= 8 and count["vtkMRMLMarkupsCurveNode"] >= 5, count
     assert count["vtkMRMLTableNode"] >= 4 and count["vtkMRMLLinearTransformNode"] == 3, count
+
+
+# ---------------------------------------------------------------- the review loop: brainmesh update
+
+def _volume_ml(rows, structure):
+    return next(float(r["value"]) for r in rows if (r["structure"], r["quantity"]) == (structure, "volume"))
+
+
+def _thin_the_skull(labels_path, out_path):
+    """A reviewer's edit: the skull's outer layer over the top of the head becomes scalp."""
+    from BrainMeshLib import labels as L
+    image = sitk.ReadImage(str(labels_path), sitk.sitkUInt8)
+    arr = sitk.GetArrayFromImage(image)
+    skull = arr == L.SKULL
+    scalp = np.zeros_like(skull)
+    scalp[:, :, :] = arr == L.SCALP
+    near_scalp = np.zeros_like(skull)
+    for axis in range(3):
+        for shift in (-1, 1):
+            near_scalp |= np.roll(scalp, shift, axis=axis)
+    top = np.zeros_like(skull)
+    zs = np.nonzero(skull.any(axis=(1, 2)))[0]
+    top[zs[len(zs) * 2 // 3]:] = True   # the upper third of the skull's extent (the LPS z axis is the array's first)
+    edit = skull & near_scalp & top
+    arr[edit] = L.SCALP
+    edited = sitk.GetImageFromArray(arr)
+    edited.CopyInformation(image)
+    sitk.WriteImage(edited, str(out_path))
+    return int(edit.sum()) * float(np.prod(image.GetSpacing())) / 1000.0
+
+
+def test_an_edited_skull_reruns_only_what_depends_on_it_and_keeps_the_edit(coarse_run, tmp_path):
+    """The review loop: a reviewer corrects the skull; surfaces, tetrahedra, biometrics,
+    report and scene follow the edit, the registrations and the vessel tree stay as they were,
+    and a later `brainmesh run` on the folder keeps the edit instead of recomputing it."""
+    from BrainMeshLib.pipeline import run_update
+    out = tmp_path / "run"
+    shutil.copytree(coarse_run["out"], out)
+    edited = tmp_path / "edited_labels.nii.gz"
+    moved_ml = _thin_the_skull(out / "labels.nii.gz", edited)
+    assert moved_ml > 1.0, "the edit must be large enough to measure"
+    before_rows = read_table_tsv(out / "biometrics.tsv").rows()
+    log = dict(run_update(out, labels=edited, progress=silent())["log"])
+    assert log.get("compartments") == "edited", log
+    for stage in ("surfaces", "biometrics", "report", "scene"):
+        assert log.get(stage) == "ran", f"{stage} must follow the edited skull: {log}"
+    for stage in ("hexmesh", "flow"):
+        assert log.get(stage) == "reused", f"{stage} does not depend on the compartments: {log}"
+    assert not any(s.startswith("register") or s == "vessels" for s in log), f"upstream stages ran: {log}"
+    before, after = coarse_run["digests"], _digests(out)
+    for name in ("registration/T2.tfm", "registration/MRA.tfm", "vessel_labels.nii.gz", "centerlines.vtp",
+                 "hexmesh.vtu", "flow.tsv", "surfaces/arteries.vtp"):
+        assert after[name] == before[name], f"{name} changed although the edit does not reach it"
+    for name in ("labels.nii.gz", "surfaces/skull.vtp", "head_mesh.vtu", "biometrics.tsv", "scene.mrml"):
+        assert after[name] != before[name], f"{name} did not follow the edited skull"
+    after_rows = read_table_tsv(out / "biometrics.tsv").rows()
+    d_skull = _volume_ml(before_rows, "skull") - _volume_ml(after_rows, "skull")
+    d_scalp = _volume_ml(after_rows, "scalp") - _volume_ml(before_rows, "scalp")
+    assert abs(d_skull - moved_ml) < 0.01 * moved_ml + 0.01 and abs(d_scalp - moved_ml) < 0.01 * moved_ml + 0.01, \
+        f"biometrics moved {d_skull:.2f} mL of skull and {d_scalp:.2f} mL of scalp; the edit moved {moved_ml:.2f} mL"
+    i = coarse_run["inputs"]
+    again = run_all(out, t1=i["T1"], t2=i["T2"], mra=i["MRA"], mrv=i["MRV"], progress=silent())
+    assert [s for s, what in again["log"] if what == "ran"] == [], f"a run after the review recomputed: {again['log']}"
+    assert _digests(out)["labels.nii.gz"] == after["labels.nii.gz"], "a run after the review undid the edit"
+
+
+def test_the_update_command_takes_a_slicer_segmentation_and_refuses_foreign_labels(coarse_run, tmp_path, capsys):
+    """`brainmesh update` reads the .seg.nrrd Slicer saves; a label map with values that are
+    not compartments is refused in one line, exit 2, and nothing in the folder changes."""
+    from BrainMeshLib.segio import write_label_seg_nrrd
+    out = tmp_path / "run"
+    shutil.copytree(coarse_run["out"], out)
+    bad = sitk.ReadImage(str(out / "labels.nii.gz"), sitk.sitkUInt8)
+    bad_arr = sitk.GetArrayFromImage(bad)
+    bad_arr[bad_arr == 2] = 42
+    wrong = sitk.GetImageFromArray(bad_arr)
+    wrong.CopyInformation(bad)
+    sitk.WriteImage(wrong, str(tmp_path / "wrong.nii.gz"))
+    before = _digests(out)
+    code = cli.main(["update", "--out", str(out), "--labels", str(tmp_path / "wrong.nii.gz"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and "42" in err, f"exit {code}: {err!r}"
+    assert _digests(out) == before, "a refused update changed the results folder"
+    edited = tmp_path / "edited.nii.gz"
+    _thin_the_skull(out / "labels.nii.gz", edited)
+    seg = write_label_seg_nrrd(sitk.ReadImage(str(edited), sitk.sitkUInt8), tmp_path / "edited.seg.nrrd")
+    code = cli.main(["update", "--out", str(out), "--labels", str(seg), "--quiet"])
+    assert code == 0, capsys.readouterr().err
+    assert np.array_equal(sitk.GetArrayFromImage(sitk.ReadImage(str(out / "labels.nii.gz"))),
+                          sitk.GetArrayFromImage(sitk.ReadImage(str(edited)))), \
+        "the labels taken from the .seg.nrrd differ from the edit"

@@ -74,6 +74,16 @@ class StageCache:
         self.records[stage] = {"key": key, "outputs": outs}
         write_text(self.path, json.dumps(self.records, indent=1, sort_keys=True) + "\n")
 
+    def adopt(self, stage: str, outputs: Iterable[Path]) -> None:
+        """Make *outputs* (a reviewer's edit of them) the stage's recorded result under its last key.
+
+        A later run with unchanged inputs then reuses the edited result instead of recomputing
+        it; a stage never run before gets an empty key, so a real run replaces it.
+        """
+        rec = self.records.get(stage, {})
+        previous = {self.out_dir / rel for rel in rec.get("outputs", {})}
+        self.record(stage, rec.get("key", ""), sorted(previous | {Path(p) for p in outputs}, key=str))
+
     def run(self, stage: str, inputs: Iterable[Optional[Path]], options: Optional[dict],
             compute: Callable[[], Iterable[Path]]) -> bool:
         """Run *compute* (which returns its output paths) unless the stage is fresh.

@@ -125,6 +125,13 @@ def cmd_run(args, progress: Progress) -> None:
     run_all(out, t1=args.t1, t2=args.t2, mra=args.mra, mrv=args.mrv, progress=progress)
 
 
+def cmd_update(args, progress: Progress) -> None:
+    from .pipeline import run_update
+    out = Path(args.out)
+    _check_outputs_apart(out, [args.labels, args.vessel_labels])
+    run_update(out, labels=args.labels, vessel_labels=args.vessel_labels, progress=progress)
+
+
 def cmd_demo(args, progress: Progress) -> None:
     from .pipeline import run_demo
     run_demo(Path(args.out), seed=args.seed, spacing_mm=args.spacing, progress=progress)
@@ -209,6 +216,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mrv", default=None)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("update", parents=[common],
+                       help="review loop: take an edited segmentation, re-run only what depends on it",
+                       description="Take an edited label map (NIfTI/NRRD on the T1 grid, or a .seg.nrrd "
+                                   "saved by Slicer) into a results folder and re-run only the stages "
+                                   "downstream of it; unchanged stages are reused.")
+    p.add_argument("--out", required=True, help="a results folder of brainmesh run / compartments")
+    p.add_argument("--labels", default=None, help="edited compartments (labels 1-8)")
+    p.add_argument("--vessel-labels", default=None, help="edited vessels (labels 9 arteries, 10 veins)")
+    p.set_defaults(func=cmd_update)
 
     p = sub.add_parser("demo", parents=[common], help="phantom + run: the README's first command")
     p.add_argument("--out", default="demo", help="output folder (default ./demo)")

@@ -172,7 +172,7 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
     plan = [f"register {m}" for m in ("T2", "MRA", "MRV") if m in given] + ["compartments"]
     if "MRA" in given:
         plan += ["vessels"]
-    plan += ["surfaces"] + (["hexmesh", "flow"] if "MRA" in given else []) + ["biometrics", "report", "scene"]
+    plan += _downstream_plan("MRA" in given, True)
     total = sum(weights[p.split()[0]] for p in plan)
     marks, acc = {}, 0.0
     for p in plan:
@@ -203,11 +203,35 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
                                                mra_transform=reg / "MRA.tfm", mrv_transform=mrv_tfm,
                                                progress=p)))
 
-    p = sub("surfaces")
-    cache.run("surfaces", [out_dir / "labels.nii.gz"], {},
-              lambda: _written(run_surfaces(out_dir / "labels.nii.gz", out_dir, progress=p)))
+    _write_run_inputs(out_dir, given)
+    _run_downstream(cache, out_dir, given, sub, vessels="MRA" in given)
+    ran = [s for s, what in cache.log if what == "ran"]
+    reused = [s for s, what in cache.log if what == "reused"]
+    progress(1.0, f"done in {out_dir}: ran {', '.join(ran) or 'nothing'}"
+             + (f"; reused {', '.join(reused)}" if reused else ""))
+    return {"log": cache.log}
 
-    if "MRA" in given:
+
+def _downstream_plan(vessels: bool, scene: bool) -> List[str]:
+    """The stages after compartments and vessels, in order."""
+    plan = ["surfaces"] + (["hexmesh", "flow"] if vessels else []) + ["biometrics"]
+    return plan + (["report", "scene"] if scene else [])
+
+
+def _run_downstream(cache, out_dir: Path, given: dict, sub, vessels: bool) -> None:
+    """Surfaces and tetrahedra, hex mesh and flow, biometrics, report and scene (each cached).
+
+    *given*: the run's input paths by modality (report and scene need the T1; without it they
+    are left out); *sub(stage)*: the progress of one stage; *vessels*: hex mesh and flow too.
+    """
+    plan = _downstream_plan(vessels, "T1" in given)
+    p = sub("surfaces")
+    # biometrics.tsv, which run_surfaces also updates, is the biometrics stage's output, not this one's
+    cache.run("surfaces", [out_dir / "labels.nii.gz"], {},
+              lambda: [f for f in _written(run_surfaces(out_dir / "labels.nii.gz", out_dir, progress=p))
+                       if f.name != "biometrics.tsv"])
+
+    if "hexmesh" in plan:
         from VesselLib.pipeline import run_flow, run_hexmesh
         centerlines = out_dir / "centerlines.vtp"
         p = sub("hexmesh")
@@ -221,16 +245,160 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
         bio_inputs.append(out_dir / "vessel_labels.nii.gz")
     cache.run("biometrics", bio_inputs, {}, lambda: [_merge_biometrics(out_dir, p)])
 
+    if "report" not in plan:
+        return
+    t1_path = given["T1"]
     p = sub("report")
     cache.run("report", [t1_path] + _report_inputs(out_dir), {}, lambda: _write_run_report(out_dir, t1_path, p))
     p = sub("scene")
     cache.run("scene", _scene_inputs(out_dir, given), {}, lambda: write_run_scene(out_dir, given, p))
-    ran = [s for s, what in cache.log if what == "ran"]
-    reused = [s for s, what in cache.log if what == "reused"]
-    progress(1.0, f"done in {out_dir}: ran {', '.join(ran) or 'nothing'}"
-             + (f"; reused {', '.join(reused)}" if reused else ""))
-    return {"log": cache.log}
 
+
+#: the run's input paths, kept so that the review loop can rebuild report and scene
+RUN_INPUTS = Path(".brainmesh") / "inputs.json"
+
+
+def _write_run_inputs(out_dir: Path, given: dict) -> None:
+    import json
+
+    from .atomic import write_text
+    write_text(out_dir / RUN_INPUTS,
+               json.dumps({k: str(Path(v).resolve()) for k, v in given.items()}, indent=1, sort_keys=True) + "\n")
+
+
+def _read_run_inputs(out_dir: Path) -> dict:
+    import json
+    try:
+        given = json.loads((out_dir / RUN_INPUTS).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    order = ["T1", "T2", "MRA", "MRV"]   # run_all's order: the scene lists volumes (and its key hashes them) in it
+    return {k: Path(given[k]) for k in sorted(given, key=lambda k: (order.index(k) if k in order else 9, k))
+            if Path(given[k]).is_file()}
+
+
+def _edited_labels(edited, reference, what: str, allowed) -> "object":
+    """An edited label map (image, NIfTI/NRRD path or a Slicer .seg.nrrd) on *reference*'s grid."""
+    import numpy as np
+    import SimpleITK as sitk
+
+    from .errors import InputError
+    from .imageio import read_image, validate_image
+    from .segio import read_seg_nrrd
+
+    if isinstance(edited, sitk.Image):
+        image = validate_image(edited, what, pixel_type=sitk.sitkUInt8, allow_constant=True)
+    elif str(edited).endswith(".seg.nrrd"):
+        image, _segments = read_seg_nrrd(edited, reference=reference, what=what)
+    else:
+        image = read_image(edited, what, pixel_type=sitk.sitkUInt8, allow_constant=True)
+    if (image.GetSize() != reference.GetSize()
+            or not np.allclose(image.GetSpacing(), reference.GetSpacing(), atol=1e-4)
+            or not np.allclose(image.GetOrigin(), reference.GetOrigin(), atol=1e-3)
+            or not np.allclose(image.GetDirection(), reference.GetDirection(), atol=1e-5)):
+        image = sitk.Resample(image, reference, sitk.Transform(), sitk.sitkNearestNeighbor, 0, sitk.sitkUInt8)
+    values = set(int(v) for v in np.unique(sitk.GetArrayViewFromImage(image))) - {0}
+    unknown = sorted(values - set(allowed))
+    if unknown:
+        raise InputError(f"{what}: label values {unknown} do not belong here (allowed: {sorted(allowed)})")
+    return image
+
+
+def run_update(out_dir: Path, labels=None, vessel_labels=None, progress: Optional[Progress] = None) -> dict:
+    """The review loop: an edited segmentation replaces its stage's result, and only the stages
+    that depend on it run again.
+
+    A reviewer corrects a segment (in Slicer's Segment Editor, or any label editor) and
+    passes the edited label map here. Its compartments (or vessels) become the folder's
+    labels.nii.gz (vessel_labels.nii.gz) and the stage record is moved to them, so a later
+    ``brainmesh run`` with the same inputs keeps the edit; then surfaces and tetrahedra (for
+    compartments) or vessel surfaces, centerlines and graph (for vessels), hex mesh, flow,
+    biometrics, report and scene run through the stage cache: a stage whose inputs are
+    byte-identical to the last run is reused.
+
+    Parameters
+    ----------
+    out_dir : a results folder of ``brainmesh run`` / ``compartments`` (or the Slicer module).
+    labels : edited compartments: label image or path (NIfTI/NRRD on the T1 grid, or a
+        .seg.nrrd as Slicer saves it; resampled onto the T1 grid by nearest neighbour).
+    vessel_labels : edited vessels (labels 9 and 10), same forms.
+
+    Returns
+    -------
+    dict: "log" (list of (stage, "edited" | "unchanged" | "ran" | "reused")).
+    """
+    import SimpleITK as sitk
+    import numpy as np
+
+    from . import labels as L
+    from .biometrics import volume_biometrics, write_biometrics_tsv
+    from .cache import StageCache, file_digest
+    from .errors import InputError
+    from .imageio import write_image
+    from .segio import write_label_seg_nrrd
+
+    progress = progress or silent()
+    out_dir = Path(out_dir)
+    current_path = out_dir / "labels.nii.gz"
+    if not current_path.is_file():
+        raise InputError(f"--out: {out_dir} holds no compartments (labels.nii.gz): run brainmesh first")
+    if labels is None and vessel_labels is None:
+        raise InputError("nothing to update: give the edited --labels or --vessel-labels")
+    current = sitk.ReadImage(str(current_path), sitk.sitkUInt8)
+    # every edited input is read and checked before anything is written
+    compartments = (_edited_labels(labels, current, "--labels", [v for v in L.BY_VALUE if 0 < v < L.ARTERIES])
+                    if labels is not None else None)
+    vessels = (_edited_labels(vessel_labels, current, "--vessel-labels", [L.ARTERIES, L.VEINS])
+               if vessel_labels is not None else None)
+    if vessels is not None and not (out_dir / "centerlines.vtp").is_file() and not (out_dir / "vessel_labels.nii.gz").is_file():
+        raise InputError(f"--vessel-labels: {out_dir} holds no vessel results to update")
+    cache = StageCache(out_dir)
+    given = _read_run_inputs(out_dir)
+    has_vessels = vessels is not None or (out_dir / "centerlines.vtp").is_file()
+    plan = (["compartments"] if compartments is not None else []) + (["vessels"] if vessels is not None else [])
+    plan += _downstream_plan(has_vessels, "T1" in given)
+    step = {stage: (i / len(plan), (i + 1) / len(plan)) for i, stage in enumerate(plan)}
+
+    def sub(stage):
+        return progress.sub(stage, *step[stage])
+
+    def same(image, path):
+        return path.is_file() and np.array_equal(sitk.GetArrayViewFromImage(image),
+                                                 sitk.GetArrayViewFromImage(sitk.ReadImage(str(path), sitk.sitkUInt8)))
+
+    if compartments is not None:
+        sub("compartments")(0.0, "taking the edited compartments")
+        recorded = cache.records.get("compartments", {}).get("outputs", {}).get("labels.nii.gz")
+        if same(compartments, current_path) and recorded in (None, file_digest(current_path)):
+            cache.log.append(("compartments", "unchanged"))
+        else:  # also a labels.nii.gz edited in place: its stage record follows the edit
+            outputs = [write_image(compartments, current_path),
+                       write_label_seg_nrrd(compartments, out_dir / "compartments.seg.nrrd")]
+            rows = volume_biometrics(compartments)
+            outputs.append(write_biometrics_tsv(rows, out_dir / "volume_biometrics.tsv"))
+            if not (out_dir / "surface_biometrics.tsv").is_file():  # a folder of `brainmesh compartments`
+                outputs.append(write_biometrics_tsv(rows, out_dir / "biometrics.tsv"))
+            cache.adopt("compartments", outputs)
+            cache.log.append(("compartments", "edited"))
+    if not (out_dir / "volume_biometrics.tsv").is_file():   # folders the Slicer module wrote stage by stage
+        write_biometrics_tsv(volume_biometrics(sitk.ReadImage(str(current_path), sitk.sitkUInt8)),
+                             out_dir / "volume_biometrics.tsv")
+    if vessels is not None:
+        p = sub("vessels")
+        recorded = cache.records.get("vessels", {}).get("outputs", {}).get("vessel_labels.nii.gz")
+        current_vessels = out_dir / "vessel_labels.nii.gz"
+        if same(vessels, current_vessels) and recorded in (None, file_digest(current_vessels)):
+            cache.log.append(("vessels", "unchanged"))
+        else:
+            from VesselLib.pipeline import run_vessels_from_labels
+            edited = write_image(vessels, out_dir / ".brainmesh" / "edited_vessel_labels.nii.gz")
+            cache.adopt("vessels", _written(run_vessels_from_labels(edited, out_dir, reference=current_path,
+                                                                    progress=p)))
+            cache.log.append(("vessels", "edited"))
+    _run_downstream(cache, out_dir, given, sub, vessels=has_vessels)
+    ran = [s for s, what in cache.log if what in ("ran", "edited")]
+    progress(1.0, f"updated {out_dir}: {', '.join(ran) or 'nothing changed'}")
+    return {"log": cache.log}
 
 def _merge_biometrics(out_dir: Path, progress: Progress) -> Path:
     """biometrics.tsv = volume rows (compartments and, when present, vessels) + surface rows."""
@@ -326,10 +494,15 @@ def write_run_scene(out_dir: Path, given: dict, progress: Progress) -> List[Path
     for vtp in sorted((out_dir / "surfaces").glob("*.vtp")):
         builder.add_model(vtp.stem, vtp, folder="surfaces")
     for mesh, title, color in (("head_mesh.vtu", "head tetrahedral mesh", (200, 180, 160)),
-                               ("hexmesh.vtu", "vessel hexahedral mesh", (230, 80, 80)),
-                               ("centerlines_flow.vtp", "centerlines with flow", (255, 255, 0))):
+                               ("hexmesh.vtu", "vessel hexahedral mesh", (230, 80, 80))):
         if (out_dir / mesh).is_file():
             builder.add_model(title, out_dir / mesh, color=color, folder="meshes")
+    from .mrml import FLOW_ARRAY
+    if (out_dir / "centerlines_flow.vtp").is_file():   # coloured by flow (mL/min)
+        builder.add_model("centerlines with flow", out_dir / "centerlines_flow.vtp", color=(255, 255, 0),
+                          folder="flow", scalars=FLOW_ARRAY)
+    if (out_dir / "dye.tsv").is_file() and (out_dir / "dye.vtp").is_file():   # the artificial angiogram
+        builder.add_dye_sequence("dye", out_dir / "dye.tsv", out_dir / "dye.vtp", folder="flow")
     for table in ("biometrics", "mesh_quality", "branches", "flow", "dye", "hex_quality"):
         if (out_dir / f"{table}.tsv").is_file():
             builder.add_table(table, out_dir / f"{table}.tsv")
@@ -337,7 +510,9 @@ def write_run_scene(out_dir: Path, given: dict, progress: Progress) -> List[Path
         builder.add_curves("centerlines", out_dir / "centerlines.mrk.json")
     builder.write(out_dir / "scene.mrml", out_dir / "scene.mrb")  # curves go to centerlines/<curve>.mrk.json
     progress(1.0, "scene written")
-    return [out_dir / "scene.mrml", out_dir / "scene.mrb"] + sorted((out_dir / "centerlines").glob("*.mrk.json"))
+    extra = [out_dir / f for f in ("dye.seq.mrb", "dye_frame.vtk", "BrainMeshViridis.ctbl") if (out_dir / f).is_file()]
+    return ([out_dir / "scene.mrml", out_dir / "scene.mrb"] + extra
+            + sorted((out_dir / "centerlines").glob("*.mrk.json")))
 
 
 #: T1 voxel size of the demo phantom (mm): the whole demo in a few minutes on 2 cores
