@@ -62,9 +62,7 @@ def _phantom_dices(result, truth):
 
 # ------------------------------------------------------------------ phantom, default noise
 
-@pytest.mark.parametrize("name", ["scalp", "skull", "grey matter", pytest.param(
-    "white matter", marks=pytest.mark.xfail(strict=True, reason="measured WM Dice 0.945 on the "
-                                            "1.5 mm phantom at 13:30 UTC (GM 0.960, scalp 0.997, skull 0.990)"))])
+@pytest.mark.parametrize("name", ["scalp", "skull", "grey matter", "white matter"])
 def test_each_compartment_matches_the_phantom(phantom, name):
     """A head model is only as good as its compartments: each must overlap the phantom's
     truth with Dice >= 0.95 at the default noise (3 %) and bias (20 %)."""

@@ -32,7 +32,7 @@ from .imageio import validate_image
 from .progress import Progress, silent
 from .separation import sulcal_seam
 from .skull_scalp import head_mask, outer_skull, outer_table_from_t1
-from .tissues import CSF_CLASS, GM_CLASS, WM_CLASS, classify_tissues
+from .tissues import CSF_CLASS, GM_CLASS, WM_CLASS, classify_tissues, refine_grey_white
 
 #: default options of :func:`segment_compartments` (override by keyword)
 DEFAULTS = dict(
@@ -41,7 +41,8 @@ DEFAULTS = dict(
     refine_bias_in_cavity=False,  # second N4 pass in the cavity: flattens GM/WM contrast on the phantom
     denoise_iterations=3,     # curvature-flow iterations on the T1 before the mixture  # second N4 pass fitted in the cranial cavity
     pv_majority=True,         # partial-volume voxels go to the tissue filling most of them
-    use_t2_channel=False,     # T2 as a second channel of the tissue mixture
+    use_t2_channel=False,     # T2 as a second channel of the whole tissue mixture
+    grey_white_t2=True,       # with a T2: grey and white split again on T1 and T2 together
     brain_erosion_mm=3.5,     # erosion that cuts the brain from the scalp (brain.py)
     max_brain_ml=1800.0,      # a larger extracted brain means scalp was included
     skull_thickness_mm=7.0,   # T1-only cavity: the outer table surface eroded by this
@@ -300,6 +301,8 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
                                  denoise_iterations=opt["denoise_iterations"]).corrected
     tis = classify_tissues(t1_tissue, icv_img, t2c if opt["use_t2_channel"] else None,
                            mrf_beta=opt["mrf_beta"], pv_majority=opt["pv_majority"])
+    if t2c is not None and opt["grey_white_t2"] and not opt["use_t2_channel"]:
+        tis = refine_grey_white(tis, t1_tissue, t2c, mrf_beta=opt["mrf_beta"])
     post = tis.posteriors
     cls = sitk.GetArrayViewFromImage(tis.classes)
     if csf_t2 is not None and opt["csf_source"] == "t2_otsu":
