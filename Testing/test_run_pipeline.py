@@ -205,3 +205,34 @@ def test_the_update_command_takes_a_slicer_segmentation_and_refuses_foreign_labe
     assert np.array_equal(sitk.GetArrayFromImage(sitk.ReadImage(str(out / "labels.nii.gz"))),
                           sitk.GetArrayFromImage(sitk.ReadImage(str(edited)))), \
         "the labels taken from the .seg.nrrd differ from the edit"
+
+
+def test_an_erased_artery_reruns_the_vessel_tree_hex_mesh_and_flow_only(coarse_run, tmp_path):
+    """The vessel half of the review loop: the reviewer erases arteries on one side; the
+    centerlines, graph, hex mesh and flow follow, the compartments and their meshes do not move."""
+    from BrainMeshLib import labels as L
+    from BrainMeshLib.pipeline import run_update
+    out = tmp_path / "run"
+    shutil.copytree(coarse_run["out"], out)
+    vessels = sitk.ReadImage(str(out / "vessel_labels.nii.gz"), sitk.sitkUInt8)
+    arr = sitk.GetArrayFromImage(vessels)
+    arteries = np.argwhere(arr == L.ARTERIES)
+    x_cut = np.percentile(arteries[:, 2], 85)   # the most lateral arteries of one side (array axis 2 = x)
+    erased = (arr == L.ARTERIES) & (np.arange(arr.shape[2])[None, None, :] > x_cut)
+    assert erased.sum() > 0, "nothing to erase"
+    arr[erased] = 0
+    edited = sitk.GetImageFromArray(arr)
+    edited.CopyInformation(vessels)
+    sitk.WriteImage(edited, str(tmp_path / "edited_vessels.nii.gz"))
+    log = dict(run_update(out, vessel_labels=tmp_path / "edited_vessels.nii.gz", progress=silent())["log"])
+    assert log.get("vessels") == "edited", log
+    for stage in ("hexmesh", "flow", "biometrics"):
+        assert log.get(stage) == "ran", f"{stage} must follow the edited arteries: {log}"
+    assert log.get("surfaces") == "reused" and "compartments" not in log, f"compartment stages ran: {log}"
+    before, after = coarse_run["digests"], _digests(out)
+    for name in ("labels.nii.gz", "registration/MRA.tfm", "surfaces/skull.vtp", "head_mesh.vtu"):
+        assert after[name] == before[name], f"{name} changed although the edit does not reach it"
+    for name in ("vessel_labels.nii.gz", "centerlines.vtp", "hexmesh.vtu", "flow.tsv", "branches.tsv"):
+        assert after[name] != before[name], f"{name} did not follow the erased arteries"
+    kept = sitk.GetArrayFromImage(sitk.ReadImage(str(out / "vessel_labels.nii.gz")))
+    assert not (kept[erased] == L.ARTERIES).any(), "erased arteries came back"
