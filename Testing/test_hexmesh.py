@@ -1,8 +1,6 @@
 """Structured hexahedral vessel meshes: coverage, cell quality, volume, conformity, caps, files, CLI."""
 
 import importlib.util
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +15,8 @@ from VesselLib.hex_quality import MIN_SCALED_JACOBIAN, scaled_jacobian
 from VesselLib.hexmesh import (INLET, LUMEN_WALL, OPEN, OUTLET, _inside_swept_disks, build_hexmesh,
                                tube_union_volume_mm3)
 from VesselLib.pipeline import run_hexmesh
+
+from test_vessel_segmentation import chris_vessels  # noqa: F401  (session fixture: vessel stage on chris_MRA)
 
 
 @pytest.fixture(scope="module")
@@ -215,16 +215,49 @@ def test_the_hexmesh_command_writes_its_files_and_refuses_bad_input(tmp_path, ca
     assert not out2.exists() or not any(out2.iterdir()), "nothing may be written on bad input"
 
 
-def test_the_chris_mra_tree_is_meshed():
-    """The real tree (from the vessel stage on chris_MRA) must meet the same coverage bar."""
-    path = os.environ.get("BRAINMESH_CHRIS_CENTERLINES")
-    if not path or not Path(path).is_file():
-        pytest.skip("set BRAINMESH_CHRIS_CENTERLINES to the centerlines.vtp of chris_MRA (vessel stage output)")
-    g = read_graph(path)
-    r = build_hexmesh(g)
-    assert r.segments_meshed / r.segments_total >= 0.95, f"{r.segments_meshed}/{r.segments_total} segments"
-    assert r.junctions_meshed / max(r.junctions_total, 1) >= 0.90, f"{r.junctions_meshed}/{r.junctions_total}"
-    assert abs(r.lumen_volume_mm3 / r.tube_volume_mm3 - 1) <= 0.05
+@pytest.fixture(scope="module")
+def chris_run(chris_vessels, tmp_path_factory):  # noqa: F811
+    """run_hexmesh on the centerlines the vessel stage finds on the real TOF-MRA chris_MRA."""
+    centerlines = chris_vessels["out"] / "centerlines.vtp"
+    out = tmp_path_factory.mktemp("hexmesh_chris")
+    return read_graph(centerlines), run_hexmesh(centerlines, out), out
+
+
+def test_the_chris_mra_tree_is_meshed_without_a_manual_step(chris_run):
+    """A real tree (close bifurcations, short and hooked branches) must meet the same coverage bar as the phantom."""
+    r = chris_run[1]["result"]
+    assert r.segments_meshed / r.segments_total >= 0.95, \
+        f"only {r.segments_meshed}/{r.segments_total} segments of the chris_MRA tree meshed: {r.notes[:4]}"
+    assert r.junctions_meshed / r.junctions_total >= 0.90, \
+        f"only {r.junctions_meshed}/{r.junctions_total} bifurcations of the chris_MRA tree meshed: {r.notes[:4]}"
+
+
+def test_every_chris_mra_hexahedron_has_a_scaled_jacobian_above_0_2(chris_run):
+    """The optimized junctions of the real tree must still hand a solver only well-shaped cells."""
+    out = chris_run[2]
+    grid = read_mesh(out / "hexmesh.vtu")
+    sj = scaled_jacobian(grid)
+    assert grid.GetNumberOfCells() > 10000, f"the chris_MRA mesh has only {grid.GetNumberOfCells()} hexahedra"
+    assert sj.min() > MIN_SCALED_JACOBIAN, f"worst scaled Jacobian {sj.min():.3f} (of {len(sj)} cells)"
+
+
+def test_the_chris_mra_lumen_volume_is_the_tube_volume_within_5_percent(chris_run):
+    """Flow and dye see the blood volume of the real tree; the mesh must hold what the centerlines describe."""
+    r = chris_run[1]["result"]
+    ratio = r.lumen_volume_mm3 / r.tube_volume_mm3
+    assert abs(ratio - 1) <= 0.05, \
+        f"lumen {r.lumen_volume_mm3:.0f} mm^3 vs tubes {r.tube_volume_mm3:.0f} mm^3 (ratio {ratio:.3f})"
+
+
+def test_meshio_reads_the_chris_mra_gmsh_file_back_with_the_same_cells(chris_run):
+    """CFD users import the real tree's .msh; it must hold every hexahedron of the .vtu."""
+    import meshio
+    out = chris_run[2]
+    m = meshio.read(out / "hexmesh.msh")
+    grid = read_mesh(out / "hexmesh.vtu")
+    hexes = sum(len(c.data) for c in m.cells if c.type == "hexahedron")
+    assert hexes == grid.GetNumberOfCells(), f".msh has {hexes} hexahedra, .vtu {grid.GetNumberOfCells()}"
+    assert {"lumen", "wall", "inlet", "outlet"} <= set(m.field_data), "physical groups missing from the .msh"
 
 
 def test_cross_sections_do_not_twist_along_a_bent_vessel():

@@ -61,7 +61,8 @@ def _corner_terms(points: np.ndarray, hexes: np.ndarray):
 
 
 def improve_hex_quality(points: np.ndarray, hexes: np.ndarray, fixed: np.ndarray, length_mm: float,
-                        target: float = 0.35, anchor_weight: float = 1e-3, max_iterations: int = 200) -> np.ndarray:
+                        target: float = 0.35, accept: float = 0.3, anchor_weight: float = 1e-3,
+                        max_iterations: int = 200) -> np.ndarray:
     """Move the free nodes of a hexahedral block so its worst corners get a scaled Jacobian above *target*.
 
     Minimizes sum over hexahedron corners of max(0, target - sj)^2 (the corner scaled
@@ -80,6 +81,9 @@ def improve_hex_quality(points: np.ndarray, hexes: np.ndarray, fixed: np.ndarray
         Nodes that must not move.
     length_mm : float
         Length scale of the block (e.g. its radius) for the anchoring term.
+    target, accept : float
+        Corners below *target* are penalized; the iteration stops once every corner is above
+        *accept* (or when the block is still tangled after a third of *max_iterations*).
 
     Returns
     -------
@@ -93,9 +97,18 @@ def improve_hex_quality(points: np.ndarray, hexes: np.ndarray, fixed: np.ndarray
     doi:10.1002/1097-0207(20000730)48:8<1165::AID-NME940>3.0.CO;2-Y
     """
     from scipy.optimize import minimize
-    free = np.flatnonzero(~np.asarray(fixed, bool))
+    # only the neighbourhood (two layers of cells) of the cells below the target moves
+    movable = ~np.asarray(fixed, bool)
+    near = np.zeros(len(points), bool)
+    near[hexes[corner_scaled_jacobian(points, hexes) < target]] = True
+    for _ in range(2):
+        near[hexes[np.any(near[hexes], axis=1)]] = True
+    free = np.flatnonzero(near & movable)
     if len(free) == 0:
         return points
+    is_free = np.zeros(len(points), bool)
+    is_free[free] = True
+    hexes = hexes[np.any(is_free[hexes], axis=1)]
     x0 = points.copy()
     scale = float(length_mm) ** 2
     nbr_ids = hexes[:, _CORNER_EDGES].reshape(-1)                # (H * 8 * 3,) edge ends
@@ -116,15 +129,17 @@ def improve_hex_quality(points: np.ndarray, hexes: np.ndarray, fixed: np.ndarray
         f += anchor_weight * float(np.sum(d * d)) / scale
         return f, (grad[free] + 2 * anchor_weight * d / scale).ravel()
 
-    best = {"x": x0[free].ravel(), "q": corner_scaled_jacobian(x0, hexes).min()}
+    best = {"x": x0[free].ravel(), "q": corner_scaled_jacobian(x0, hexes).min(), "it": 0}
 
     def stop_when_good(intermediate_result):
         x = x0.copy()
         x[free] = intermediate_result.x.reshape(-1, 3)
         q = corner_scaled_jacobian(x, hexes).min()
+        best["it"] += 1
         if q > best["q"]:
             best.update(x=intermediate_result.x.copy(), q=q)
-        if q >= target:
+        # good enough; or still tangled after a third of the iterations: give up
+        if q >= accept or (best["it"] > max_iterations // 3 and best["q"] <= 0.0):
             raise StopIteration
 
     minimize(fun, x0[free].ravel(), jac=True, method="CG", callback=stop_when_good,
