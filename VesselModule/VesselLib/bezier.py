@@ -124,11 +124,17 @@ def fit_segment(points_mm: np.ndarray, radii_mm: np.ndarray, max_deviation_fract
 
 
 def fit_segment_for_sweep(points_mm: np.ndarray, radii_mm: np.ndarray, max_deviation_fraction: float = 0.25,
-                          max_bend: float = 0.6) -> SegmentCurve:
+                          max_bend: float = 0.6, keep_volume: bool = True) -> SegmentCurve:
     """Fit as :func:`fit_segment`, smoothing more where needed so a swept disk cannot fold.
 
     A disk of radius r swept along a curve of curvature k folds on the inner side when
     k r >= 1; the deviation allowed is doubled (up to 4x) until max(k r) < *max_bend*.
+
+    With *keep_volume*, the radius of the curve is scaled so that its tube, int pi r^2 ds
+    along the smooth curve, has the volume of the tube of the input polyline and radii:
+    smoothing shortens a zig-zag centerline (by 1-2 % on TOF centerlines) and evens out
+    the radii, and the mesh should hold the volume the centerline model (and the network
+    flow model built on it) describes.
     """
     frac = max_deviation_fraction
     for _ in range(3):
@@ -137,6 +143,19 @@ def fit_segment_for_sweep(points_mm: np.ndarray, radii_mm: np.ndarray, max_devia
         if np.max(curve.curvature(s) * curve.radius(s)) < max_bend:
             break
         frac *= 2.0
+    if keep_volume:
+        p, r = np.asarray(points_mm, float), np.asarray(radii_mm, float)
+        ds = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        # a frustum per polyline piece: pi/3 (r0^2 + r0 r1 + r1^2) ds
+        v_poly = float(np.sum(np.pi / 3 * (r[:-1] ** 2 + r[:-1] * r[1:] + r[1:] ** 2) * ds))
+        s = np.linspace(0.0, curve.length_mm, 400)
+        rs = curve.radius(s)
+        v_fit = float(np.sum(np.pi / 3 * (rs[:-1] ** 2 + rs[:-1] * rs[1:] + rs[1:] ** 2) * np.diff(s)))
+        if v_fit > 0 and v_poly > 0:
+            t, c, k = curve.tck
+            c = [np.asarray(ci, float).copy() for ci in c]
+            c[3] = c[3] * np.sqrt(v_poly / v_fit)
+            curve.tck = (t, c, k)
     return curve
 
 
