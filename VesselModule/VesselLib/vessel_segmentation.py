@@ -250,7 +250,8 @@ def geodesic_active_contour(initial: sitk.Image, image: sitk.Image, wall_intensi
     return out
 
 
-def connected_tree(mask: sitk.Image, keep: int = 1, min_fraction: float = 0.0):
+def connected_tree(mask: sitk.Image, keep: int = 1, min_fraction: float = 0.0,
+                   must_keep: Optional[sitk.Image] = None):
     """The largest 26-connected piece(s) of *mask*, and the pieces dropped with their reason.
 
     26-connectivity: thin communicating arteries (one voxel across, running diagonally)
@@ -264,6 +265,8 @@ def connected_tree(mask: sitk.Image, keep: int = 1, min_fraction: float = 0.0):
         How many of the largest pieces form the tree (1: one connected tree).
     min_fraction : float
         A kept piece after the first must hold at least this fraction of the first's voxels.
+    must_keep : sitk.Image, optional
+        Pieces holding a voxel of this mask (user seeds) are kept whatever their size.
 
     Returns
     -------
@@ -277,6 +280,9 @@ def connected_tree(mask: sitk.Image, keep: int = 1, min_fraction: float = 0.0):
         return mask, []
     first = stats.GetNumberOfPixels(labels[0])
     kept = [labels[0]] + [lab for lab in labels[1:keep] if stats.GetNumberOfPixels(lab) >= min_fraction * first]
+    if must_keep is not None:
+        seeded = np.unique(sitk.GetArrayViewFromImage(cc)[sitk.GetArrayViewFromImage(must_keep) > 0])
+        kept += [int(lab) for lab in seeded if lab > 0 and int(lab) not in kept]
     dropped = []
     vml = _voxel_ml(mask)
     for lab in labels:
@@ -294,7 +300,8 @@ def connected_tree(mask: sitk.Image, keep: int = 1, min_fraction: float = 0.0):
 
 def segment_vessels(image: sitk.Image, vesselness: Optional[sitk.Image] = None, keep: int = 1,
                     exclude: Optional[sitk.Image] = None, stop_time_mm: float = 400.0,
-                    min_contrast: float = 6.0, progress: Optional[Progress] = None) -> VesselSegmentation:
+                    min_contrast: float = 6.0, extra_seeds: Optional[sitk.Image] = None,
+                    progress: Optional[Progress] = None) -> VesselSegmentation:
     """Segment the bright vessel tree of an MRA (or MRV): seeds, fast marching, level set.
 
     Parameters
@@ -313,6 +320,9 @@ def segment_vessels(image: sitk.Image, vesselness: Optional[sitk.Image] = None, 
     min_contrast : float
         Vessels must be brighter than the tissue around them by this many noise standard
         deviations, else InputError("no vessels found").
+    extra_seeds : sitk.Image, optional
+        User seeds (uint8 on the grid of *image*, :func:`VesselLib.seeds.seeds_on_grid`): the
+        front starts there too and the pieces they reach are kept in the tree.
     progress : Progress, optional
 
     Returns
@@ -330,6 +340,8 @@ def segment_vessels(image: sitk.Image, vesselness: Optional[sitk.Image] = None, 
         ves = vesselness * (1.0 - keep_out)
     seeds = find_seeds(image, ves)
     lumen, background, wall = wall_levels(image, seeds)
+    if extra_seeds is not None:
+        seeds = sitk.Or(seeds, sitk.Cast(extra_seeds > 0, sitk.sitkUInt8))
     noise = background_noise(image, seeds)
     # a vessel stands out of its surroundings by many noise deviations; the brightest
     # tubular pieces of pure noise stand out by about three
@@ -355,13 +367,26 @@ def segment_vessels(image: sitk.Image, vesselness: Optional[sitk.Image] = None, 
     mask = sitk.Or(mask, region)
     if exclude is not None:
         mask = sitk.And(mask, sitk.Cast(exclude == 0, sitk.sitkUInt8))
-    tree, dropped = connected_tree(mask, keep=keep, min_fraction=0.005 if keep > 1 else 0.0)
+    tree, dropped = connected_tree(mask, keep=keep, min_fraction=0.005 if keep > 1 else 0.0,
+                                   must_keep=sitk.And(mask, extra_seeds) if extra_seeds is not None else None)
     if np.count_nonzero(sitk.GetArrayViewFromImage(tree)) == 0:
         raise InputError("no vessels found: the segmentation is empty")
     progress(1.0, f"vessel tree {_volume_ml(tree):.2f} mL, {len(dropped)} pieces dropped")
     return VesselSegmentation(mask=tree, seeds=seeds, vesselness=vesselness, lumen_intensity=lumen,
                               background_intensity=background, wall_intensity=wall, wall_map=wall_map,
                               width=width, image=image, dropped=dropped)
+
+
+def _seeded_pieces(mask: sitk.Image, seeds: Optional[sitk.Image]) -> Optional[sitk.Image]:
+    """The 26-connected pieces of *mask* holding a seed voxel (None without seeds)."""
+    if seeds is None:
+        return None
+    cc = sitk.ConnectedComponent(mask, True)
+    arr = sitk.GetArrayFromImage(cc)
+    hit = np.unique(arr[sitk.GetArrayViewFromImage(seeds) > 0])
+    out = sitk.GetImageFromArray(np.isin(arr, hit[hit > 0]).astype(np.uint8))
+    out.CopyInformation(mask)
+    return out
 
 
 @dataclass
@@ -381,6 +406,7 @@ class ArteriesAndVeins:
 
 def segment_arteries_and_veins(mra: sitk.Image, mrv: Optional[sitk.Image] = None,
                                mrv_transform: Optional[sitk.Transform] = None,
+                               artery_seeds: Optional[sitk.Image] = None, vein_seeds: Optional[sitk.Image] = None,
                                progress: Optional[Progress] = None) -> ArteriesAndVeins:
     """Arterial tree from the MRA, venous tree from the MRV (or the sinuses in the MRA).
 
@@ -389,36 +415,63 @@ def segment_arteries_and_veins(mra: sitk.Image, mrv: Optional[sitk.Image] = None
     :func:`BrainMeshLib.registration.register_rigid` with the MRA fixed), are excluded from
     the MRA before the arteries are segmented (the paper's removal of voxels common to MRA
     and MRV). Without an MRV: every bright tube of the MRA is segmented, the dural sinuses
-    are recognised by size and position (:func:`VesselLib.sinuses.detect_sinuses`) and
-    labelled veins, and the arteries are the largest tree of the rest.
+    are recognised by size and position (:func:`VesselLib.sinuses.find_sinuses_in_mra`:
+    thick cores of the segmented vessels, and tubes thicker than arteries the segmentation
+    did not reach) and labelled veins, the arteries are the largest tree of the rest, and
+    the pieces left out of that tree where sinuses run are veins too
+    (:func:`VesselLib.sinuses.venous_pieces`).
+
+    artery_seeds (on the MRA grid) and vein_seeds (on the MRV grid, or the MRA grid without
+    an MRV) are user seeds (:func:`VesselLib.seeds.seeds_on_grid`): the front starts there
+    as well and the pieces they reach stay in their system.
     """
-    from .sinuses import SinusReport, detect_sinuses
+    from .sinuses import SinusReport, bright_pieces_apart, find_sinuses_in_mra, venous_pieces
     progress = progress or silent()
     notes: List[str] = []
     mra = sitk.Cast(mra, sitk.sitkFloat32)
     ves = compute_vesselness(mra, progress=progress.sub("vesselness", 0.0, 0.3))
     if mrv is not None:
         mrv = sitk.Cast(mrv, sitk.sitkFloat32)
-        vseg = segment_vessels(mrv, keep=3, progress=progress.sub("veins", 0.3, 0.6))
+        vseg = segment_vessels(mrv, keep=3, extra_seeds=vein_seeds, progress=progress.sub("veins", 0.3, 0.6))
         transform = mrv_transform if mrv_transform is not None else sitk.Transform(3, sitk.sitkIdentity)
         on_mra = sitk.Resample(sitk.Cast(vseg.mask, sitk.sitkFloat32), mra, transform, sitk.sitkLinear, 0.0)
         exclude = sitk.Cast(on_mra > 0.25, sitk.sitkUInt8)
         notes.append(f"veins from the MRV: {vseg.volume_ml:.2f} mL; {len(vseg.dropped)} venous pieces dropped")
-        aseg = segment_vessels(mra, ves, keep=1, exclude=exclude, progress=progress.sub("arteries", 0.6, 1.0))
+        aseg = segment_vessels(mra, ves, keep=1, exclude=exclude, extra_seeds=artery_seeds,
+                               progress=progress.sub("arteries", 0.6, 1.0))
         return ArteriesAndVeins(aseg, vseg.mask, vseg, transform, notes)
-    allseg = segment_vessels(mra, ves, keep=50, progress=progress.sub("vessels", 0.3, 0.8))
+    user = None
+    for s in (artery_seeds, vein_seeds):
+        if s is not None:
+            s = sitk.Cast(s > 0, sitk.sitkUInt8)
+            user = s if user is None else sitk.Or(user, s)
+    allseg = segment_vessels(mra, ves, keep=50, extra_seeds=user, progress=progress.sub("vessels", 0.3, 0.8))
+    progress(0.85, "sinuses by size and position")
     rep = SinusReport()
-    sinus = detect_sinuses(allseg.mask, mra, report=rep)
+    sinus = find_sinuses_in_mra(mra, allseg.mask, allseg.lumen_intensity, allseg.background_intensity, report=rep)
+    # the pieces a user seeded as artery are arteries, as vein veins, whatever their position
+    a_user = _seeded_pieces(allseg.mask, artery_seeds)
+    v_user = _seeded_pieces(allseg.mask, vein_seeds)
+    if a_user is not None:
+        sinus = sitk.And(sinus, sitk.Not(a_user))
+    rest = sitk.And(allseg.mask, sitk.Not(sinus))
+    if v_user is not None:
+        rest = sitk.And(rest, sitk.Not(v_user))
+    tree, dropped = connected_tree(rest, keep=1, must_keep=sitk.And(rest, a_user) if a_user is not None else None)
+    # pieces left out of the arterial tree, and bright tubes it never reached, that lie
+    # where sinuses run are venous
+    apart = bright_pieces_apart(mra, sitk.Or(allseg.mask, sinus), allseg.background_intensity
+                                + 0.25 * (allseg.lumen_intensity - allseg.background_intensity))
+    left_out = sitk.Or(sitk.And(rest, sitk.Not(tree)), apart)
+    sinus = sitk.Or(sinus, venous_pieces(left_out, mra, report=rep))
+    if v_user is not None:
+        sinus = sitk.Or(sinus, v_user)
+        notes.append("veins seeded by the user kept as veins")
     notes += [f"sinus kept: {k}" for k in rep.kept] + [f"sinus rejected: {k}" for k in rep.rejected]
-    has_sinus = bool(np.any(sitk.GetArrayViewFromImage(sinus)))
-    rest = sitk.And(allseg.mask, sitk.Not(sinus)) if has_sinus else allseg.mask
-    tree, dropped = connected_tree(rest, keep=1)
+    veins = sinus if np.any(sitk.GetArrayViewFromImage(sinus)) else None
     aseg = VesselSegmentation(mask=tree, seeds=allseg.seeds, vesselness=ves, lumen_intensity=allseg.lumen_intensity,
                               background_intensity=allseg.background_intensity,
                               wall_intensity=allseg.wall_intensity, wall_map=allseg.wall_map,
                               width=allseg.width, image=mra, dropped=allseg.dropped + dropped)
-    veins = None
-    if has_sinus:
-        veins, _ = connected_tree(sinus, keep=3, min_fraction=0.05)
     progress(1.0, f"arteries {aseg.volume_ml:.2f} mL; veins {_volume_ml(veins) if veins is not None else 0:.2f} mL")
     return ArteriesAndVeins(aseg, veins, allseg if veins is not None else None, None, notes)
