@@ -248,3 +248,105 @@ def test_a_noise_mra_says_no_vessels_found_with_exit_2(tmp_path, capsys):
     assert code == 2, f"exit status {code} for a noise MRA (want 2)"
     assert len(err) == 1 and "no vessels found" in err[0], f"unclear message: {err}"
     assert not (tmp_path / "out" / "vessel_labels.nii.gz").exists(), "output written for a noise volume"
+
+
+# ---------------------------------------------------------------- user seeds ("seed here")
+
+_SMALL_TUBE = ((3.0, 9.0, 10.0), (42.0, 9.0, 12.0), 1.0)      # start, end (LPS mm), radius mm
+
+
+def _two_tubes_mra(path, spacing_mm: float = 0.5, size=(90, 70, 50)):
+    """A small MRA with two tubes apart: a big bright one (seeded automatically) and a small dim one.
+
+    Intensity: tissue 100 with noise 15; big tube (radius 2 mm) 1000; small tube
+    (_SMALL_TUBE, radius 1 mm) 450, dimmer than the automatic seeds' level and not connected
+    to the big one, so the automatic segmentation leaves it out.
+    """
+    xyz = np.indices(size[::-1]).reshape(3, -1).T[:, ::-1] * spacing_mm
+    img = np.full(len(xyz), 100.0)
+
+    def tube(a, b, r, value):
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        t = np.clip((xyz - a) @ (b - a) / np.dot(b - a, b - a), 0, 1)
+        d = np.linalg.norm(xyz - (a + t[:, None] * (b - a)), axis=1)
+        return np.clip(r + 0.5 * spacing_mm - d, 0, spacing_mm) / spacing_mm * (value - 100.0), d <= r
+
+    big, _ = tube((3, 25, 12), (42, 25, 12), 2.0, 1000.0)
+    small, inside = tube(*_SMALL_TUBE, 450.0)
+    img += big + small + np.random.default_rng(1).normal(0, 15, len(xyz))
+    im = sitk.GetImageFromArray(img.reshape(size[::-1]).astype(np.float32))
+    im.SetSpacing((spacing_mm,) * 3)
+    sitk.WriteImage(im, str(path))
+    truth = sitk.GetImageFromArray(inside.reshape(size[::-1]).astype(np.uint8))
+    truth.CopyInformation(im)
+    return truth
+
+
+def _fiducials(path, points, coordinate_system="LPS", labels=None):
+    doc = {"@schema": "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/"
+                      "Schema/markups-schema-v1.0.3.json#",
+           "markups": [{"type": "Fiducial", "coordinateSystem": coordinate_system,
+                        "controlPoints": [{"id": str(k + 1), "label": (labels or [f"F-{k + 1}"] * len(points))[k],
+                                           "position": list(map(float, p))} for k, p in enumerate(points)]}]}
+    path.write_text(json.dumps(doc), encoding="utf-8")
+    return path
+
+
+@pytest.fixture(scope="module")
+def seeded_tubes(tmp_path_factory):
+    """The two-tube MRA through the CLI, without and with a seed (RAS fiducial) in the small tube."""
+    from BrainMeshLib.cli import main
+    tmp = tmp_path_factory.mktemp("seeds")
+    truth = _two_tubes_mra(tmp / "mra.nii.gz")
+    a, b, _ = _SMALL_TUBE
+    mid = 0.5 * (np.array(a) + np.array(b))
+    ras = mid * [-1, -1, 1]
+    seeds = _fiducials(tmp / "seeds.mrk.json", [ras], coordinate_system="RAS")
+    codes = {"auto": main(["vessels", "--mra", str(tmp / "mra.nii.gz"), "--out", str(tmp / "auto"), "--quiet"]),
+             "seeded": main(["vessels", "--mra", str(tmp / "mra.nii.gz"), "--seeds", str(seeds),
+                             "--out", str(tmp / "seeded"), "--quiet"])}
+    return dict(tmp=tmp, truth=truth, codes=codes)
+
+
+def test_a_seed_brings_in_a_vessel_the_automatic_seeding_missed(seeded_tubes):
+    """"Seed here": a vessel the automatic seeds miss must join the arteries once the user seeds it."""
+    from BrainMeshLib.vtkio import read_mesh
+    from scipy.spatial import cKDTree
+    assert seeded_tubes["codes"] == {"auto": 0, "seeded": 0}, f"exit codes {seeded_tubes['codes']}"
+    truth = sitk.GetArrayViewFromImage(seeded_tubes["truth"]) > 0
+    recall = {}
+    for run in ("auto", "seeded"):
+        lab = sitk.GetArrayFromImage(sitk.ReadImage(str(seeded_tubes["tmp"] / run / "vessel_labels.nii.gz")))
+        recall[run] = np.count_nonzero((lab == 9) & truth) / np.count_nonzero(truth)
+    assert recall["auto"] < 0.2, f"the automatic run already finds {100 * recall['auto']:.0f} % of the small tube: nothing to test"
+    assert recall["seeded"] >= 0.8, f"with a seed only {100 * recall['seeded']:.0f} % of the small tube is artery (need >= 80 %)"
+    cl = read_mesh(seeded_tubes["tmp"] / "seeded" / "centerlines.vtp")
+    pts = numpy_support.vtk_to_numpy(cl.GetPoints().GetData())
+    a, b, _ = _SMALL_TUBE
+    axis = np.array(a) + np.linspace(0.15, 0.85, 30)[:, None] * (np.array(b) - np.array(a))
+    d, _ = cKDTree(pts).query(axis)
+    assert np.mean(d) <= 0.5, f"the seeded tube's centerline lies {np.mean(d):.2f} mm from its axis (need <= 0.5 mm)"
+
+
+def test_a_seed_outside_the_image_is_refused_with_exit_2(tmp_path, capsys):
+    """A seed placed in the wrong frame must be reported in one line before any work, exit 2."""
+    from BrainMeshLib.cli import main
+    _two_tubes_mra(tmp_path / "mra.nii.gz", size=(40, 40, 30))
+    seeds = _fiducials(tmp_path / "seeds.mrk.json", [(5.0, 5.0, 5.0), (500.0, 5.0, 5.0)])
+    code = main(["vessels", "--mra", str(tmp_path / "mra.nii.gz"), "--seeds", str(seeds),
+                 "--out", str(tmp_path / "out"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2, f"exit status {code} for a seed outside the MRA (want 2)"
+    assert len(err) == 1 and "seed" in err[0] and "outside" in err[0], f"unclear message: {err}"
+    assert not (tmp_path / "out" / "vessel_labels.nii.gz").exists(), "output written despite a bad seed"
+
+
+def test_seed_files_are_read_in_lps_whatever_frame_slicer_wrote(tmp_path):
+    """Slicer writes fiducials in LPS or RAS; a RAS file read as LPS would put the seed in the mirror vessel."""
+    from VesselLib.seeds import read_seed_points
+    lps = read_seed_points(_fiducials(tmp_path / "a.mrk.json", [(1.0, 2.0, 3.0)]))
+    ras = read_seed_points(_fiducials(tmp_path / "b.mrk.json", [(1.0, 2.0, 3.0)], coordinate_system="RAS"))
+    vein = read_seed_points(_fiducials(tmp_path / "c.mrk.json", [(1.0, 2.0, 3.0)], labels=["vein 1"]), with_system=True)
+    assert lps == [(1.0, 2.0, 3.0)], f"LPS file read as {lps}"
+    assert ras == [(-1.0, -2.0, 3.0)], f"RAS (1, 2, 3) read as {ras}, not LPS (-1, -2, 3)"
+    assert vein == [(1.0, 2.0, 3.0, "vein")], f"a point labelled 'vein' read as {vein}"

@@ -17,6 +17,7 @@ set(MODULE_PYTHON_SCRIPTS
   VesselLib/hex_quality.py
   VesselLib/hexmesh.py
   VesselLib/pipeline.py
+  VesselLib/seeds.py
   VesselLib/sinuses.py
   VesselLib/vessel_segmentation.py
   VesselLib/vessel_surfaces.py

@@ -100,8 +100,12 @@ def cmd_surfaces(args, progress: Progress) -> None:
 def cmd_vessels(args, progress: Progress) -> None:
     from VesselLib.pipeline import run_vessels
     out = Path(args.out)
-    _check_outputs_apart(out, [args.mra, args.mrv, args.reference])
-    run_vessels(args.mra, args.mrv, out, reference=args.reference, progress=progress)
+    _check_outputs_apart(out, [args.mra, args.mrv, args.reference, args.seeds])
+    seeds = None
+    if args.seeds:
+        from VesselLib.seeds import read_seed_points
+        seeds = read_seed_points(args.seeds, with_system=True)
+    run_vessels(args.mra, args.mrv, out, reference=args.reference, progress=progress, seeds_lps=seeds)
 
 
 def cmd_hexmesh(args, progress: Progress) -> None:
@@ -196,6 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mra", required=True)
     p.add_argument("--mrv", default=None)
     p.add_argument("--reference", default=None, help="grid to write vessel labels on (usually the T1)")
+    p.add_argument("--seeds", default=None,
+                   help="Slicer markups fiducials (.mrk.json): extra seed points (LPS/RAS, frame of --reference "
+                        "or the MRA) for vessels the automatic seeding missed; a point labelled 'vein...' seeds the veins")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_vessels)
 

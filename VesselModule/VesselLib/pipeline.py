@@ -11,7 +11,7 @@ from BrainMeshLib.progress import Progress
 
 # ---- vessels (owner: vessel segmentation) ----
 def run_vessels(mra, mrv, out_dir: Path, reference=None, progress: Optional[Progress] = None,
-                mra_transform=None, mrv_transform=None) -> dict:
+                mra_transform=None, mrv_transform=None, seeds_lps=None) -> dict:
     """MRA (and MRV) -> out_dir/vessel_labels.nii.gz, vessels.seg.nrrd, surfaces/arteries.vtp,
     veins.vtp, centerlines.vtp, centerlines.mrk.json, branches.tsv.
 
@@ -22,6 +22,14 @@ def run_vessels(mra, mrv, out_dir: Path, reference=None, progress: Optional[Prog
     mra_transform, mrv_transform : optional rigid transforms (sitk.Transform or .tfm path)
         mapping reference points to MRA / MRV points (``brainmesh register`` output); when
         given, that registration is not repeated.
+    seeds_lps : optional list of extra seeds ("seed here" for vessels the automatic seeding
+        missed): points (x, y, z) in LPS mm of the output frame (the reference when given,
+        else the MRA), or (x, y, z, system) with system "artery" (the default) or "vein".
+        Each point starts the fast-marching front of its system (VesselLib.seeds), and the
+        vessel piece it reaches is kept in that system even when it is not connected to the
+        rest of the tree. A vein seed lies in the MRV when one is given, else in the MRA. A
+        point outside that image raises InputError. From a Slicer fiducial file:
+        ``VesselLib.seeds.read_seed_points(path, with_system=True)`` (CLI ``--seeds``).
     """
     import numpy as np
     import SimpleITK as sitk
@@ -63,10 +71,21 @@ def run_vessels(mra, mrv, out_dir: Path, reference=None, progress: Optional[Prog
     elif mrv_img is not None:
         progress(0.1, "registering the MRV to the MRA")
         mra_to_mrv = register_rigid(mra_img, mrv_img, progress=progress.sub("register MRV", 0.1, 0.2)).transform
-    both = segment_arteries_and_veins(mra_img, mrv_img, mra_to_mrv, progress=progress.sub("segmentation", 0.2, 0.55))
     if mra_to_mrv is not None:
         to_mrv = (sitk.CompositeTransform([mra_to_mrv, to_mra]) if to_mra is not None else mra_to_mrv)
     vein_grid_to = to_mrv if mrv_img is not None else to_mra
+    # user seeds, on the grid of the image their system is segmented in
+    from .seeds import normalise_seeds, seeds_on_grid
+    seeds = normalise_seeds(seeds_lps)
+    a_pts = [s[:3] for s in seeds if s[3] == "artery"]
+    v_pts = [s[:3] for s in seeds if s[3] == "vein"]
+    artery_seeds = seeds_on_grid(a_pts, mra_img, "MRA", to_mra) if a_pts else None
+    vein_seeds = None
+    if v_pts:
+        vein_seeds = (seeds_on_grid(v_pts, mrv_img, "MRV", to_mrv) if mrv_img is not None
+                      else seeds_on_grid(v_pts, mra_img, "MRA", to_mra))
+    both = segment_arteries_and_veins(mra_img, mrv_img, mra_to_mrv, artery_seeds=artery_seeds, vein_seeds=vein_seeds,
+                                      progress=progress.sub("segmentation", 0.2, 0.55))
 
     # labels on the output grid: the reference, else the MRA grid; a voxel is a vein where
     # the venous mask covers it, else an artery (one label per voxel)
@@ -86,7 +105,8 @@ def run_vessels(mra, mrv, out_dir: Path, reference=None, progress: Optional[Prog
 
     systems = [("arteries", both.arteries.mask, both.arteries, to_mra),
                ("veins", both.veins, both.vein_segmentation, vein_grid_to)]
-    extra = {"notes": both.notes, "dropped_artery_pieces": [d.__dict__ for d in both.arteries.dropped[:50]]}
+    extra = {"notes": both.notes, "dropped_artery_pieces": [d.__dict__ for d in both.arteries.dropped[:50]],
+             "user_seeds_lps_mm": [list(s) for s in seeds]}
     result = _vessel_outputs(labels, systems, out_dir, progress.sub("surfaces and centerlines", 0.6, 1.0), extra)
     result.update(segmentation=both, to_mra=to_mra, to_mrv=to_mrv)
     return result
