@@ -133,10 +133,12 @@ def test_scalp_and_skull_survive_strong_noise_and_bias(noisy_phantom, name):
     assert d >= 0.90, f"{name}: Dice {d:.3f} < 0.90 at noise 9 %, bias 40 %"
 
 
-@pytest.mark.xfail(strict=False, reason="measured at noise 9 %, bias 40 %, 1.5 mm (11:34 UTC): all CSF "
-                   "0.886, GM 0.808, WM 0.768; the best single threshold of the denoised T1 splits GM/WM "
-                   "at 0.80 only, the mixture's spatial prior is not strong enough yet")
-@pytest.mark.parametrize("name", ["all CSF", "grey matter", "white matter"])
+@pytest.mark.parametrize("name", [
+    pytest.param("all CSF", marks=pytest.mark.xfail(strict=True, reason="measured at noise 9 %, bias 40 %, "
+                                                    "1.5 mm (13:12 UTC): all CSF 0.897")),
+    "grey matter",
+    pytest.param("white matter", marks=pytest.mark.xfail(strict=True, reason="measured at noise 9 %, bias 40 %, "
+                                                         "1.5 mm (13:12 UTC): WM 0.856 (T2 threshold alone 0.91)"))])
 def test_tissues_survive_strong_noise_and_bias(noisy_phantom, name):
     """Scanners differ: at 9 % noise and 40 % bias each compartment still needs Dice >= 0.90."""
     d = _phantom_dices(*noisy_phantom)[name]

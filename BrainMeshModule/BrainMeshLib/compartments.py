@@ -24,7 +24,7 @@ import SimpleITK as sitk
 from scipy import ndimage as ndi
 
 from . import labels as L
-from .bias import correct_bias
+from .bias import bias_from_tissues, correct_bias
 from .brain import close_mm, dilate_mm, erode_mm, extract_brain, is_brain_extracted, largest_component
 from .csf import csf_from_t2, split_ventricles
 from .errors import InputError
@@ -43,6 +43,7 @@ DEFAULTS = dict(
     pv_majority=True,         # partial-volume voxels go to the tissue filling most of them
     use_t2_channel=False,     # T2 as a second channel of the whole tissue mixture
     grey_white_t2=True,       # with a T2: grey and white split again on T1 and T2 together
+    tissue_bias_iterations=2,  # residual bias removed with the tissue classes as model, then reclassified
     brain_erosion_mm=3.5,     # erosion that cuts the brain from the scalp (brain.py)
     max_brain_ml=1800.0,      # a larger extracted brain means scalp was included
     skull_thickness_mm=7.0,   # T1-only cavity: the outer table surface eroded by this
@@ -299,10 +300,18 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         # second N4 pass inside the cavity only: scalp fat and bone no longer pull the field
         t1_tissue = correct_bias(t1, icv_img, iterations=(50, 40, 30),
                                  denoise_iterations=opt["denoise_iterations"]).corrected
-    tis = classify_tissues(t1_tissue, icv_img, t2c if opt["use_t2_channel"] else None,
-                           mrf_beta=opt["mrf_beta"], pv_majority=opt["pv_majority"])
-    if t2c is not None and opt["grey_white_t2"] and not opt["use_t2_channel"]:
-        tis = refine_grey_white(tis, t1_tissue, t2c, mrf_beta=opt["mrf_beta"])
+    t2_tissue = t2c
+    for it in range(int(opt["tissue_bias_iterations"]) + 1):
+        if it:
+            # residual bias measured on the classified grey and white matter (Wells 1996)
+            t1_tissue = bias_from_tissues(t1_tissue, tis.classes, tis.posteriors)
+            if t2_tissue is not None:
+                t2_tissue = bias_from_tissues(t2_tissue, tis.classes, tis.posteriors)
+        tis = classify_tissues(t1_tissue, icv_img, t2_tissue if opt["use_t2_channel"] else None,
+                               mrf_beta=opt["mrf_beta"], pv_majority=opt["pv_majority"])
+        if t2_tissue is not None and opt["grey_white_t2"] and not opt["use_t2_channel"]:
+            tis = refine_grey_white(tis, t1_tissue, t2_tissue, mrf_beta=opt["mrf_beta"],
+                                    iterations=12, em_iterations=10)
     post = tis.posteriors
     cls = sitk.GetArrayViewFromImage(tis.classes)
     if csf_t2 is not None and opt["csf_source"] == "t2_otsu":

@@ -172,7 +172,7 @@ def classify_tissues(t1: sitk.Image, mask: sitk.Image, t2: Optional[sitk.Image] 
 
 def refine_grey_white(result: TissueResult, t1: sitk.Image, t2: sitk.Image, *,
                       mrf_beta: float = 0.35, pure_posterior: float = 0.97,
-                      iterations: int = 4) -> TissueResult:
+                      iterations: int = 4, em_iterations: int = 0) -> TissueResult:
     """Split grey from white matter again with the T2 as a second channel.
 
     On T2 grey and white matter differ by about half the white-matter signal, on T1 by a
@@ -213,9 +213,16 @@ def refine_grey_white(result: TissueResult, t1: sitk.Image, t2: sitk.Image, *,
     post_vol[0][m] = c == GM_CLASS
     post_vol[1][m] = c == WM_CLASS
     p = None
-    for _ in range(iterations):
+    for it in range(iterations):
         logp = np.stack([-0.5 * np.einsum("ni,ij,nj->n", x - mu, inv, x - mu) for mu in means], axis=1)
         p = _mrf_posteriors(logp + log_prior, post_vol, m, mrf_beta)
+        if it < em_iterations:
+            # M-step: means, pooled covariance and proportions from the posteriors
+            w = p.sum(axis=0) + 1e-12
+            means = [(p[:, j] @ x) / w[j] for j in range(2)]
+            cov = sum((p[:, j, None] * (x - means[j])).T @ (x - means[j]) for j in range(2)) / w.sum()
+            inv = np.linalg.inv(cov + 1e-6 * np.eye(2))
+            log_prior = np.log(w / w.sum())
     tissue_mass = post_in[GM_CLASS - 1][m] + post_in[WM_CLASS - 1][m]
     posteriors = result.posteriors.copy()
     sub = posteriors[:, box[0], box[1], box[2]]
