@@ -10,10 +10,10 @@ from vtk.util.numpy_support import vtk_to_numpy
 from BrainMeshLib.cli import main
 from BrainMeshLib.vtkio import read_mesh, write_mesh
 from VesselLib.bezier import bezier_pieces, fit_segment
-from VesselLib.graph import VesselGraph, read_graph, synthetic_tree
-from VesselLib.hex_quality import MIN_SCALED_JACOBIAN, scaled_jacobian
+from VesselLib.graph import VesselGraph, polydata_from_segments, read_graph, synthetic_tree
+from VesselLib.hex_quality import MIN_SCALED_JACOBIAN, corner_scaled_jacobian, improve_hex_quality, scaled_jacobian
 from VesselLib.hexmesh import (INLET, LUMEN_WALL, OPEN, OUTLET, _inside_swept_disks, build_hexmesh,
-                               tube_union_volume_mm3)
+                               trim_terminal_hooks, tube_union_volume_mm3)
 from VesselLib.pipeline import run_hexmesh
 
 from test_vessel_segmentation import chris_vessels  # noqa: F401  (session fixture: vessel stage on chris_MRA)
@@ -175,6 +175,61 @@ def test_the_caps_sit_at_the_inlet_and_the_outlets(synthetic):
     assert np.all(d < 1.5 * max(g.nodes[n].radius_mm for n in g.outlets())), "outlet faces away from the leaves"
     n_in, n_out = np.sum(codes == INLET), np.sum(codes == OUTLET)
     assert n_out == 8 * n_in, f"each of the 8 outlets should have as many faces as the inlet ({n_in}), got {n_out}"
+
+
+def _straight(a, b, r0, r1, n=12):
+    t = np.linspace(0, 1, n)[:, None]
+    return {"points": (1 - t) * np.asarray(a, float) + t * np.asarray(b, float), "radii": np.linspace(r0, r1, n),
+            "type": 0}
+
+
+def test_two_bifurcations_closer_than_their_radius_are_meshed_as_one_junction():
+    """Real trees have bifurcations a millimetre apart; they must be meshed, not left as holes in the mesh."""
+    a, b = [0, 0, 0.0], [0, 0, 1.2]                   # 1.2 mm apart, radius 1.3 mm between them
+    segs = [_straight([0, 0, -20], a, 1.5, 1.5), _straight(a, [15, 0, 3], 1.0, 0.9), _straight(a, b, 1.3, 1.3, 4),
+            _straight(b, [-12, 0, 12], 1.0, 0.9), _straight(b, [0, 12, 12], 1.0, 0.9)]
+    for i, sg in enumerate(segs):
+        sg["branch_id"] = i
+    g = VesselGraph.from_polydata(polydata_from_segments(segs))
+    r = build_hexmesh(g)
+    assert (r.segments_meshed, r.junctions_meshed) == (5, 2), \
+        f"coverage {r.segments_meshed}/5 segments, {r.junctions_meshed}/2 bifurcations: {r.notes}"
+    sj = vtk_to_numpy(r.grid.GetCellData().GetArray("ScaledJacobian"))
+    assert sj.min() > MIN_SCALED_JACOBIAN, f"worst scaled Jacobian {sj.min():.3f}"
+    assert _open_edges(_lumen_surface(r.grid)) == 0, "the lumen around the close bifurcations is not closed"
+    ratio = r.lumen_volume_mm3 / r.tube_volume_mm3
+    assert abs(ratio - 1) <= 0.05, f"lumen {r.lumen_volume_mm3:.1f} vs tubes {r.tube_volume_mm3:.1f} mm^3"
+
+
+def test_the_quality_optimizer_untangles_a_block_without_moving_its_fixed_nodes():
+    """The junction repair may move inner nodes only: nodes shared with neighbouring blocks keep the mesh conformal."""
+    g = np.linspace(0.0, 2.0, 3)
+    pts = np.array([[x, y, z] for z in g for y in g for x in g])          # 3 x 3 x 3 nodes
+    idx = lambda i, j, k: i + 3 * j + 9 * k                               # noqa: E731
+    hexes = np.array([[idx(i, j, k), idx(i + 1, j, k), idx(i + 1, j + 1, k), idx(i, j + 1, k),
+                       idx(i, j, k + 1), idx(i + 1, j, k + 1), idx(i + 1, j + 1, k + 1), idx(i, j + 1, k + 1)]
+                      for k in range(2) for j in range(2) for i in range(2)])
+    centre = idx(1, 1, 1)
+    fixed = np.ones(len(pts), bool)
+    fixed[centre] = False
+    bad = pts.copy()
+    bad[centre] = [1.9, 1.9, 1.9]                                         # past the far cell's corner
+    assert corner_scaled_jacobian(bad, hexes).min() < 0, "the test block should start tangled"
+    good = improve_hex_quality(bad, hexes, fixed, length_mm=1.0)
+    assert corner_scaled_jacobian(good, hexes).min() > 0.3, \
+        f"worst corner scaled Jacobian after repair {corner_scaled_jacobian(good, hexes).min():.3f}"
+    assert np.array_equal(good[fixed], bad[fixed]), "a fixed node moved"
+
+
+def test_a_hook_at_the_end_of_a_terminal_branch_is_cut_and_junction_ends_are_kept():
+    """Centerline extractors end branches with a hook no tube can follow; cutting it must not move a junction."""
+    p = np.c_[np.linspace(0, 10, 11), np.zeros(11), np.zeros(11)]
+    hooked = np.vstack([p, [9.4, 0.2, 0.0]])                              # the last step turns back
+    r = np.ones(len(hooked))
+    q, rr = trim_terminal_hooks(hooked, r, start_is_terminal=False, end_is_terminal=True)
+    assert np.array_equal(q, p) and len(rr) == len(p), "the hook at the terminal end should be cut, nothing else"
+    q, _ = trim_terminal_hooks(hooked, r, start_is_terminal=True, end_is_terminal=False)
+    assert np.array_equal(q, hooked), "an end at a junction must never be cut"
 
 
 def test_the_spline_fit_stays_within_a_fraction_of_the_radius():

@@ -67,7 +67,7 @@ def improve_hex_quality(points: np.ndarray, hexes: np.ndarray, fixed: np.ndarray
 
     Minimizes sum over hexahedron corners of max(0, target - sj)^2 (the corner scaled
     Jacobians, analytic gradient) plus ``anchor_weight`` times the squared displacement of
-    each node in units of *length_mm* (so the block keeps its shape), by nonlinear conjugate gradients; the
+    each node in units of *length_mm* (so the block keeps its shape), by L-BFGS; the
     Jacobian-based optimization of Knupp 2000. Nodes flagged *fixed* (shared with
     neighbouring blocks) do not move, so conformity is kept.
 
@@ -83,7 +83,7 @@ def improve_hex_quality(points: np.ndarray, hexes: np.ndarray, fixed: np.ndarray
         Length scale of the block (e.g. its radius) for the anchoring term.
     target, accept : float
         Corners below *target* are penalized; the iteration stops once every corner is above
-        *accept* (or when the block is still tangled after a third of *max_iterations*).
+        *accept* (or when the block is still tangled after a fifth of *max_iterations*).
 
     Returns
     -------
@@ -138,12 +138,12 @@ def improve_hex_quality(points: np.ndarray, hexes: np.ndarray, fixed: np.ndarray
         best["it"] += 1
         if q > best["q"]:
             best.update(x=intermediate_result.x.copy(), q=q)
-        # good enough; or still tangled after a third of the iterations: give up
-        if q >= accept or (best["it"] > max_iterations // 3 and best["q"] <= 0.0):
+        # good enough; or still tangled after a fifth of the iterations: give up
+        if q >= accept or (best["it"] > max_iterations // 5 and best["q"] <= 0.0):
             raise StopIteration
 
-    minimize(fun, x0[free].ravel(), jac=True, method="CG", callback=stop_when_good,
-             options={"maxiter": max_iterations, "gtol": 1e-10})
+    minimize(fun, x0[free].ravel(), jac=True, method="L-BFGS-B", callback=stop_when_good,
+             options={"maxiter": max_iterations, "gtol": 1e-12, "ftol": 1e-15})
     x = x0.copy()
     x[free] = best["x"].reshape(-1, 3)
     if corner_scaled_jacobian(x, hexes).min() > corner_scaled_jacobian(x0, hexes).min():

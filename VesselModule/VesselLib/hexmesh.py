@@ -25,6 +25,15 @@ of the narrowest pair, sheets turned towards equal angles) and the one with the 
 kept. Segments are smoothed more (up to 4x the allowed deviation) where a tight bend would
 fold the swept section (curvature x radius >= 0.6).
 
+Real trees (TOF-MRA centerlines) add three difficulties, handled before giving up on a block:
+two junctions closer than 1.5 radii leave no room for two separation planes, so the short
+segment between them is absorbed into one multifurcation block (:func:`contract_short_segments`);
+a branch that ends at a terminal may give its junction up to 80 % of its length (a branch
+shared by two junctions at most 45 %); a centerline that turns back on itself at a terminal
+(a hook) is cut there (:func:`trim_terminal_hooks`). Where no placement gives well-shaped
+cells, the inner nodes of the junction are moved by a Jacobian-based optimization
+(:func:`hex_quality.improve_hex_quality`, Knupp 2000) with the separation sections fixed.
+
 Terminal ends are closed by caps labelled inlet or outlet; the boundary is returned as
 quads with cell data ``boundary``: 1 inlet, 2 outlet, 3 lumen wall (fluid wall), 4 outer wall
 surface, 5 wall ring at a terminal, 6 open face of a junction that could not be meshed.
@@ -40,6 +49,9 @@ modeling for isogeometric analysis of blood flow. Comput Methods Appl Mech Eng 2
 196(29-30):2943-2959. doi:10.1016/j.cma.2007.02.009
 Wang W et al. Computation of rotation minimizing frames. ACM Trans Graph 2008, 27(1):2.
 doi:10.1145/1330511.1330513
+Knupp PM. Achieving finite element mesh quality via optimization of the Jacobian matrix norm
+and associated quantities. Part II. Int J Numer Methods Eng 2000, 48(8):1165-1185.
+doi:10.1002/1097-0207(20000730)48:8<1165::AID-NME940>3.0.CO;2-Y
 """
 
 from dataclasses import dataclass, field
@@ -129,7 +141,9 @@ class HexMeshResult:
     boundary : vtkPolyData
         Boundary quads (and the lumen-wall interface) with cell data ``boundary``.
     segments_meshed, segments_total, junctions_meshed, junctions_total : int
-        Coverage; junctions counted are the nodes of degree >= 3 (bifurcations and more).
+        Coverage in terms of the input graph; junctions counted are its nodes of degree >= 3
+        (bifurcations and more). A junction block that joins several junctions (and absorbs
+        the short segments between them) counts for each of them when it is kept.
     lumen_volume_mm3, tube_volume_mm3, tube_sum_volume_mm3 : float
         Volume of the lumen hexahedra; of the union of the tubes implied by the centerlines
         and radii (:func:`tube_union_volume_mm3`); and the plain sum over segments of
