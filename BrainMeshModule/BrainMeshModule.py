@@ -655,14 +655,15 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         progress = self._reporter(progressCallback)
         cache, results, self.stageLog = StageCache(outDir), {}, []
 
-        def stage(name, inputs, compute, lo, hi):
+        def stage(name, inputs, compute, lo, hi, leaveOut=()):
+            # leaveOut: files the stage writes that a later stage rewrites (not part of its recorded result)
             sub = progress.sub(name, lo, hi)
             started = time.perf_counter()
             found = {}
 
             def run():
                 found[name] = compute(sub)
-                return resultFiles(found[name])
+                return [f for f in resultFiles(found[name]) if f.name not in leaveOut]
             if cache.run(name, inputs, {}, run):
                 results[name] = found[name]
                 self.stageLog.append((name, time.perf_counter() - started))
@@ -670,7 +671,8 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
                 sub(1.0, "unchanged: reused")
 
         stage("surfaces", [labelsPath],
-              lambda sub: pipeline.run_surfaces(labelsPath, outDir, progress=sub), 0.0, 0.95)
+              lambda sub: pipeline.run_surfaces(labelsPath, outDir, progress=sub), 0.0, 0.95,
+              leaveOut=("biometrics.tsv",))   # its surface rows go in; the biometrics stage writes the file
         vessels = outDir / "vessel_labels.nii.gz"
         stage("biometrics", [labelsPath, outDir / "surface_biometrics.tsv"] + ([vessels] if vessels.is_file() else []),
               lambda sub: {"paths": {"biometrics": self._reviewBiometrics(labels, outDir, sub)}}, 0.95, 1.0)
@@ -990,6 +992,8 @@ def addResultFilesToScene(scene, files, resultsDir: pathlib.Path, folderName: st
             continue   # the moved volume under its transform shows the same, at its own resolution
         elif kind[0] == "volume":
             builder.add_volume(f"{name} on T1", path)
+        elif kind == ("model", "centerlines_flow"):   # the flow network, colored by flow (mL/min)
+            builder.add_model(kind[1], path, scalars=mrml.FLOW_ARRAY)
         else:
             adders[kind[0]](kind[1], path)
     sh = slicer.vtkMRMLSubjectHierarchyNode.ResolveSubjectHierarchy(scene)
@@ -999,8 +1003,16 @@ def addResultFilesToScene(scene, files, resultsDir: pathlib.Path, folderName: st
         sh.GetItemChildren(sh.GetSceneItemID(), ids, True)
         return {ids.GetId(i) for i in range(ids.GetNumberOfIds())}
 
+    if not builder.items:
+        return []   # nothing new (an Update whose files the scene's nodes re-read): no empty folder either
     itemsBefore = items()
     nodesBefore = {scene.GetNthNode(i).GetID() for i in range(scene.GetNumberOfNodes())}
+    existing = _folderItem(sh, sh.GetSceneItemID(), folderName)
+    # curves are written anew for each run (one file per curve): an Update replaces the ones this folder holds
+    oldCurves = ([scene.GetNthNode(i) for i in range(scene.GetNumberOfNodes())
+                  if scene.GetNthNode(i).IsA("vtkMRMLMarkupsCurveNode")
+                  and scene.GetNthNode(i).GetAttribute(createdByRun) == folderName]
+                 if any(item.kind == "curves" for item in builder.items) else [])
     try:
         builder.build(resultsDir / "scene", scene=scene)
         added = [scene.GetNthNode(i) for i in range(scene.GetNumberOfNodes())]
@@ -1015,7 +1027,6 @@ def addResultFilesToScene(scene, files, resultsDir: pathlib.Path, folderName: st
             node.SetAttribute(createdByRun, folderName)
             if harden and node.IsA("vtkMRMLVolumeNode") and node.GetParentTransformNode() is not None:
                 node.HardenTransform()
-        return added
     except Exception:
         for i in reversed(range(scene.GetNumberOfNodes())):   # nodes first (their items go with them)
             node = scene.GetNthNode(i)
@@ -1024,6 +1035,55 @@ def addResultFilesToScene(scene, files, resultsDir: pathlib.Path, folderName: st
         for item in sorted(items() - itemsBefore, reverse=True):   # then the run's (now empty) folders
             sh.RemoveItem(item, False, False)
         raise
+    for curve in oldCurves:
+        _removeWithItsNodes(scene, curve)
+    if existing:   # a later run in the same folder (Update): its items join the folder the user already has
+        newRoot = next(item for item in sorted(items() - itemsBefore)
+                       if sh.GetItemParent(item) == sh.GetSceneItemID() and sh.GetItemName(item) == folderName)
+        _mergeFolder(sh, newRoot, existing)
+    return added
+
+
+def _folderItem(sh, parent: int, name: str) -> int:
+    """The subject-hierarchy folder *name* directly under *parent* that holds no data node (0 when none)."""
+    ids = vtk.vtkIdList()
+    sh.GetItemChildren(parent, ids, False)
+    for i in range(ids.GetNumberOfIds()):
+        item = ids.GetId(i)
+        if sh.GetItemName(item) == name and sh.GetItemDataNode(item) is None:
+            return item
+    return 0
+
+
+def _mergeFolder(sh, source: int, target: int) -> None:
+    """Move the children of folder *source* into folder *target* (sub-folders of the same name merged), then
+    remove *source*; folders left empty (the curves an Update replaced) go too."""
+    ids = vtk.vtkIdList()
+    sh.GetItemChildren(source, ids, False)
+    for item in [ids.GetId(i) for i in range(ids.GetNumberOfIds())]:
+        same = _folderItem(sh, target, sh.GetItemName(item)) if sh.GetItemDataNode(item) is None else 0
+        if same:
+            _mergeFolder(sh, item, same)
+        else:
+            sh.SetItemParent(item, target)
+    sh.RemoveItem(source, False, False)
+    children = vtk.vtkIdList()
+    sh.GetItemChildren(target, children, False)
+    for item in [children.GetId(i) for i in range(children.GetNumberOfIds())]:
+        inner = vtk.vtkIdList()
+        sh.GetItemChildren(item, inner, True)
+        if sh.GetItemDataNode(item) is None and inner.GetNumberOfIds() == 0:
+            sh.RemoveItem(item, False, False)
+
+
+def _removeWithItsNodes(scene, node) -> None:
+    """Remove *node* with its display and storage nodes."""
+    attached = [node.GetNthDisplayNode(i) for i in range(node.GetNumberOfDisplayNodes())]
+    attached += [node.GetStorageNode()] if node.GetStorageNode() is not None else []
+    scene.RemoveNode(node)
+    for other in attached:
+        if other is not None and other.GetScene() is scene:
+            scene.RemoveNode(other)
 
 
 #
@@ -1051,6 +1111,8 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
         self.test_the_phantom_becomes_a_named_colored_segmentation_close_to_the_truth()
         self.setUp()
         self.test_an_edited_segment_recomputes_only_the_stages_after_it()
+        self.setUp()
+        self.test_the_results_come_back_after_saving_the_scene_as_mrb()
 
     # ---- helpers
 
@@ -1139,9 +1201,11 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
 
     def test_an_edited_segment_recomputes_only_the_stages_after_it(self):
         """The review loop: after the user thins the skull in the Segment Editor, Update must rerun the surfaces
-        only (not the compartments), and the skull surface the user sees must change."""
+        (with the tetrahedral mesh) and the biometrics only, not the compartments; the skull surface and the
+        skull volume the user sees must change; a second Update without an edit must reuse everything."""
         import numpy as np
         from scipy import ndimage
+        from BrainMeshLib.tables import read_table_tsv
         self.delayDisplay("Update after editing the skull")
         _folder, volumes = self._phantom()
         logic = BrainMeshModuleLogic()
@@ -1154,6 +1218,11 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
         skullModel = next(m for m in slicer.util.getNodesByClass("vtkMRMLModelNode") if m.GetName() == "skull")
         pointsBefore = skullModel.GetPolyData().GetNumberOfPoints()
 
+        def skullMl():
+            rows = read_table_tsv(outDir / "biometrics.tsv").rows()
+            return next(float(r["value"]) for r in rows if r["structure"] == "skull" and r["quantity"] == "volume")
+        mlBefore = skullMl()
+
         segmentation = p.outputSegmentation
         segmentId = segmentation.GetSegmentation().GetSegmentIdBySegmentName("skull")
         skull = slicer.util.arrayFromSegmentBinaryLabelmap(segmentation, segmentId, volumes["T1"])
@@ -1161,11 +1230,43 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
         slicer.util.updateSegmentBinaryLabelmapFromArray(thinner, segmentation, segmentId, volumes["T1"])
 
         logic.update(p)
-        self.assertEqual([stage for stage, _seconds in logic.stageLog], ["surfaces"],
-                         f"Update ran {logic.stageLog}, not only the surfaces")
+        self.assertEqual([stage for stage, _seconds in logic.stageLog], ["surfaces", "biometrics"],
+                         f"Update ran {logic.stageLog}, not only the surfaces and the biometrics")
         self.assertEqual((outDir / "labels.nii.gz").read_bytes(), labelsBefore,
                          "Update overwrote the computed compartments instead of keeping the edit apart")
         self.assertNotEqual(skullFile.read_bytes(), skullBefore, "the skull surface did not change after the edit")
         self.assertNotEqual(skullModel.GetPolyData().GetNumberOfPoints(), pointsBefore,
                             "the skull model in the scene still shows the surface from before the edit")
+        self.assertLess(skullMl(), mlBefore, "the skull volume in biometrics.tsv did not shrink with the edit")
+        logic.update(p)
+        self.assertEqual(logic.stageLog, [], f"a second Update without an edit ran {logic.stageLog}")
+        self.delayDisplay("Test passed")
+
+    def test_the_results_come_back_after_saving_the_scene_as_mrb(self):
+        """The user saves the scene with the run as a .mrb and opens it later: every result node (segmentation,
+        models, tables, transform and moved volume) must come back with its data."""
+        from BrainMeshLib import mrml
+        self.delayDisplay("Save as .mrb and reopen")
+        _folder, volumes = self._phantom()
+        logic = BrainMeshModuleLogic()
+        outDir = pathlib.Path(tempfile.mkdtemp(prefix="BrainMeshSelfTest-"))
+        p = self._parameters(logic, volumes, outDir)
+        logic.process(p, ["registration", "compartments"])
+
+        def summary():
+            found = {}
+            for className in ("vtkMRMLSegmentationNode", "vtkMRMLModelNode", "vtkMRMLTableNode",
+                              "vtkMRMLLinearTransformNode", "vtkMRMLScalarVolumeNode"):
+                for node in slicer.util.getNodesByClass(className):
+                    if node.GetClassName() == className:
+                        found[(className, node.GetName())] = node.IsA("vtkMRMLStorableNode") and (
+                            node.GetImageData() is not None if node.IsA("vtkMRMLVolumeNode") else True)
+            return found
+        before = summary()
+        bundle = mrml.save_mrb(slicer.mrmlScene, outDir / "review.mrb")
+        slicer.mrmlScene.Clear()
+        slicer.util.loadScene(str(bundle))
+        after = summary()
+        self.assertEqual(sorted(set(before) - set(after)), [], "nodes missing after reopening the .mrb")
+        self.assertTrue(all(after[k] for k in before), "a reopened volume holds no image")
         self.delayDisplay("Test passed")

@@ -37,7 +37,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 #: what the compiled BrainMeshModuleLogic needs from its module file besides slicer-core
 BRAINMESH_NAMES = ["BrainMeshModuleLogic", "volumesToRegister", "addResultFilesToScene", "resultFiles",
-                   "resultKind", "_modality", "rereadChangedFiles", "corePythonPath", "BackgroundRun"]
+                   "resultKind", "_modality", "rereadChangedFiles", "corePythonPath", "BackgroundRun", "_folderItem",
+                   "_mergeFolder", "_removeWithItsNodes"]
 #: the same for VesselModuleLogic (it imports its helpers from BrainMeshModule)
 VESSEL_NAMES = ["VesselModuleLogic"]
 #: the phantom the Logic tests run on (mm): the coarsest the phantom allows, to stay within the test budget

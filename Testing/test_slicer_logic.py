@@ -323,6 +323,11 @@ def test_the_hex_mesh_and_the_flow_reach_the_scene(vessels):
     column = next(i for i in range(flow.GetNumberOfColumns()) if flow.GetColumnName(i) == "flow_ml_min")
     values = [float(flow.GetCellText(r, column)) for r in range(flow.GetNumberOfRows())]
     assert any(v != 0 for v in values), "the flow table holds no flow"
+    network = models.get("centerlines_flow")
+    assert network is not None, f"no flow network model (models: {sorted(models)})"
+    display = network.GetDisplayNode()
+    assert display.GetScalarVisibility() and display.GetActiveScalarName() == "Flow_mL_min", \
+        "the flow network model is not colored by its flow"
 
 
 def test_every_vessel_result_is_in_the_runs_one_folder(vessels):

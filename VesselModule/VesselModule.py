@@ -331,7 +331,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
             elif stage == "flow":
                 results[stage] = vessel_pipeline.run_flow(centerlines, outDir, progress=sub)
             self.stageLog.append((stage, time.perf_counter() - started))
-        self._addResultsToScene(parameters, results, outDir)
+        self.addResultsToScene(parameters, results, outDir)
         return results
 
     def update(self, parameters, progressCallback=None) -> dict:
@@ -395,10 +395,10 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         self.cacheLog = list(cache.log)
         progress(1.0, ("recomputed " + ", ".join(s for s, _t in self.stageLog)) if self.stageLog
                  else "nothing changed: every result reused")
-        self._addResultsToScene(parameters, results, outDir)
+        self.addResultsToScene(parameters, results, outDir)
         return results
 
-    def _addResultsToScene(self, parameters, results: dict, outDir: pathlib.Path) -> list:
+    def addResultsToScene(self, parameters, results: dict, outDir: pathlib.Path) -> list:
         """Hand the files the stages wrote to the MRML adapter (BrainMeshModule's helper); returns the new nodes."""
         from BrainMeshModule import addResultFilesToScene, rereadChangedFiles, resultFiles
         files = sorted({p for r in results.values() for p in resultFiles(r)})
@@ -437,6 +437,8 @@ class VesselModuleTest(ScriptedLoadableModuleTest):
         self.test_cancel_leaves_the_scene_as_it_was()
         self.setUp()
         self.test_the_phantom_vessels_become_curves_on_the_true_centerlines_with_their_radius()
+        self.setUp()
+        self.test_an_erased_branch_recomputes_the_centerlines_hexmesh_and_flow_only()
 
     def _phantom(self):
         from BrainMeshLib.phantom import write_phantom
@@ -511,4 +513,42 @@ class VesselModuleTest(ScriptedLoadableModuleTest):
         self.assertGreater(big.sum(), 0, "no centerline point lies in a vessel of one voxel radius or more")
         error = float(np.median(np.abs(np.asarray(radii)[big] - truthRadii[nearest][big]) / truthRadii[nearest][big]))
         self.assertLessEqual(error, 0.25, f"the centerline radius is {100 * error:.0f} % off the truth (median)")
+        self.delayDisplay("Test passed")
+
+    def test_an_erased_branch_recomputes_the_centerlines_hexmesh_and_flow_only(self):
+        """The review loop for vessels: after the user erases part of the arteries in the Segment Editor, Update
+        must redo the centerlines, the hex mesh and the flow (nothing else), the artery tree must get shorter,
+        and the curves in the scene must be the new ones, once."""
+        import numpy as np
+        from BrainMeshLib.tables import read_table_tsv
+        self.delayDisplay("Update after erasing arteries")
+        _folder, volumes = self._phantom()
+        logic = VesselModuleLogic()
+        p = logic.getParameterNode()
+        p.mraVolume, p.mrvVolume, p.referenceVolume = volumes["MRA"], volumes["MRV"], volumes["T1"]
+        outDir = pathlib.Path(tempfile.mkdtemp(prefix="VesselSelfTest-"))
+        p.outputDirectory = outDir
+        logic.process(p, ["vessels", "hexmesh", "flow"])
+
+        def arteryLength():
+            return sum(float(r["length_mm"]) for r in read_table_tsv(outDir / "branches.tsv").rows()
+                       if r["system"] == "artery")
+        lengthBefore = arteryLength()
+        flowBefore = (outDir / "flow.tsv").read_bytes()
+        segmentation = p.vesselSegmentation
+        segmentId = segmentation.GetSegmentation().GetSegmentIdBySegmentName("arteries")
+        arteries = slicer.util.arrayFromSegmentBinaryLabelmap(segmentation, segmentId, volumes["T1"])
+        k = np.nonzero(arteries.any(axis=(1, 2)))[0]
+        erased = arteries.copy()
+        erased[k.min() + (k.max() - k.min()) * 3 // 4:] = 0   # the upper quarter of the artery tree
+        slicer.util.updateSegmentBinaryLabelmapFromArray(erased, segmentation, segmentId, volumes["T1"])
+
+        logic.update(p)
+        self.assertEqual([stage for stage, _seconds in logic.stageLog], ["vessels", "hexmesh", "flow"],
+                         f"Update ran {logic.stageLog}")
+        self.assertLess(arteryLength(), lengthBefore, "the arteries did not get shorter after erasing a part")
+        self.assertNotEqual((outDir / "flow.tsv").read_bytes(), flowBefore, "the flow was not recomputed")
+        branches = read_table_tsv(outDir / "branches.tsv").rows()
+        self.assertEqual(len(slicer.util.getNodesByClass("vtkMRMLMarkupsCurveNode")), len(branches),
+                         "the scene does not show one curve per new branch")
         self.delayDisplay("Test passed")
