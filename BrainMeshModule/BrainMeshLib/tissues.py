@@ -7,6 +7,8 @@ field, makes a voxel's prior depend on its neighbours' posteriors, which removes
 pepper that noise leaves. Partial volume: voxels whose intensity lies between two classes get
 posteriors shared between them; the hard label is the larger one, so a mixed voxel goes to
 the tissue that fills most of it (Zhang et al. 2001). Deep grey nuclei are grey matter.
+With a T2, grey and white matter are split again on both channels (:func:`refine_grey_white`):
+their T2 contrast is about three times their T1 contrast.
 
 References
 ----------
