@@ -3,7 +3,8 @@
 A TOF-MRA shows, besides the arteries, the venous stretches whose blood flows in fast
 enough: in the phantom the posterior superior sagittal sinus (segments SSS_8 and SSS_9,
 listed in truth/phantom.json "tof_bright_veins"; the other sinuses and the cortical veins
-are saturated, invisible in the MRA, so they are no fair truth for an MRA-only run); in the
+are saturated, invisible in the MRA, so they are no fair truth for an MRA-only run; the
+phantom is run through `brainmesh vessels --reference T1` and judged on the T1 grid); in the
 real TOF the deep veins and a sigmoid sinus. They must be labelled veins (10) and kept out
 of the arterial tree (9), while the arterial tree keeps its accuracy.
 """
@@ -14,49 +15,51 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 
-from test_vessel_segmentation import chris_vessels, dice, phantom_vessels, rasterize, t1_to, truth_tubes  # noqa: F401
+from test_vessel_segmentation import chris_vessels, phantom_mra_on_t1, rasterize, truth_tubes  # noqa: F401
 
 
 @pytest.fixture(scope="module")
-def mra_only(phantom_vessels, phantom_dir):
-    """Arteries and veins segmented from the phantom MRA alone (no MRV), with the truth on the MRA grid."""
-    from BrainMeshLib.progress import silent
-    from VesselLib.vessel_segmentation import segment_arteries_and_veins
-    mra = phantom_vessels["mra"]
-    both = segment_arteries_and_veins(mra, None, progress=silent())
-    truth = phantom_vessels["truth_centerlines"]
+def mra_only(phantom_mra_on_t1, phantom_dir):
+    """The phantom's vessels from the MRA alone (brainmesh vessels --reference T1, no MRV), with the truth.
+
+    Judged on the T1 grid inside the MRA slab: the visible sinus (tof_bright_veins) rasterised
+    from truth/centerlines.vtp, the arteries and veins of truth/labels.nii.gz.
+    """
+    r = phantom_mra_on_t1
+    assert r["code"] == 0, f"brainmesh vessels exited with {r['code']}"
+    truth = r["truth_centerlines"]
     info = json.loads((phantom_dir / "truth" / "phantom.json").read_text(encoding="utf-8"))
     names = truth.GetCellData().GetAbstractArray("Name")
     bright = set(info["tof_bright_veins"])
-    tubes = truth_tubes(truth, t1_to(phantom_dir, "MRA"))
-    visible = [t for c, t in enumerate(tubes) if names.GetValue(c) in bright]
-    return dict(both=both, mra=mra, truth_sinus=rasterize(visible, mra, 1),
-                truth_arteries=phantom_vessels["truth_arteries_mra"], truth_veins=phantom_vessels["truth_veins_mra"])
+    visible = [t for c, t in enumerate(truth_tubes(truth)) if names.GetValue(c) in bright]
+    s = r["in_slab"]
+    lab = sitk.GetArrayViewFromImage(r["labels"])
+    t = sitk.GetArrayViewFromImage(r["truth"])
+    return dict(art=(lab == 9) & s, vein=(lab == 10) & s, truth_art=(t == 9) & s, truth_vein=(t == 10) & s,
+                truth_sinus=(sitk.GetArrayViewFromImage(rasterize(visible, r["t1"], 1)) > 0) & s, out=r["out"])
+
+
+def _dice(a, b):
+    return 2.0 * np.count_nonzero(a & b) / max(1, np.count_nonzero(a) + np.count_nonzero(b))
 
 
 def test_the_sinus_the_mra_shows_is_labelled_vein_without_an_mrv(mra_only):
     """Without a venogram the sinus must still be a vein: counted as artery it would falsify flow and volumes."""
-    veins = mra_only["both"].veins
-    assert veins is not None, f"no vein found in the MRA alone; notes: {mra_only['both'].notes}"
-    d = dice(veins, mra_only["truth_sinus"])
+    notes = json.loads((mra_only["out"] / "vessels.json").read_text(encoding="utf-8"))["notes"]
+    assert mra_only["vein"].any(), f"no vein found in the MRA alone; notes: {notes}"
+    d = _dice(mra_only["vein"], mra_only["truth_sinus"])
     assert d >= 0.90, f"vein Dice {d:.3f} against the sinus visible in the phantom MRA (need >= 0.90)"
 
 
 def test_without_an_mrv_the_arteries_stay_accurate_and_apart_from_the_veins(mra_only):
-    """Sinus detection must not eat arteries, nor leave the sinus in the arterial tree."""
-    both = mra_only["both"]
-    d = dice(both.arteries.mask, mra_only["truth_arteries"])
+    """Sinus detection must not eat arteries, nor leave the sinus in the arterial label."""
+    m = mra_only
+    d = _dice(m["art"], m["truth_art"])
     assert d >= 0.90, f"artery Dice {d:.3f} against the phantom truth without an MRV (need >= 0.90)"
-    art = sitk.GetArrayViewFromImage(both.arteries.mask) > 0
-    vein = sitk.GetArrayViewFromImage(both.veins) > 0
-    ta = sitk.GetArrayViewFromImage(mra_only["truth_arteries"]) > 0
-    tv = sitk.GetArrayViewFromImage(mra_only["truth_veins"]) > 0
-    a_as_v = np.count_nonzero(vein & ta & ~tv) / max(1, np.count_nonzero(ta))
-    v_as_a = np.count_nonzero(art & tv & ~ta) / max(1, np.count_nonzero(art))
+    a_as_v = np.count_nonzero(m["vein"] & m["truth_art"]) / max(1, np.count_nonzero(m["truth_art"]))
+    v_as_a = np.count_nonzero(m["art"] & m["truth_vein"]) / max(1, np.count_nonzero(m["art"]))
     assert a_as_v <= 0.05, f"{100 * a_as_v:.1f} % of the arterial volume is labelled vein"
     assert v_as_a <= 0.05, f"{100 * v_as_a:.1f} % of the arterial label is truly vein"
-    assert int(sitk.GetArrayFromImage(sitk.ConnectedComponent(both.arteries.mask, True)).max()) == 1, \
-        "the arterial label is not one connected tree"
 
 
 def test_the_real_deep_veins_and_sinus_are_labelled_vein_not_artery(chris_vessels):

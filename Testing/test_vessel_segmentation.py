@@ -113,6 +113,39 @@ def chris_vessels(tmp_path_factory):
     return result
 
 
+@pytest.fixture(scope="session")
+def phantom_mra_on_t1(phantom_dir, tmp_path_factory):
+    """`brainmesh vessels --mra MRA.nii.gz --reference T1.nii.gz` on the phantom, no MRV, once per session.
+
+    The output frame is the T1's: labels on the T1 grid, centerlines in T1 millimetres. The
+    truth there is truth/labels.nii.gz, judged inside the MRA slab (the MRA images nothing
+    outside it), and truth/centerlines.vtp (drawn in the T1 frame).
+    """
+    if "mra_on_t1" in _CACHE:
+        return _CACHE["mra_on_t1"]
+    from BrainMeshLib.cli import main
+    out = tmp_path_factory.mktemp("phantom_mra_on_t1") / "out"
+    code = main(["vessels", "--mra", str(phantom_dir / "MRA.nii.gz"), "--reference", str(phantom_dir / "T1.nii.gz"),
+                 "--out", str(out), "--quiet"])
+    t1 = sitk.ReadImage(str(phantom_dir / "T1.nii.gz"))
+    truth = sitk.ReadImage(str(phantom_dir / "truth" / "labels.nii.gz"))
+    mra = sitk.ReadImage(str(phantom_dir / "MRA.nii.gz"))
+    m = t1_to(phantom_dir, "MRA")
+    shape = sitk.GetArrayViewFromImage(t1).shape
+    idx = np.indices(shape).reshape(3, -1).T[:, ::-1].astype(float)
+    pts = np.array(t1.GetOrigin()) + (idx * np.array(t1.GetSpacing())) @ np.array(t1.GetDirection()).reshape(3, 3).T
+    q = pts @ m[:3, :3].T + m[:3, 3]                                   # T1 voxel centres in the MRA frame
+    assert np.allclose(np.array(mra.GetDirection()), np.eye(3).ravel()), "the phantom MRA is expected axis-aligned"
+    ci = (q - np.array(mra.GetOrigin())) / np.array(mra.GetSpacing())
+    in_slab = np.all((ci >= 0) & (ci <= np.array(mra.GetSize()) - 1), axis=1).reshape(shape)
+    from BrainMeshLib.vtkio import read_mesh
+    result = dict(code=code, out=out, t1=t1, truth=truth, mra=mra, in_slab=in_slab,
+                  truth_centerlines=read_mesh(phantom_dir / "truth" / "centerlines.vtp"),
+                  labels=sitk.ReadImage(str(out / "vessel_labels.nii.gz")) if code == 0 else None)
+    _CACHE["mra_on_t1"] = result
+    return result
+
+
 # ---------------------------------------------------------------- phantom
 
 def test_the_arteries_overlap_the_true_arteries(phantom_vessels):
@@ -150,6 +183,37 @@ def test_the_arterial_label_is_one_connected_tree(phantom_vessels):
     assert n == 1, f"the arterial label has {n} separate pieces"
     for d in seg.dropped:
         assert d.reason, "a dropped piece carries no reason"
+
+
+def test_the_cli_writes_the_vessels_on_the_reference_grid(phantom_mra_on_t1):
+    """With --reference T1 the vessels must land on the head model's grid and frame, not the MRA's.
+
+    Labels: the T1 grid exactly, arteries against the truth labels inside the MRA slab.
+    Centerlines: in T1 millimetres, on the true centerlines (drawn in the T1 frame).
+    """
+    from scipy.spatial import cKDTree
+    from BrainMeshLib.vtkio import read_mesh
+    r = phantom_mra_on_t1
+    assert r["code"] == 0, f"brainmesh vessels --reference exited with {r['code']}"
+    lab, t1 = r["labels"], r["t1"]
+    assert lab.GetSize() == t1.GetSize() and np.allclose(lab.GetOrigin(), t1.GetOrigin()) \
+        and np.allclose(lab.GetSpacing(), t1.GetSpacing()) and np.allclose(lab.GetDirection(), t1.GetDirection()), \
+        f"vessel labels on grid {lab.GetSize()} {lab.GetSpacing()}, not the T1's {t1.GetSize()} {t1.GetSpacing()}"
+    ours = sitk.GetArrayViewFromImage(lab) == 9
+    truth = sitk.GetArrayViewFromImage(r["truth"]) == 9
+    s = r["in_slab"]
+    d = 2.0 * np.count_nonzero(ours & truth & s) / max(1, np.count_nonzero(ours & s) + np.count_nonzero(truth & s))
+    assert d >= 0.90, f"artery Dice {d:.3f} on the T1 grid inside the MRA slab (need >= 0.90)"
+    cl = read_mesh(r["out"] / "centerlines.vtp")
+    pts = numpy_support.vtk_to_numpy(cl.GetPoints().GetData()).astype(float)
+    typ = numpy_support.vtk_to_numpy(cl.GetCellData().GetArray("Type"))
+    ids = [cl.GetCell(c).GetPointIds() for c in range(cl.GetNumberOfCells()) if typ[c] == 0]
+    art = pts[sorted({i.GetId(k) for i in ids for k in range(i.GetNumberOfIds())})]
+    tp = np.concatenate([p for p, rr, t in truth_tubes(r["truth_centerlines"]) if t == 0])
+    dist = float(np.mean(cKDTree(tp).query(art)[0]))
+    voxel = min(r["mra"].GetSpacing())
+    assert dist <= 0.5 * voxel, (f"arterial centerlines {dist:.2f} mm from the truth in the T1 frame "
+                                 f"(need <= half an MRA voxel, {0.5 * voxel:.2f} mm): not mapped into the reference frame")
 
 
 # ---------------------------------------------------------------- real TOF

@@ -2,6 +2,7 @@
 
 Usage: .venv/bin/python benchmarks/vessels.py [--mra PATH] [--phantom DIR] [--skip-run]
 Prints one JSON document. Targets: whole vessel stage <= 180 s and <= 8 GB on 2 cores.
+Also times the review loop (run_vessels_from_labels on the labels the run wrote).
 """
 
 import argparse
@@ -41,9 +42,14 @@ def run_stage(mra, out):
     stages = {}
     for (t0, s0, _), (t1, _, _) in zip(marks[:-1], marks[1:]):
         stages[s0] = stages.get(s0, 0.0) + (t1 - t0)
+    # the review loop (Slicer "Update"): everything downstream of the written labels again
+    from VesselLib.pipeline import run_vessels_from_labels
+    review, dt_review = timed(run_vessels_from_labels, res["paths"]["labels"], Path(out) / "review")
     return {"seconds": round(dt, 1), "peak_rss_gb": round(_peak_gb(), 2),
             "per_stage_seconds": {k: round(v, 1) for k, v in stages.items()},
-            "branches": len(res["rows"]), "volumes_ml": res["summary"]["volumes_ml"]}
+            "branches": len(res["rows"]), "volumes_ml": res["summary"]["volumes_ml"],
+            "sinus_notes": [n for n in res["summary"]["notes"] if n.startswith("sinus kept")],
+            "review_from_labels_seconds": round(dt_review, 1), "review_branches": len(review["rows"])}
 
 
 def vesselness_side_by_side(mra_path, truth_mask=None):
