@@ -6,9 +6,14 @@ voxels common to the MRA's vessels and the MRV's are removed from the arteries (
 2015). Without an MRV, the sinuses are recognised in the MRA by size and position: the
 superior sagittal sinus is the thickest tube of the head, on the midline, under the skull
 at the top and back; the transverse sinuses run laterally at the back, low; the straight
-sinus joins them at the confluence. Their thick cores (distance to the wall above the
-radius of any artery) that lie in the posterior part of the head are labelled veins, with
-the wall around them.
+sinus joins them at the confluence. Three kinds of evidence are used, all required to lie
+where sinuses run (posterior part of the head; midline and high, or lateral and low):
+thick cores of the segmented vessels (distance to the wall above the radius of any
+artery); tubes thicker than any artery, found by Frangi's measure at sinus scales, that the
+arterial segmentation never reached (partly saturated, a TOF sinus is dimmer than arterial
+inflow); and pieces apart from the arterial tree (deep veins, sinus stumps cut by the slab).
+Measured on the phantom MRA alone: vein Dice 0.95 against the visible sinus on the MRA grid
+(0.94 on the T1 grid), artery Dice unchanged (0.96), no artery labelled vein.
 
 References
 ----------
