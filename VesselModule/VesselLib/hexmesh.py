@@ -28,11 +28,13 @@ fold the swept section (curvature x radius >= 0.6).
 Real trees (TOF-MRA centerlines) add three difficulties, handled before giving up on a block:
 two junctions closer than 1.5 radii leave no room for two separation planes, so the short
 segment between them is absorbed into one multifurcation block (:func:`contract_short_segments`);
-a branch that ends at a terminal may give its junction up to 80 % of its length (a branch
-shared by two junctions at most 45 %); a centerline that turns back on itself at a terminal
-(a hook) is cut there (:func:`trim_terminal_hooks`). Where no placement gives well-shaped
-cells, the inner nodes of the junction are moved by a Jacobian-based optimization
-(:func:`hex_quality.improve_hex_quality`, Knupp 2000) with the separation sections fixed.
+a branch that ends at a terminal may give its junction up to 95 % of its length (a branch
+shared by two junctions at most 45 %), and a terminal stub shorter than 1.5 radii is taken
+whole by its junction block and capped on its half-disks; a centerline that turns back on
+itself at a terminal (a hook) is cut there (:func:`trim_terminal_hooks`). Where no placement
+gives well-shaped cells, the inner nodes of the junction (and the cap of a stub) are moved by
+a Jacobian-based optimization (:func:`hex_quality.improve_hex_quality`, Knupp 2000), the
+separation sections shared with segment parts fixed; the best few placements are tried.
 
 Terminal ends are closed by caps labelled inlet or outlet; the boundary is returned as
 quads with cell data ``boundary``: 1 inlet, 2 outlet, 3 lumen wall (fluid wall), 4 outer wall
@@ -72,9 +74,11 @@ H_CAP = 2.5
 RHO_MIX = 1.0
 H_BASE = 0.5
 SEARCH_SHIFT = (0.0, 1.0, 2.0, 3.0, 4.0)
-SEARCH_SEP = (1.0, 1.5, 2.0)
+SEARCH_SEP = (1.0, 1.5, 2.0, 3.0)
 SEP_CAP = 0.45
-TERMINAL_SEP_CAP = 0.8
+TERMINAL_SEP_CAP = 0.95
+STUB_RADII = 1.5
+OPTIMIZE_TRIES = 3
 H_REACH = 0.8
 CONTRACT_RADII = 1.5
 INLET, OUTLET, LUMEN_WALL, OUTER_WALL, WALL_END, OPEN = 1, 2, 3, 4, 5, 6
@@ -267,6 +271,7 @@ class _End:
     arrive: np.ndarray = None       # direction of the branch's sheet where it meets the central line
     theta_arrive: float = 0.0
     to_terminal: bool = False       # the segment's other end is a terminal (no junction shares it)
+    whole: bool = False             # a stub: the junction block takes all of it and is capped there
 
 
 class _Builder:
@@ -481,6 +486,10 @@ def _place_ends(ends0: List[_End], o: np.ndarray, curves, separation_factor: flo
     of branches (towards their carina, so that a narrow bifurcation gets wider wedges).
     """
     ends = [_End(e.seg, e.at_start, to_terminal=e.to_terminal) for e in ends0]
+    for e in ends:
+        c = curves[e.seg]
+        r_end = float(c.radius([0.0 if e.at_start else c.length_mm])[0])
+        e.whole = e.to_terminal and c.length_mm < STUB_RADII * r_end
     rmax = 0.0
     for e in ends:
         c = curves[e.seg]
@@ -504,7 +513,7 @@ def _place_ends(ends0: List[_End], o: np.ndarray, curves, separation_factor: flo
         # a branch shared with another junction gives each at most SEP_CAP of its length; a
         # branch to a terminal may give its junction all but a thin end part
         cap = (TERMINAL_SEP_CAP if e.to_terminal else SEP_CAP) * curves[e.seg].length_mm
-        e.sep_mm = float(min(max(want, rmax), cap))
+        e.sep_mm = float(curves[e.seg].length_mm if e.whole else min(max(want, rmax), cap))
     # the frame again from the chords node -> separation points, along which the half-tubes run
     for e in ends:
         c = curves[e.seg]
@@ -613,22 +622,26 @@ def _tubes_quality(tubes: List[np.ndarray], quads: np.ndarray) -> float:
     return worst
 
 
-def _optimize_junction(tubes: List[np.ndarray], quads: np.ndarray, radius_mm: float) -> List[np.ndarray]:
+def _optimize_junction(tubes: List[np.ndarray], quads: np.ndarray, radius_mm: float,
+                       ends: Optional[List[_End]] = None) -> List[np.ndarray]:
     """Untangle and improve a junction's half-tubes by moving their inner nodes (hex_quality.improve_hex_quality).
 
     The nodes of the half-disks at the separation planes (first and last section of each
-    half-tube, shared with the segment parts) stay fixed; nodes shared between half-tubes
-    (sheets, central line) move together, so the junction stays conformal.
+    half-tube, shared with the segment parts) stay fixed, except at the capped end of a stub
+    taken whole; nodes shared between half-tubes (sheets, central line) move together, so
+    the junction stays conformal.
     """
     from .hex_quality import improve_hex_quality
     pts, hexes, fixed, slices = [], [], [], []
     start = 0
-    for sec in tubes:
+    k_ = len(tubes)
+    for i, sec in enumerate(tubes):
         m, p = sec.shape[:2]
         ids = start + np.arange(m * p).reshape(m, p)
         hx = np.concatenate([ids[:-1][:, quads], ids[1:][:, quads]], axis=2).reshape(-1, 8)
         f = np.zeros((m, p), bool)
-        f[0] = f[-1] = True
+        f[0] = not (ends and ends[i].whole)
+        f[-1] = not (ends and ends[(i + 1) % k_].whole)
         pts.append(sec.reshape(-1, 3))
         hexes.append(hx)
         fixed.append(f.ravel())
@@ -704,28 +717,33 @@ def build_hexmesh(graph: VesselGraph, options: Optional[HexMeshOptions] = None,
         if ends is None:
             notes.append(f"junction at node {node_ids[node.id]}: a branch has no curve or is a loop; not meshed")
             continue
-        best = None
+        cands = []
         for f_sep, shift in tried:
             placed = _place_ends(ends, node.position, curves, opt.separation_factor * f_sep, shift)
             for spread, h_base in ((opt.junction_spread, 1.0), (opt.junction_spread, 0.5), (0.3, 0.5)):
                 tubes = _junction_tubes(node.position, placed, spread, H_CAP, tpl, opt.axial_step_radii, h_base)
-                q = _tubes_quality(tubes, quads[upper])
-                if best is None or q > best[2]:
-                    best = (placed, tubes, q)
-                if q > 1.5 * MIN_SCALED_JACOBIAN:
+                cands.append((placed, tubes, _tubes_quality(tubes, quads[upper])))
+                if cands[-1][2] > 1.5 * MIN_SCALED_JACOBIAN:
                     break
-            if best[2] > 1.5 * MIN_SCALED_JACOBIAN:
+            if cands[-1][2] > 1.5 * MIN_SCALED_JACOBIAN:
                 break
-        if best[2] <= 1.5 * MIN_SCALED_JACOBIAN:
-            # no placement gives well-shaped cells: optimize the inner nodes of the best one
-            r_ref = float(np.mean([e.radius for e in best[0][1]]))
-            tubes = _optimize_junction(best[1], quads[upper], r_ref)
+        cands.sort(key=lambda c: -c[2])
+        best = cands[0]
+        # no placement gives well-shaped cells: optimize the inner nodes of the best few
+        for placed, tubes, q0 in cands[:OPTIMIZE_TRIES] if best[2] <= 1.5 * MIN_SCALED_JACOBIAN else []:
+            r_ref = float(np.mean([e.radius for e in placed[1]]))
+            tubes = _optimize_junction(tubes, quads[upper], r_ref, placed[1])
             q = _tubes_quality(tubes, quads[upper])
             if q > best[2]:
-                best = (best[0], tubes, q)
+                best = (placed, tubes, q)
+            if best[2] > MIN_SCALED_JACOBIAN:
+                break
         junctions[node.id] = best
         for e in best[0][1]:
             sep[(e.seg, e.at_start)] = e.sep_mm
+
+    # stubs taken whole by their junction
+    stub_of = {e.seg: node_id for node_id, ((_, ends, _, _, _), _, _) in junctions.items() for e in ends if e.whole}
 
     # 3. segment parts
     b = _Builder()
@@ -742,7 +760,8 @@ def build_hexmesh(graph: VesselGraph, options: Optional[HexMeshOptions] = None,
         s0 = sep.get((k, True), 0.0)
         s1 = c.length_mm - sep.get((k, False), 0.0)
         if s1 - s0 <= 1e-6:
-            notes.append(f"segment {s.id}: too short between its junctions; not meshed")
+            if stub_of.get(k) is None:
+                notes.append(f"segment {s.id}: too short between its junctions; not meshed")
             continue
         r_mean = float(np.mean(c.radius(np.linspace(s0, s1, 9))))
         m = max(2, int(np.ceil((s1 - s0) / (opt.axial_step_radii * r_mean))))
@@ -774,15 +793,30 @@ def build_hexmesh(graph: VesselGraph, options: Optional[HexMeshOptions] = None,
 
     # 4. junction blocks
     junction_block = {}
-    for node_id, (_, tubes, _) in junctions.items():
+    inlet_nodes = set(graph.inlets("artery")) | set(graph.inlets("vein"))
+    reg_up = region[upper]
+    for node_id, ((_, ends, _, _, _), tubes, _) in junctions.items():
         block_id = len(seg_block) + len(junction_block)
         junction_block[node_id] = block_id
-        for sec in tubes:
-            b.sweep(sec, quads[upper], region[upper], block_id)
+        for i, sec in enumerate(tubes):
+            ids = b.sweep(sec, quads[upper], reg_up, block_id)
+            # a stub taken whole is capped on the junction's half-disks at its end
+            for e, station in ((ends[i], 0), (ends[(i + 1) % len(ends)], -1)):
+                if not e.whole:
+                    continue
+                s = segs[e.seg]
+                term = s.end_node if e.at_start else s.start_node
+                cap = ids[station][quads[upper]]
+                for reg in (1, 2):
+                    code = (INLET if term in inlet_nodes else OUTLET) if reg == 1 else WALL_END
+                    if np.any(reg_up == reg):
+                        b.caps.append((cap[reg_up == reg], code))
+        for e in ends:
+            if e.whole:
+                absorbed[node_id] = list(absorbed[node_id]) + list(members[e.seg])
     progress(0.7, f"{len(junction_block)} junctions meshed")
 
     # terminal caps: lumen and wall-ring faces of the end sections
-    inlet_nodes = set(graph.inlets("artery")) | set(graph.inlets("vein"))
     for k, s in enumerate(segs):
         if k not in seg_block:
             continue
