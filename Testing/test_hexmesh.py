@@ -201,6 +201,30 @@ def test_two_bifurcations_closer_than_their_radius_are_meshed_as_one_junction():
     assert abs(ratio - 1) <= 0.05, f"lumen {r.lumen_volume_mm3:.1f} vs tubes {r.tube_volume_mm3:.1f} mm^3"
 
 
+def test_a_stub_shorter_than_its_radius_is_meshed_and_capped_with_its_junction():
+    """Centerlines of real trees carry branches shorter than their radius; they must not leave holes in the mesh."""
+    a = [0, 0, 0.0]
+    stub_end = [0.8, 0.1, -0.3]                                           # 0.86 mm long, radius 1.0 mm
+    segs = [_straight([0, 0, -20], a, 1.5, 1.5), _straight(a, [12, 0, 12], 1.1, 1.0),
+            _straight(a, [-12, 0, 12], 1.1, 1.0), _straight(a, stub_end, 1.0, 1.0, 4)]
+    for i, sg in enumerate(segs):
+        sg["branch_id"] = i
+    g = VesselGraph.from_polydata(polydata_from_segments(segs))
+    r = build_hexmesh(g)
+    assert (r.segments_meshed, r.junctions_meshed) == (4, 1), \
+        f"coverage {r.segments_meshed}/4 segments, {r.junctions_meshed}/1 bifurcation: {r.notes}"
+    sj = vtk_to_numpy(r.grid.GetCellData().GetArray("ScaledJacobian"))
+    assert sj.min() > MIN_SCALED_JACOBIAN, f"worst scaled Jacobian {sj.min():.3f}"
+    assert _open_edges(_lumen_surface(r.grid)) == 0, "the lumen around the stub is not closed"
+    centers = vtk.vtkCellCenters()
+    centers.SetInputData(r.boundary)
+    centers.Update()
+    xyz = vtk_to_numpy(centers.GetOutput().GetPoints().GetData())
+    codes = vtk_to_numpy(r.boundary.GetCellData().GetArray("boundary"))
+    near_stub = np.linalg.norm(xyz[codes == OUTLET] - np.array(stub_end), axis=1) < 1.5
+    assert near_stub.any(), "no outlet face at the end of the stub"
+
+
 def test_the_quality_optimizer_untangles_a_block_without_moving_its_fixed_nodes():
     """The junction repair may move inner nodes only: nodes shared with neighbouring blocks keep the mesh conformal."""
     g = np.linspace(0.0, 2.0, 3)
