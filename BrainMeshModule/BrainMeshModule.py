@@ -1225,8 +1225,16 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
 
         segmentation = p.outputSegmentation
         segmentId = segmentation.GetSegmentation().GetSegmentIdBySegmentName("skull")
-        skull = slicer.util.arrayFromSegmentBinaryLabelmap(segmentation, segmentId, volumes["T1"])
-        thinner = ndimage.binary_erosion(skull > 0).astype(np.uint8)
+        skull = slicer.util.arrayFromSegmentBinaryLabelmap(segmentation, segmentId, volumes["T1"]) > 0
+        # thin the skull from outside over the top half of the head, where it is two voxels or more thick
+        # (a plain erosion of a skull two voxels thick would erase it)
+        import SimpleITK as sitk
+        outside = np.isin(sitk.GetArrayFromImage(sitk.ReadImage(str(outDir / "labels.nii.gz"))), (0, 1))
+        outer = skull & ndimage.binary_dilation(outside)
+        k = np.nonzero(skull.any(axis=(1, 2)))[0]
+        outer[:k.min() + (k.max() - k.min()) // 2] = False
+        thinner = (skull & ~(outer & ndimage.binary_dilation(skull & ~outer))).astype(np.uint8)
+        self.assertGreater(int(skull.sum() - thinner.sum()), 0, "the edit removes no skull voxel")
         slicer.util.updateSegmentBinaryLabelmapFromArray(thinner, segmentation, segmentId, volumes["T1"])
 
         logic.update(p)

@@ -184,11 +184,18 @@ def test_the_biometrics_and_mesh_quality_are_tables_with_the_file_rows(brainmesh
     assert {"skull", "grey_matter", "white_matter"} <= structures, f"biometrics rows: {sorted(structures)}"
 
 
+def _results(run):
+    """The data nodes a run added (color tables excepted: Slicer keeps those in its Colors module, not in the
+    data tree)."""
+    return [n for n in run["added"] if (n.IsA("vtkMRMLStorableNode") or n.IsA("vtkMRMLTransformNode"))
+            and not n.IsA("vtkMRMLColorNode")]
+
+
 def test_every_brainmesh_result_is_in_the_runs_one_folder(brainmesh):
     """Everything a run adds sits under one subject-hierarchy folder named after the run, so the user can
     hide, delete or export a run as one item."""
     folder = f"BrainMesh {brainmesh['out'].name}"
-    data = [n for n in brainmesh["added"] if n.IsA("vtkMRMLStorableNode") or n.IsA("vtkMRMLTransformNode")]
+    data = _results(brainmesh)
     assert data, "the run added no data node"
     outside = [n.GetName() for n in data if harness.top_folder(brainmesh["scene"], n) != folder]
     assert not outside, f"not under the folder '{folder}': {outside}"
@@ -333,7 +340,7 @@ def test_the_hex_mesh_and_the_flow_reach_the_scene(vessels):
 def test_every_vessel_result_is_in_the_runs_one_folder(vessels):
     """Everything the vessel run adds sits under one subject-hierarchy folder named after the run."""
     folder = f"Vessels {vessels['out'].name}"
-    data = [n for n in vessels["added"] if n.IsA("vtkMRMLStorableNode") or n.IsA("vtkMRMLTransformNode")]
+    data = _results(vessels)
     outside = [n.GetName() for n in data if harness.top_folder(vessels["scene"], n) != folder]
     assert data and not outside, f"not under the folder '{folder}': {outside}"
 
