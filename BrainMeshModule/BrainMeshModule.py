@@ -1037,11 +1037,28 @@ def addResultFilesToScene(scene, files, resultsDir: pathlib.Path, folderName: st
         raise
     for curve in oldCurves:
         _removeWithItsNodes(scene, curve)
+    _groupCurvesBySystem(sh, [n for n in added if n.IsA("vtkMRMLMarkupsCurveNode")])
     if existing:   # a later run in the same folder (Update): its items join the folder the user already has
         newRoot = next(item for item in sorted(items() - itemsBefore)
                        if sh.GetItemParent(item) == sh.GetSceneItemID() and sh.GetItemName(item) == folderName)
         _mergeFolder(sh, newRoot, existing)
     return added
+
+
+def _groupCurvesBySystem(sh, curves) -> None:
+    """Put each centerline curve (``artery_007``, ``vein_012``) into an "arteries" / "veins" folder inside its
+    curves folder, so the user can show or hide one vessel system at once."""
+    folders = {"artery": "arteries", "vein": "veins"}   # name prefix of BrainMeshLib.markups.curve_name -> folder
+    made = {}
+    for curve in curves:
+        system = folders.get(curve.GetName().rpartition("_")[0])
+        if system is None:
+            continue
+        item = sh.GetItemByDataNode(curve)
+        parent = sh.GetItemParent(item)
+        if (parent, system) not in made:
+            made[(parent, system)] = _folderItem(sh, parent, system) or sh.CreateFolderItem(parent, system)
+        sh.SetItemParent(item, made[(parent, system)])
 
 
 def _folderItem(sh, parent: int, name: str) -> int:

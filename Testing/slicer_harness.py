@@ -38,7 +38,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 #: what the compiled BrainMeshModuleLogic needs from its module file besides slicer-core
 BRAINMESH_NAMES = ["BrainMeshModuleLogic", "volumesToRegister", "addResultFilesToScene", "resultFiles",
                    "resultKind", "_modality", "rereadChangedFiles", "corePythonPath", "BackgroundRun", "_folderItem",
-                   "_mergeFolder", "_removeWithItsNodes"]
+                   "_mergeFolder", "_removeWithItsNodes", "_groupCurvesBySystem"]
 #: the same for VesselModuleLogic (it imports its helpers from BrainMeshModule)
 VESSEL_NAMES = ["VesselModuleLogic"]
 #: the phantom the Logic tests run on (mm): the coarsest the phantom allows, to stay within the test budget
@@ -248,6 +248,16 @@ def top_folder(scene, node) -> str:
     while item and item != sh.GetSceneItemID():
         top, item = item, sh.GetItemParent(item)
     return sh.GetItemName(top) if top and top != sh.GetItemByDataNode(node) else ""
+
+
+def folder_path(scene, node) -> list:
+    """Names of the subject-hierarchy folders from the top one down to *node*'s parent."""
+    sh = subject_hierarchy(scene)
+    names, item = [], sh.GetItemParent(sh.GetItemByDataNode(node))
+    while item and item != sh.GetSceneItemID():
+        names.insert(0, sh.GetItemName(item))
+        item = sh.GetItemParent(item)
+    return names
 
 
 def parent_folder(scene, node) -> str:

@@ -280,7 +280,7 @@ def test_the_vessels_are_one_segmentation_and_two_models_in_their_colors(vessels
 
 def test_the_centerlines_are_curves_with_radius_on_the_true_vessels_in_their_folder(vessels):
     """Centerlines reach the user as one markups curve per branch, with the radius as a measurement for every
-    control point, grouped in a 'centerlines' folder of the run, and lying on the phantom's true centerlines
+    control point, grouped in the run's 'centerlines' folder by system (arteries, veins), and lying on the phantom's true centerlines
     (>= 90 % of the control points within 1.5 voxels, 6 mm), read from the scene's RAS back to LPS."""
     from scipy.spatial import cKDTree
     from vtk.util.numpy_support import vtk_to_numpy
@@ -292,9 +292,10 @@ def test_the_centerlines_are_curves_with_radius_on_the_true_vessels_in_their_fol
     folder = f"Vessels {vessels['out'].name}"
     points = []
     for curve in curves:
-        assert harness.parent_folder(vessels["scene"], curve) == "centerlines", \
-            f"curve '{curve.GetName()}' is in '{harness.parent_folder(vessels['scene'], curve)}', not 'centerlines'"
-        assert harness.top_folder(vessels["scene"], curve) == folder, f"curve '{curve.GetName()}' is not in '{folder}'"
+        system = {"artery": "arteries", "vein": "veins"}[curve.GetName().rpartition("_")[0]]
+        path = harness.folder_path(vessels["scene"], curve)
+        assert path == [folder, "centerlines", system], \
+            f"curve '{curve.GetName()}' is in {'/'.join(path)}, not {folder}/centerlines/{system}"
         radius = curve.GetMeasurement("Radius")
         assert radius is not None, f"curve '{curve.GetName()}' carries no radius"
         values = vtk_to_numpy(radius.GetControlPointValues())

@@ -536,7 +536,7 @@ def scene_step():
     slicer = pytest.importorskip("slicer")
     import pathlib
     return module_functions("BrainMeshModule", ["resultFiles", "_modality", "resultKind", "addResultFilesToScene",
-                                                "_folderItem", "_mergeFolder", "_removeWithItsNodes"],
+                                                "_folderItem", "_mergeFolder", "_removeWithItsNodes", "_groupCurvesBySystem"],
                             {"slicer": slicer, "vtk": vtk, "pathlib": pathlib, "os": os})
 
 
@@ -682,7 +682,8 @@ def test_a_second_run_in_the_same_folder_updates_the_nodes_it_already_made(resul
     from BrainMeshLib.vtkio import write_mesh
     slicer = pytest.importorskip("slicer")
     ns = module_functions("BrainMeshModule", ["resultFiles", "_modality", "resultKind", "addResultFilesToScene",
-                                              "rereadChangedFiles", "_folderItem", "_mergeFolder", "_removeWithItsNodes"],
+                                              "rereadChangedFiles", "_folderItem", "_mergeFolder", "_removeWithItsNodes",
+                                              "_groupCurvesBySystem"],
                           {"slicer": slicer, "vtk": vtk, "pathlib": __import__("pathlib"), "os": os})
     folder = tmp_path / "results"
     shutil.copytree(result_folder, folder)

@@ -287,6 +287,9 @@ def test_the_scene_shows_the_new_centerlines_once(branch_review):
     sh.GetItemChildren(sh.GetSceneItemID(), ids, False)
     top = [sh.GetItemName(ids.GetId(i)) for i in range(ids.GetNumberOfIds())]
     assert top.count(folder) == 1, f"the scene's top-level items are {top}"
-    outside = [c.GetName() for c in curves if harness.parent_folder(branch_review["scene"], c) != "centerlines"
-               or harness.top_folder(branch_review["scene"], c) != folder]
+    outside = [c.GetName() for c in curves if harness.folder_path(branch_review["scene"], c)[:2] != [folder, "centerlines"]]
     assert not outside, f"curves outside '{folder}/centerlines': {outside}"
+    inner = vtk.vtkIdList()
+    sh.GetItemChildren(sh.GetItemByName("centerlines"), inner, False)
+    systems = sorted(sh.GetItemName(inner.GetId(i)) for i in range(inner.GetNumberOfIds()))
+    assert systems == ["arteries", "veins"], f"the centerlines folder holds {systems}"
