@@ -10,7 +10,8 @@ node, as exportNode does for an untransformed volume or a segmentation). The par
 is a plain namespace with the fields and defaults of the module's @parameterNodeWrapper class,
 read from the source, so a field the Logic reads that the wrapper lacks fails here too.
 
-Used by test_slicer_registration_options.py, test_slicer_logic.py and test_slicer_review.py.
+Used by test_slicer_module_static.py (module_functions), test_slicer_registration_options.py,
+test_slicer_logic.py and test_slicer_review.py.
 The expensive runs (phantom, Logic runs) are made once per session (:func:`shared_run`) and
 copied by the tests that change them.
 """
@@ -319,25 +320,13 @@ def set_segment_array(segmentation_node, segment_name: str, mask, reference_imag
     image.CopyInformation(reference_image)
     volume = mrml.volume_node_from_image(scene, image, "edit", labelmap=True)
     try:
-        oriented = slicer.vtkSlicerSegmentationsModuleLogic.CreateOrientedImageDataFromVolumeNode(volume) \
-            if hasattr(slicer.vtkSlicerSegmentationsModuleLogic, "CreateOrientedImageDataFromVolumeNode") \
-            else _oriented_image(volume)
+        oriented = slicer.vtkSlicerSegmentationsModuleLogic.CreateOrientedImageDataFromVolumeNode(volume)
         segment_id = segmentation_node.GetSegmentation().GetSegmentIdBySegmentName(segment_name)
         assert slicer.vtkSlicerSegmentationsModuleLogic.SetBinaryLabelmapToSegment(
             oriented, segmentation_node, segment_id,
             slicer.vtkSlicerSegmentationsModuleLogic.MODE_REPLACE), f"Slicer refused the edit of {segment_name}"
     finally:
         scene.RemoveNode(volume)
-
-
-def _oriented_image(volume):
-    slicer = _slicer()
-    oriented = slicer.vtkOrientedImageData()
-    oriented.ShallowCopy(volume.GetImageData())
-    m = vtk.vtkMatrix4x4()
-    volume.GetIJKToRASMatrix(m)
-    oriented.SetImageToWorldMatrix(m)
-    return oriented
 
 
 # ------------------------------------------------------------------ the runs the Logic tests share
