@@ -310,8 +310,7 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         tis = classify_tissues(t1_tissue, icv_img, t2_tissue if opt["use_t2_channel"] else None,
                                mrf_beta=opt["mrf_beta"], pv_majority=opt["pv_majority"])
         if t2_tissue is not None and opt["grey_white_t2"] and not opt["use_t2_channel"]:
-            tis = refine_grey_white(tis, t1_tissue, t2_tissue, mrf_beta=opt["mrf_beta"],
-                                    iterations=12, em_iterations=10)
+            tis = refine_grey_white(tis, t1_tissue, t2_tissue, mrf_beta=opt["mrf_beta"])
     post = tis.posteriors
     cls = sitk.GetArrayViewFromImage(tis.classes)
     if csf_t2 is not None and opt["csf_source"] == "t2_otsu":

@@ -184,7 +184,10 @@ def refine_grey_white(result: TissueResult, t1: sitk.Image, t2: sitk.Image, *,
     covariance (the decision falls at the partial-volume midpoint, see
     :func:`classify_tissues`), means from the voxels the T1 mixture called pure
     (posterior >= *pure_posterior*), the two classes' proportions as priors (MAP), and
-    *iterations* mean-field passes of the Potts prior of weight *mrf_beta*.
+    *iterations* mean-field passes of the Potts prior of weight *mrf_beta*; the first
+    *em_iterations* of them also re-fit means, covariance and proportions (EM). EM helps a
+    noisy T1 whose "pure" voxels are unreliable (phantom at 9 % noise: GM 0.86 -> 0.90) but
+    drifts on a blurred template T2 (MNI avg152: WM 0.83 -> 0.68), hence 0 by default.
 
     Parameters
     ----------
