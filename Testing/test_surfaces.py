@@ -200,8 +200,9 @@ def test_the_stage_writes_every_surface_file(phantom_run):
 
 # ------------------------------------------------------------------ real head
 
-@pytest.mark.xfail(run=False, reason="known failure: on the Seg3D head at 2 mm the skull surface keeps 84 "
-                                     "self-intersecting triangle pairs (thin bone); it also costs ~4 min")
+@pytest.mark.xfail(run=False, reason="known failure: on the Seg3D head at 2 mm the skull surface keeps 21 "
+                                     "self-intersecting triangle pairs (thin bone) and crosses the scalp "
+                                     "(519 triangle pairs); the surfaces cost 5.4 min of CPU")
 def test_real_head_surfaces_are_closed_disjoint_and_keep_the_gap(seg3d_run):
     """The Seg3D head has thin skull and CSF and brain touching bone: the gap must be enforced."""
     checks = seg3d_run["checks"]

@@ -29,6 +29,7 @@ from .surfaces import (MULTI_COMPONENT, SURFACE_TREE, near_distances, polydata_a
 
 VESSEL_SURFACES = ("arteries", "veins")
 _SELF_CACHE: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
+_PAIR_CACHE: dict = {}
 
 
 def edge_counts(poly: vtk.vtkPolyData) -> Tuple[int, int]:
@@ -178,42 +179,56 @@ def self_intersections(poly: vtk.vtkPolyData) -> int:
     return int(len(self_intersecting_pairs(poly)[0]))
 
 
+def _key(pts: np.ndarray, tris: np.ndarray) -> str:
+    return hashlib.sha1(pts.tobytes() + tris.tobytes()).hexdigest()
+
+
+def _remember(cache: dict, key, value):
+    if len(cache) > 256:
+        cache.clear()
+    cache[key] = value
+    return value
+
+
 def intersecting_pairs(a: vtk.vtkPolyData, b: vtk.vtkPolyData) -> Tuple[np.ndarray, np.ndarray]:
-    """Indices (i in a, j in b) of the triangle pairs of two surfaces that cross each other."""
+    """Indices (i in a, j in b) of the triangle pairs of two surfaces that cross each other.
+
+    The repair at the end of the surfaces stage, the checks and the PLC repair before TetGen
+    ask the same pairs of the same surfaces: answers are kept by geometry.
+    """
     pa, ta = polydata_arrays(a)
     pb, tb = polydata_arrays(b)
     if len(ta) == 0 or len(tb) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    key = ("cross", _key(pa, ta), _key(pb, tb))
+    if key in _PAIR_CACHE:
+        return _PAIR_CACHE[key]
     i, j = _candidate_pairs(pa, ta, pb, tb)
     if len(i) == 0:
-        return i, j
+        return _remember(_PAIR_CACHE, key, (i, j))
     hit = _triangles_cross(pa[ta[i]], pb[tb[j]])
-    return i[hit], j[hit]
+    return _remember(_PAIR_CACHE, key, (i[hit], j[hit]))
 
 
 def surface_intersections(a: vtk.vtkPolyData, b: vtk.vtkPolyData) -> int:
     """Number of pairs of triangles, one of each surface, that cross each other."""
-    pa, ta = polydata_arrays(a)
-    pb, tb = polydata_arrays(b)
-    if len(ta) == 0 or len(tb) == 0:
-        return 0
-    i, j = _candidate_pairs(pa, ta, pb, tb)
-    if len(i) == 0:
-        return 0
-    return int(_triangles_cross(pa[ta[i]], pb[tb[j]]).sum())
+    return int(len(intersecting_pairs(a, b)[0]))
 
 
 def min_distance_mm(a: vtk.vtkPolyData, b: vtk.vtkPolyData) -> float:
     """Smallest vertex-to-surface distance between two surfaces, both ways (mm)."""
-    pa, _ = polydata_arrays(a)
-    pb, _ = polydata_arrays(b)
+    pa, ta = polydata_arrays(a)
+    pb, tb = polydata_arrays(b)
+    key = ("distance", _key(pa, ta), _key(pb, tb))
+    if key in _PAIR_CACHE:
+        return _PAIR_CACHE[key]
     dv, _ = cKDTree(pb).query(pa, k=1)
     best = float(dv.min())            # upper bound: nearest pair of vertices
     for pts, other in ((pa, b), (pb, a)):
         _, d, _ = near_distances(pts, other, best + 1e-9)
         if len(d):
             best = min(best, float(np.abs(d).min()))
-    return best
+    return _remember(_PAIR_CACHE, key, best)
 
 
 def structural_pairs(tree: dict) -> List[Tuple[str, str, str]]:

@@ -626,7 +626,10 @@ def _cell_regions(poly: vtk.vtkPolyData, tris: np.ndarray) -> np.ndarray:
 
 
 def _settle(poly, parent, siblings, gap_mm, rounds: int = 4):
-    """Alternate the gap repair and the unfolding until the surface is clean (or rounds run out)."""
+    """Alternate the gap repair and the unfolding until the surface is clean (or rounds run out).
+
+    Returns (surface, clean): clean when no fold and no crossing is left.
+    """
     from .surface_checks import intersecting_pairs, self_intersecting_pairs
     for _ in range(rounds):
         if parent is not None:
@@ -642,8 +645,8 @@ def _settle(poly, parent, siblings, gap_mm, rounds: int = 4):
                 crossings += len(i)
                 poly = _pull_off(poly, other, np.unique(i), gap_mm, inside)
         if folds == 0 and crossings == 0:
-            break
-    return poly
+            return poly, True
+    return poly, False
 
 
 def _pull_off(poly, other, cells, gap_mm, inside):
@@ -674,6 +677,8 @@ def restore_volume(poly: vtk.vtkPolyData, volume_mm3: float, parent: Optional[vt
     vertices farther than three gaps from the parent and the siblings move by the uniform
     offset ``dV / free area`` (first order), the others stay where the gap holds them.
     """
+    if abs(signed_volume_mm3(poly) - volume_mm3) <= 1e-3 * volume_mm3:
+        return poly                    # already there: the same object, nothing to settle
     pts, tris = polydata_arrays(poly)
     pts = pts.copy()
     free = np.ones(len(pts), dtype=bool)
@@ -822,9 +827,10 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
         # the few vertices that smoothing moved too close are pushed back, the volume given
         # back to the free vertices, and the folds this may leave relaxed
         siblings = [out[s] for s in out if parent is not None and tree[s]["parent"] == parent]
-        poly = _settle(poly, out.get(parent), siblings, gap_mm)
-        poly = restore_volume(poly, volumes[name], out.get(parent), siblings, gap_mm)
-        poly = _settle(poly, out.get(parent), siblings, gap_mm)
+        poly, clean = _settle(poly, out.get(parent), siblings, gap_mm)
+        restored = restore_volume(poly, volumes[name], out.get(parent), siblings, gap_mm)
+        if restored is not poly or not clean:
+            poly, _ = _settle(restored, out.get(parent), siblings, gap_mm)
         poly = with_normals(poly)
         _tag(poly, "SmoothingVolumeChange", dv)
         out[name] = poly
