@@ -494,6 +494,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         {stage: the pipeline function's result}; raises Cancelled or InputError (the scene
         is then unchanged).
         """
+        from BrainMeshLib import pipeline
         order = [s for s, _switch in self.STAGES]
         stages = sorted(set(stages), key=order.index)
         outDir = self.resultsDirectory(parameters)
@@ -504,6 +505,8 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
             started = time.perf_counter()
             results[stage] = self._runStage(stage, parameters, inputs, outDir,
                                             progress.sub(stage, i / len(stages), (i + 1) / len(stages)))
+            if stage in pipeline.RECORDED_STAGES:   # so that Update reuses it (the command line records it too)
+                pipeline.record_stage(outDir, stage, outDir / pipeline.RECORDED_STAGES[stage], results[stage])
             self.stageLog.append((stage, time.perf_counter() - started))
         self.addResultsToScene(parameters, results, outDir)
         return results
@@ -620,94 +623,32 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
     def update(self, parameters, progressCallback=None) -> dict:
         """Review loop: the edited compartments segmentation -> only the stages downstream of it.
 
-        The segmentation node is written to review/compartments.seg.nrrd and read back as a label
-        map on the grid of the computed labels (review/labels.nii.gz); the computed compartments
-        (labels.nii.gz, compartments.seg.nrrd) and the registration are left as they are. Then,
-        through the core's stage cache (:class:`BrainMeshLib.cache.StageCache`, keyed by the content
-        of each stage's inputs), the downstream stages run only when their inputs changed:
-
-        - "surfaces": surfaces/, head_mesh.vtu (tetrahedra), mesh_quality.tsv,
-          surface_biometrics.tsv (:func:`BrainMeshLib.pipeline.run_surfaces` on the edited labels);
-        - "biometrics": biometrics.tsv of the edited labels (volumes, and the arteries and veins
-          when vessel_labels.nii.gz is there) with the surface rows (review/volume_biometrics.tsv).
-
-        The stages keep the names and keys of ``brainmesh run`` (:func:`BrainMeshLib.pipeline.run_all`),
-        so an edit that changes nothing reuses what the run made. Nodes that show a rewritten file
-        re-read it. :attr:`stageLog` holds (stage, seconds) of the stages that ran, :attr:`cacheLog`
-        (stage, "ran" | "reused") of every stage considered.
+        The segmentation node is written to review/compartments.seg.nrrd and handed to
+        :func:`BrainMeshLib.pipeline.run_update` (the same as ``brainmesh update``): the edit
+        becomes the folder's compartments (a later run keeps it), and through the core's stage
+        cache (keyed by the content of each stage's inputs) only what depends on it runs again:
+        surfaces and the tetrahedral mesh, biometrics (and report and scene for a folder of
+        Run all); registration and vessels are not touched. Nodes that show a rewritten file
+        re-read it. :attr:`stageLog` holds (stage, seconds) of the stages that ran,
+        :attr:`cacheLog` (stage, "edited" | "unchanged" | "ran" | "reused") of every stage considered.
         """
-        from BrainMeshLib import pipeline, segio
-        from BrainMeshLib.cache import StageCache
+        from BrainMeshLib import pipeline
         from BrainMeshLib.errors import InputError
-        from BrainMeshLib.imageio import read_image, write_image
         segmentation = parameters.outputSegmentation
         if segmentation is None or not self.hasResults(parameters):
             raise InputError("no compartments to update from: run the compartments first")
         outDir = self.resultsDirectory(parameters)
-        review = outDir / "review"
-        edited = review / "compartments.seg.nrrd"
-        review.mkdir(parents=True, exist_ok=True)
+        edited = outDir / "review" / "compartments.seg.nrrd"
+        edited.parent.mkdir(parents=True, exist_ok=True)
         if not slicer.util.exportNode(segmentation, str(edited), {}, world=True):
             raise InputError(f"segmentation '{segmentation.GetName()}': could not be written to {edited}")
-        reference = read_image(outDir / "labels.nii.gz", "compartment labels")
-        labels, _segments = segio.read_seg_nrrd(edited, reference=reference, what="edited segmentation")
-        labelsPath = write_image(labels, review / "labels.nii.gz")
-        progress = self._reporter(progressCallback)
-        cache, results, self.stageLog = StageCache(outDir), {}, []
-
-        def stage(name, inputs, compute, lo, hi, leaveOut=()):
-            # leaveOut: files the stage writes that a later stage rewrites (not part of its recorded result)
-            sub = progress.sub(name, lo, hi)
-            started = time.perf_counter()
-            found = {}
-
-            def run():
-                found[name] = compute(sub)
-                return [f for f in resultFiles(found[name]) if f.name not in leaveOut]
-            if cache.run(name, inputs, {}, run):
-                results[name] = found[name]
-                self.stageLog.append((name, time.perf_counter() - started))
-            else:
-                sub(1.0, "unchanged: reused")
-
-        stage("surfaces", [labelsPath],
-              lambda sub: pipeline.run_surfaces(labelsPath, outDir, progress=sub), 0.0, 0.95,
-              leaveOut=("biometrics.tsv",))   # its surface rows go in; the biometrics stage writes the file
-        vessels = outDir / "vessel_labels.nii.gz"
-        stage("biometrics", [labelsPath, outDir / "surface_biometrics.tsv"] + ([vessels] if vessels.is_file() else []),
-              lambda sub: {"paths": {"biometrics": self._reviewBiometrics(labels, outDir, sub)}}, 0.95, 1.0)
-        self.cacheLog = list(cache.log)
-        progress(1.0, ("recomputed " + ", ".join(s for s, _t in self.stageLog)) if self.stageLog
-                 else "nothing changed: every result reused")
+        result = pipeline.run_update(outDir, labels=edited, progress=self._reporter(progressCallback))
+        self.cacheLog = list(result["log"])
+        self.stageLog = [(stage, result["seconds"].get(stage, 0.0)) for stage, what in result["log"]
+                         if what in ("ran", "edited")]
+        results = {"update": {"paths": result["paths"]}}
         self.addResultsToScene(parameters, results, outDir)
         return results
-
-    @staticmethod
-    def _reviewBiometrics(labels, outDir: pathlib.Path, progress) -> pathlib.Path:
-        """biometrics.tsv of the edited *labels*: volume rows (and the vessels' when vessel_labels.nii.gz is there)
-        with the surface rows of surface_biometrics.tsv; written whole under review/, then put in place atomically."""
-        import SimpleITK as sitk
-        from BrainMeshLib.atomic import atomic_path
-        from BrainMeshLib.biometrics import volume_biometrics, write_biometrics_tsv
-        from BrainMeshLib.surface_metrics import merge_biometrics_tsv
-        from BrainMeshLib.tables import read_table_tsv
-        progress(0.0, "biometrics of the edited compartments")
-        rows = volume_biometrics(labels)
-        vessels = outDir / "vessel_labels.nii.gz"
-        if vessels.is_file():
-            rows += [r for r in volume_biometrics(sitk.ReadImage(str(vessels), sitk.sitkUInt8))
-                     if r["structure"] in ("arteries", "veins")]
-        merged = write_biometrics_tsv(rows, outDir / "review" / "volume_biometrics.tsv")
-        surface = outDir / "surface_biometrics.tsv"
-        if surface.is_file():
-            merged = outDir / "review" / "biometrics.tsv"
-            shutil.copyfile(outDir / "review" / "volume_biometrics.tsv", merged)
-            merge_biometrics_tsv(read_table_tsv(surface).rows(), merged)
-        target = outDir / "biometrics.tsv"
-        with atomic_path(target) as tmp:
-            shutil.copyfile(merged, tmp)
-        progress(1.0, "biometrics.tsv written")
-        return target
 
     # ---- results to nodes
 
@@ -994,6 +935,8 @@ def addResultFilesToScene(scene, files, resultsDir: pathlib.Path, folderName: st
             builder.add_volume(f"{name} on T1", path)
         elif kind == ("model", "centerlines_flow"):   # the flow network, colored by flow (mL/min)
             builder.add_model(kind[1], path, scalars=mrml.FLOW_ARRAY)
+        elif kind == ("model", "dye") and (resultsDir / "dye.tsv").is_file():
+            builder.add_dye_sequence("dye", resultsDir / "dye.tsv", path)   # the angiogram: a time slider
         else:
             adders[kind[0]](kind[1], path)
     sh = slicer.vtkMRMLSubjectHierarchyNode.ResolveSubjectHierarchy(scene)

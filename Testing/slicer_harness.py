@@ -41,7 +41,7 @@ BRAINMESH_NAMES = ["BrainMeshModuleLogic", "volumesToRegister", "addResultFilesT
                    "resultKind", "_modality", "rereadChangedFiles", "corePythonPath", "BackgroundRun", "_folderItem",
                    "_mergeFolder", "_removeWithItsNodes", "_groupCurvesBySystem"]
 #: the same for VesselModuleLogic (it imports its helpers from BrainMeshModule)
-VESSEL_NAMES = ["VesselModuleLogic"]
+VESSEL_NAMES = ["VesselModuleLogic", "writeSeedPoints"]
 #: the phantom the Logic tests run on (mm): the coarsest the phantom allows, to stay within the test budget
 PHANTOM_SPACING_MM = 4.0
 
@@ -220,9 +220,17 @@ def result_files(folder: pathlib.Path) -> list:
 
 
 def copy_results(*folders, to: pathlib.Path) -> pathlib.Path:
-    """Copy results folders into one folder *to* (later folders add their files)."""
+    """Copy results folders into one folder *to* (later folders add their files; their stage records join)."""
+    import json
+    records = {}
     for folder in folders:
+        record = pathlib.Path(folder) / ".brainmesh" / "stages.json"
+        if record.is_file():
+            records.update(json.loads(record.read_text(encoding="utf-8")))
         shutil.copytree(folder, to, dirs_exist_ok=True)
+    if records:
+        (to / ".brainmesh" / "stages.json").write_text(json.dumps(records, indent=1, sort_keys=True) + "\n",
+                                                      encoding="utf-8")
     return to
 
 

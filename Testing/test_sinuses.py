@@ -36,7 +36,7 @@ def mra_only(phantom_mra_on_t1, phantom_dir):
     lab = sitk.GetArrayViewFromImage(r["labels"])
     t = sitk.GetArrayViewFromImage(r["truth"])
     return dict(art=(lab == 9) & s, vein=(lab == 10) & s, truth_art=(t == 9) & s, truth_vein=(t == 10) & s,
-                truth_sinus=(sitk.GetArrayViewFromImage(rasterize(visible, r["t1"], 1)) > 0) & s, out=r["out"])
+                truth_sinus=(sitk.GetArrayFromImage(rasterize(visible, r["t1"], 1)) > 0) & s, out=r["out"])
 
 
 def _dice(a, b):

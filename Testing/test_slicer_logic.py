@@ -336,6 +336,13 @@ def test_the_hex_mesh_and_the_flow_reach_the_scene(vessels):
     display = network.GetDisplayNode()
     assert display.GetScalarVisibility() and display.GetActiveScalarName() == "Flow_mL_min", \
         "the flow network model is not colored by its flow"
+    sequences = [n for n in vessels["added"] if n.IsA("vtkMRMLSequenceNode")]
+    assert len(sequences) == 1 and sequences[0].GetNumberOfDataNodes() == 101, \
+        "the dye run is not one sequence of 101 time steps (0-10 s) to play with the time slider"
+    assert sequences[0].GetIndexName() == "time" and sequences[0].GetIndexUnit() == "s", \
+        f"the dye sequence is indexed by {sequences[0].GetIndexName()} ({sequences[0].GetIndexUnit()})"
+    browsers = [n for n in vessels["added"] if n.IsA("vtkMRMLSequenceBrowserNode")]
+    assert browsers and browsers[0].GetMasterSequenceNode() is sequences[0], "no time slider for the dye sequence"
 
 
 def test_every_vessel_result_is_in_the_runs_one_folder(vessels):
@@ -354,3 +361,31 @@ def test_the_vessel_scene_saves_to_mrb_and_reopens_with_every_result(vessels, tm
     assert not missing, f"the reopened scene lacks {missing}"
     changed = {k: (before[k], after[k]) for k in before if before[k] != after[k]}
     assert not changed, f"nodes came back different (before, after): {changed}"
+
+
+def test_a_seed_here_point_list_reaches_the_vessel_stage_in_lps(vessels, tmp_path):
+    """"Seed here": a point the reviewer places (RAS, in Slicer's world, under a transform) must reach the
+    vessel stage as the same physical point in LPS, as a vein seed when its label says so, on both paths
+    the Apply button may take (in process and the command line of the background run)."""
+    from VesselLib.seeds import read_seed_points
+    scene = vessels["scene"]
+    seeds = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "vessel seeds")
+    seeds.AddControlPoint(vtk.vtkVector3d(12.0, -30.0, 25.0), "artery seed")
+    seeds.AddControlPoint(vtk.vtkVector3d(-3.0, -80.0, 40.0), "vein: sinus")
+    shift = scene.AddNewNodeByClass("vtkMRMLLinearTransformNode", "seed shift")
+    matrix = vtk.vtkMatrix4x4()
+    matrix.SetElement(0, 3, 5.0)   # 5 mm to the right in RAS
+    shift.SetMatrixTransformToParent(matrix)
+    seeds.SetAndObserveTransformNodeID(shift.GetID())
+    module = harness.vessel_module()
+    with harness.installed(scene):
+        logic = module.VesselModuleLogic()
+        p = harness.parameters("VesselModule", mraVolume=vessels["volumes"]["MRA"], seedMarkups=seeds,
+                               outputDirectory=tmp_path)
+        inputs = logic._exportVolumes(p, tmp_path)
+        command = logic.commands(p, ["vessels"], inputs, tmp_path)[0]
+    assert "seeds" in inputs and command[command.index("--seeds") + 1] == str(inputs["seeds"]), \
+        f"the seeds do not reach the vessel command: {command}"
+    points = read_seed_points(inputs["seeds"], with_system=True)
+    assert points[0][:3] == pytest.approx((-17.0, 30.0, 25.0)) and points[0][3] == "artery", points[0]
+    assert points[1][:3] == pytest.approx((-2.0, 80.0, 40.0)) and points[1][3] == "vein", points[1]

@@ -19,9 +19,10 @@ slicer = pytest.importorskip("slicer")
 
 import slicer_harness as harness  # noqa: E402 (after the skip: the harness needs slicer-core)
 
-#: the results the compartments Update must not touch (computed compartments and registration)
-UPSTREAM = ["labels.nii.gz", "compartments.seg.nrrd", "registration/T2.tfm", "registration/T2_on_T1.nii.gz",
-            "inputs/T1.nrrd", "inputs/T2.nrrd"]
+#: the results the compartments Update must not touch (registration and the exported inputs)
+UPSTREAM = ["registration/T2.tfm", "registration/T2_on_T1.nii.gz", "inputs/T1.nrrd", "inputs/T2.nrrd"]
+#: the compartments: the edit replaces them (the vessel Update must not touch them)
+COMPARTMENTS = ["labels.nii.gz", "compartments.seg.nrrd"]
 #: the results downstream of the compartments
 DOWNSTREAM = ["surfaces/skull.vtp", "head_mesh.vtu", "mesh_quality.tsv", "surface_biometrics.tsv", "biometrics.tsv"]
 #: what the vessel Update recomputes
@@ -102,7 +103,8 @@ def skull_review(tmp_path_factory):
     return {"folder": folder, "scene": scene, "p": p, "models": models, "tables": tables, "before": before,
             "after": after, "again": again, "first": first, "second": second, "seconds": seconds,
             "skull_points_before": skull_points_before, "skull_ml_before": skull_ml_before,
-            "removed_voxels": int(skull.sum() - eroded.sum()), "voxel_ml": float(np.prod(labels.GetSpacing())) / 1000}
+            "removed_voxels": int(skull.sum() - eroded.sum()), "skull_voxels_after": int(eroded.sum()),
+            "voxel_ml": float(np.prod(labels.GetSpacing())) / 1000}
 
 
 def test_after_thinning_the_skull_update_runs_only_the_stages_downstream_of_the_compartments(skull_review):
@@ -110,10 +112,10 @@ def test_after_thinning_the_skull_update_runs_only_the_stages_downstream_of_the_
     and the biometrics, and neither re-segment the compartments nor re-register (minutes the user would wait
     for, and the edit would be lost)."""
     ran = [stage for stage, _seconds in skull_review["first"]["stageLog"]]
-    assert ran == ["surfaces", "biometrics"], f"Update ran {ran}"
-    considered = [stage for stage, _what in skull_review["first"]["cacheLog"]]
-    assert not {"compartments", "register_T2", "registration"} & set(considered), \
-        f"Update went back to upstream stages: {skull_review['first']['cacheLog']}"
+    assert ran == ["compartments", "surfaces", "biometrics"], f"Update ran {ran}"
+    log = dict(skull_review["first"]["cacheLog"])
+    assert log["compartments"] == "edited", f"the edit did not replace the compartments: {log}"
+    assert not {"register_T2", "registration", "vessels"} & set(log), f"Update went back to upstream stages: {log}"
 
 
 def test_the_skull_surface_and_its_biometrics_follow_the_edit(skull_review):
@@ -143,20 +145,22 @@ def test_the_skull_surface_and_its_biometrics_follow_the_edit(skull_review):
     assert shown == pytest.approx(measured, abs=1e-3), f"the biometrics table shows {shown} mL for the skull"
 
 
-def test_the_compartments_and_registration_stay_byte_identical(skull_review):
-    """Update must keep the computed compartments and the registration exactly: they are the record of what
-    the method produced, the edit is kept apart (review/)."""
+def test_the_registration_stays_byte_identical_and_the_compartments_become_the_edit(skull_review):
+    """Update must keep the registration and the exported inputs exactly, and the folder's compartments must
+    now be the reviewer's: labels.nii.gz holds the edited segmentation (so a later run keeps it)."""
     before, after = skull_review["before"], skull_review["after"]
     changed = [rel for rel in UPSTREAM if after[rel] != before[rel]]
     assert not changed, f"Update rewrote upstream results: {changed}"
-    assert (skull_review["folder"] / "review" / "labels.nii.gz").is_file(), "the edit is not kept in review/"
+    labels = sitk.GetArrayFromImage(sitk.ReadImage(str(skull_review["folder"] / "labels.nii.gz")))
+    assert int((labels == 2).sum()) == skull_review["skull_voxels_after"], \
+        "labels.nii.gz does not hold the edited skull"
 
 
 def test_an_update_without_a_new_edit_reuses_every_stage(skull_review):
     """Pressing Update again without editing must cost nothing: every stage reused from the cache, every file
     left as it was."""
     assert skull_review["second"]["stageLog"] == [], f"the second Update ran {skull_review['second']['stageLog']}"
-    assert {what for _stage, what in skull_review["second"]["cacheLog"]} == {"reused"}, \
+    assert {what for _stage, what in skull_review["second"]["cacheLog"]} <= {"reused", "unchanged"}, \
         f"the second Update's stages: {skull_review['second']['cacheLog']}"
     assert skull_review["again"] == skull_review["after"], "the second Update changed files"
 
@@ -225,7 +229,7 @@ def branch_review(tmp_path_factory):
     volumes = harness.volume_nodes(scene, vessels["phantom"], ("T1", "MRA", "MRV"))
     module = harness.vessel_module()
     labels = sitk.ReadImage(str(folder / "vessel_labels.nii.gz"), sitk.sitkUInt8)
-    watched = UPSTREAM + ["surfaces/skull.vtp", "biometrics.tsv"] + VESSEL_DOWNSTREAM
+    watched = UPSTREAM + COMPARTMENTS + ["surfaces/skull.vtp", "head_mesh.vtu", "biometrics.tsv"] + VESSEL_DOWNSTREAM
     with harness.installed(scene):
         logic = module.VesselModuleLogic()
         p = harness.parameters("VesselModule", mraVolume=volumes["MRA"], mrvVolume=volumes["MRV"],
@@ -250,7 +254,8 @@ def test_after_erasing_a_branch_update_recomputes_the_vessel_stages_only(branch_
     """Erasing a branch in the vessel segmentation must redo the centerlines and graph, the hex mesh and the
     flow, and nothing of the compartments or the registration."""
     ran = [stage for stage, _seconds in branch_review["logic"].stageLog]
-    assert ran == ["vessels", "hexmesh", "flow"], f"Update ran {ran}"
+    assert ran == ["vessels", "hexmesh", "flow", "biometrics"], f"Update ran {ran}"
+    assert dict(branch_review["logic"].cacheLog).get("surfaces") == "reused", branch_review["logic"].cacheLog
     assert branch_review["erased"] > 0, "the edit erased no voxel"
     changed = [rel for rel in VESSEL_DOWNSTREAM if branch_review["after"][rel] == branch_review["before"][rel]]
     assert not changed, f"these vessel results did not change after the branch was erased: {changed}"
@@ -268,8 +273,9 @@ def test_the_erased_branch_length_is_gone_from_the_arteries(branch_review):
 
 
 def test_the_vessel_update_leaves_the_compartments_and_registration_untouched(branch_review):
-    """The vessel review must not touch the compartments, their surfaces and biometrics, or the registration."""
-    untouched = UPSTREAM + ["surfaces/skull.vtp", "biometrics.tsv"]
+    """The vessel review must not touch the compartments, their surfaces, or the registration (the biometrics
+    follow: their artery volume changes)."""
+    untouched = UPSTREAM + COMPARTMENTS + ["surfaces/skull.vtp", "head_mesh.vtu"]
     changed = [rel for rel in untouched if branch_review["after"][rel] != branch_review["before"][rel]]
     assert not changed, f"the vessel Update rewrote {changed}"
 

@@ -114,7 +114,7 @@ def test_a_station_with_another_receive_gain_blends_without_a_step(cut):
     image, offsets = stitch_stations(two)
     truth = sitk.Image(src)
     truth.SetOrigin((np.array(src.GetOrigin()) + errors[0]).tolist())
-    ref = sitk.GetArrayViewFromImage(sitk.Resample(truth, image, sitk.Transform(), sitk.sitkLinear, 0.0))
+    ref = sitk.GetArrayFromImage(sitk.Resample(truth, image, sitk.Transform(), sitk.sitkLinear, 0.0))
     out = sitk.GetArrayViewFromImage(image)
     brain = ref > 0.2 * np.median(ref[ref > 0])
     dz = _source_slice_zero(image, truth.GetOrigin())

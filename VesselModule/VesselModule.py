@@ -20,7 +20,7 @@ from typing import Optional
 import vtk
 
 import slicer
-from slicer import vtkMRMLScalarVolumeNode, vtkMRMLSegmentationNode
+from slicer import vtkMRMLMarkupsFiducialNode, vtkMRMLScalarVolumeNode, vtkMRMLSegmentationNode
 from slicer.i18n import tr as _
 from slicer.i18n import translate
 from slicer.parameterNodeWrapper import parameterNodeWrapper
@@ -75,6 +75,8 @@ class VesselModuleParameterNode:
     referenceVolume - grid of the vessel labels (usually the T1; optional).
     runVessels, runHexMesh, runFlow - the stages Apply runs.
     vesselSegmentation - receives arteries and veins (created when empty); Update reads it back.
+    seedMarkups - optional point list: "seed here" for vessels the automatic seeding missed
+    (a point labelled "vein..." seeds the veins, any other the arteries).
     outputDirectory - folder of the result files (empty: a new temporary folder).
     """
 
@@ -85,6 +87,7 @@ class VesselModuleParameterNode:
     runHexMesh: bool = True
     runFlow: bool = True
     vesselSegmentation: Optional[vtkMRMLSegmentationNode]
+    seedMarkups: Optional[vtkMRMLMarkupsFiducialNode]
     outputDirectory: pathlib.Path
 
 
@@ -260,6 +263,9 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
             if not slicer.util.exportNode(node, str(path), {}, world=True):
                 raise InputError(f"{name} volume '{node.GetName()}': could not be written to {path}")
             paths[name] = path
+        seeds = getattr(parameters, "seedMarkups", None)
+        if seeds is not None and seeds.GetNumberOfControlPoints() > 0:
+            paths["seeds"] = writeSeedPoints(seeds, outDir / "inputs" / "seeds.mrk.json")
         return paths
 
     def _resultsDirectory(self, parameters) -> pathlib.Path:
@@ -294,6 +300,8 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
                     command += ["--mrv", str(inputs["MRV"])]
                 if "reference" in inputs:
                     command += ["--reference", str(inputs["reference"])]
+                if "seeds" in inputs:
+                    command += ["--seeds", str(inputs["seeds"])]
                 commands.append(command)
             else:
                 commands.append([stage, "--centerlines", str(outDir / "centerlines.vtp"), "--out", str(outDir)])
@@ -312,6 +320,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         progressCallback(stage, fraction, message) -> True to cancel. Returns {stage: result};
         raises Cancelled or InputError with the scene unchanged.
         """
+        from BrainMeshLib import pipeline
         from VesselLib import pipeline as vessel_pipeline
         order = [s for s, _switch in self.STAGES]
         stages = sorted(set(stages), key=order.index)
@@ -324,12 +333,17 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
             sub = progress.sub(stage, i / len(stages), (i + 1) / len(stages))
             started = time.perf_counter()
             if stage == "vessels":
+                from VesselLib.seeds import read_seed_points
+                seeds = read_seed_points(inputs["seeds"], with_system=True) if "seeds" in inputs else None
                 results[stage] = vessel_pipeline.run_vessels(inputs.get("MRA"), inputs.get("MRV"), outDir,
-                                                             reference=inputs.get("reference"), progress=sub)
+                                                             reference=inputs.get("reference"), progress=sub,
+                                                             seeds_lps=seeds)
             elif stage == "hexmesh":
                 results[stage] = vessel_pipeline.run_hexmesh(centerlines, outDir, progress=sub)
             elif stage == "flow":
                 results[stage] = vessel_pipeline.run_flow(centerlines, outDir, progress=sub)
+            if stage in pipeline.RECORDED_STAGES:   # so that Update reuses it (the command line records it too)
+                pipeline.record_stage(outDir, stage, outDir / pipeline.RECORDED_STAGES[stage], results[stage])
             self.stageLog.append((stage, time.perf_counter() - started))
         self.addResultsToScene(parameters, results, outDir)
         return results
@@ -337,22 +351,18 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
     def update(self, parameters, progressCallback=None) -> dict:
         """Review loop: the edited vessel segmentation -> centerlines, graph and branches, hex mesh and flow.
 
-        The segmentation node is written to review/vessels.seg.nrrd and read back as a label map
-        (review/vessel_labels.nii.gz, on the grid of the computed vessel labels when they are
-        there). Through the core's stage cache (:class:`BrainMeshLib.cache.StageCache`, keyed by
-        the content of each stage's inputs) each stage runs only when its inputs changed:
-        "vessels" (:func:`VesselLib.pipeline.run_vessels_from_labels`: surfaces, centerlines,
-        branches), then "hexmesh" and "flow" on the new centerlines (when switched on). The
-        compartments and the registration are not touched. The stages keep the names of ``brainmesh
-        run`` (hexmesh and flow also its keys: unchanged centerlines reuse its meshes and flow).
-        :attr:`stageLog` holds (stage, seconds)
-        of the stages that ran, :attr:`cacheLog` (stage, "ran" | "reused") of every stage considered.
+        The segmentation node is written to review/vessels.seg.nrrd and handed to
+        :func:`BrainMeshLib.pipeline.run_update` (the same as ``brainmesh update --vessel-labels``):
+        the edit becomes the folder's vessels (a later run keeps it), vessel surfaces,
+        centerlines and branches are redone from it
+        (:func:`VesselLib.pipeline.run_vessels_from_labels`), then, through the core's stage
+        cache (keyed by the content of each stage's inputs), the hex mesh and flow (when switched
+        on) and the biometrics; compartments and registration are not touched.
+        :attr:`stageLog` holds (stage, seconds) of the stages that ran, :attr:`cacheLog`
+        (stage, "edited" | "unchanged" | "ran" | "reused") of every stage considered.
         """
-        from BrainMeshLib import segio
-        from BrainMeshLib.cache import StageCache
+        from BrainMeshLib import pipeline
         from BrainMeshLib.errors import InputError
-        from BrainMeshLib.imageio import read_image, write_image
-        from VesselLib import pipeline as vessel_pipeline
         if not self.canUpdate():
             raise InputError("the vessel review loop is not available in this version of the core")
         segmentation = parameters.vesselSegmentation
@@ -363,38 +373,12 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         edited.parent.mkdir(parents=True, exist_ok=True)
         if not slicer.util.exportNode(segmentation, str(edited), {}, world=True):
             raise InputError(f"segmentation '{segmentation.GetName()}': could not be written to {edited}")
-        computed = outDir / "vessel_labels.nii.gz"
-        reference = read_image(computed, "vessel labels", allow_constant=True) if computed.is_file() else None
-        labels, _segments = segio.read_seg_nrrd(edited, reference=reference, what="edited vessel segmentation")
-        labelsPath = write_image(labels, outDir / "review" / "vessel_labels.nii.gz")
-        progress = self._reporter(progressCallback)
-        cache, results, self.stageLog = StageCache(outDir), {}, []
-        centerlines = outDir / "centerlines.vtp"
-
-        def stage(name, compute, lo, hi):
-            from BrainMeshModule import resultFiles
-            inputs = [labelsPath] if name == "vessels" else [centerlines]
-            sub = progress.sub(name, lo, hi)
-            started = time.perf_counter()
-            found = {}
-
-            def run():
-                found[name] = compute(sub)
-                return resultFiles(found[name])
-            if cache.run(name, inputs, {}, run):
-                results[name] = found[name]
-                self.stageLog.append((name, time.perf_counter() - started))
-            else:
-                sub(1.0, "unchanged: reused")
-
-        stage("vessels", lambda sub: vessel_pipeline.run_vessels_from_labels(labelsPath, outDir, progress=sub), 0.0, 0.6)
-        if parameters.runHexMesh:
-            stage("hexmesh", lambda sub: vessel_pipeline.run_hexmesh(centerlines, outDir, progress=sub), 0.6, 0.95)
-        if parameters.runFlow:
-            stage("flow", lambda sub: vessel_pipeline.run_flow(centerlines, outDir, progress=sub), 0.95, 1.0)
-        self.cacheLog = list(cache.log)
-        progress(1.0, ("recomputed " + ", ".join(s for s, _t in self.stageLog)) if self.stageLog
-                 else "nothing changed: every result reused")
+        skip = tuple(stage for stage, on in (("hexmesh", parameters.runHexMesh), ("flow", parameters.runFlow)) if not on)
+        result = pipeline.run_update(outDir, vessel_labels=edited, progress=self._reporter(progressCallback), skip=skip)
+        self.cacheLog = list(result["log"])
+        self.stageLog = [(stage, result["seconds"].get(stage, 0.0)) for stage, what in result["log"]
+                         if what in ("ran", "edited")]
+        results = {"update": {"paths": result["paths"]}}
         self.addResultsToScene(parameters, results, outDir)
         return results
 
@@ -414,6 +398,24 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
                 slicer.mrmlScene.RemoveNode(segmentations[0])
                 added.remove(segmentations[0])
         return added
+
+
+def writeSeedPoints(markupsNode, path: pathlib.Path) -> pathlib.Path:
+    """The control points of a point list as a .mrk.json in LPS (world coordinates: a transform above the
+    list is applied), with their labels (a label "vein..." seeds the veins); read by VesselLib.seeds."""
+    import json
+    points = []
+    for i in range(markupsNode.GetNumberOfControlPoints()):
+        ras = [0.0, 0.0, 0.0]
+        markupsNode.GetNthControlPointPositionWorld(i, ras)
+        points.append({"label": markupsNode.GetNthControlPointLabel(i),
+                       "position": [-ras[0], -ras[1], ras[2]]})
+    document = {"@schema": "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/"
+                           "Resources/Schema/markups-schema-v1.0.3.json#",
+                "markups": [{"type": "Fiducial", "coordinateSystem": "LPS", "controlPoints": points}]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(document, indent=1), encoding="utf-8")
+    return path
 
 
 #

@@ -91,10 +91,10 @@ def cmd_compartments(args, progress: Progress) -> None:
 
 
 def cmd_surfaces(args, progress: Progress) -> None:
-    from .pipeline import run_surfaces
+    from .pipeline import record_stage, run_surfaces
     out = Path(args.out)
     _check_outputs_apart(out, [args.labels])
-    run_surfaces(args.labels, out, progress=progress)
+    record_stage(out, "surfaces", args.labels, run_surfaces(args.labels, out, progress=progress))
 
 
 def cmd_vessels(args, progress: Progress) -> None:
@@ -110,16 +110,18 @@ def cmd_vessels(args, progress: Progress) -> None:
 
 def cmd_hexmesh(args, progress: Progress) -> None:
     from VesselLib.pipeline import run_hexmesh
+    from .pipeline import record_stage
     out = Path(args.out)
     _check_outputs_apart(out, [args.centerlines])
-    run_hexmesh(args.centerlines, out, progress=progress)
+    record_stage(out, "hexmesh", args.centerlines, run_hexmesh(args.centerlines, out, progress=progress))
 
 
 def cmd_flow(args, progress: Progress) -> None:
     from VesselLib.pipeline import run_flow
+    from .pipeline import record_stage
     out = Path(args.out)
     _check_outputs_apart(out, [args.centerlines])
-    run_flow(args.centerlines, out, progress=progress)
+    record_stage(out, "flow", args.centerlines, run_flow(args.centerlines, out, progress=progress))
 
 
 def cmd_run(args, progress: Progress) -> None:

@@ -212,47 +212,78 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
     return {"log": cache.log}
 
 
-def _downstream_plan(vessels: bool, scene: bool) -> List[str]:
+def _downstream_plan(vessels: bool, scene: bool, compartments: bool = True) -> List[str]:
     """The stages after compartments and vessels, in order."""
-    plan = ["surfaces"] + (["hexmesh", "flow"] if vessels else []) + ["biometrics"]
-    return plan + (["report", "scene"] if scene else [])
+    plan = (["surfaces"] if compartments else []) + (["hexmesh", "flow"] if vessels else [])
+    return plan + (["biometrics"] + (["report", "scene"] if scene else []) if compartments else [])
 
 
-def _run_downstream(cache, out_dir: Path, given: dict, sub, vessels: bool) -> None:
+def _run_downstream(cache, out_dir: Path, given: dict, sub, vessels: bool, compartments: bool = True,
+                    skip=()) -> dict:
     """Surfaces and tetrahedra, hex mesh and flow, biometrics, report and scene (each cached).
 
     *given*: the run's input paths by modality (report and scene need the T1; without it they
-    are left out); *sub(stage)*: the progress of one stage; *vessels*: hex mesh and flow too.
+    are left out); *sub(stage)*: the progress of one stage; *vessels*: hex mesh and flow too;
+    *compartments*: surfaces, biometrics, report and scene (the folder has labels.nii.gz);
+    *skip*: stages to leave out. Returns stage -> seconds of the stages that ran.
     """
-    plan = _downstream_plan(vessels, "T1" in given)
-    p = sub("surfaces")
-    # biometrics.tsv, which run_surfaces also updates, is the biometrics stage's output, not this one's
-    cache.run("surfaces", [out_dir / "labels.nii.gz"], {},
-              lambda: [f for f in _written(run_surfaces(out_dir / "labels.nii.gz", out_dir, progress=p))
-                       if f.name != "biometrics.tsv"])
+    import time
 
+    plan = [s for s in _downstream_plan(vessels, "T1" in given, compartments) if s not in skip]
+    seconds = {}
+
+    def run(stage, inputs, compute):
+        started = time.perf_counter()
+        if cache.run(stage, inputs, {}, compute):
+            seconds[stage] = time.perf_counter() - started
+
+    if "surfaces" in plan:
+        p = sub("surfaces")
+        # biometrics.tsv, which run_surfaces also updates, is the biometrics stage's output, not this one's
+        run("surfaces", [out_dir / "labels.nii.gz"],
+            lambda: [f for f in _written(run_surfaces(out_dir / "labels.nii.gz", out_dir, progress=p))
+                     if f.name != "biometrics.tsv"])
+    centerlines = out_dir / "centerlines.vtp"
     if "hexmesh" in plan:
-        from VesselLib.pipeline import run_flow, run_hexmesh
-        centerlines = out_dir / "centerlines.vtp"
+        from VesselLib.pipeline import run_hexmesh
         p = sub("hexmesh")
-        cache.run("hexmesh", [centerlines], {}, lambda: _written(run_hexmesh(centerlines, out_dir, progress=p)))
+        run("hexmesh", [centerlines], lambda: _written(run_hexmesh(centerlines, out_dir, progress=p)))
+    if "flow" in plan:
+        from VesselLib.pipeline import run_flow
         p = sub("flow")
-        cache.run("flow", [centerlines], {}, lambda: _written(run_flow(centerlines, out_dir, progress=p)))
+        run("flow", [centerlines], lambda: _written(run_flow(centerlines, out_dir, progress=p)))
+    if "biometrics" in plan:
+        p = sub("biometrics")
+        bio_inputs = [out_dir / "volume_biometrics.tsv", out_dir / "surface_biometrics.tsv"]
+        if (out_dir / "vessel_labels.nii.gz").is_file():
+            bio_inputs.append(out_dir / "vessel_labels.nii.gz")
+        run("biometrics", bio_inputs, lambda: [_merge_biometrics(out_dir, p)])
+    if "report" in plan:
+        t1_path = given["T1"]
+        p = sub("report")
+        run("report", [t1_path] + _report_inputs(out_dir), lambda: _write_run_report(out_dir, t1_path, p))
+    if "scene" in plan:
+        p = sub("scene")
+        run("scene", _scene_inputs(out_dir, given), lambda: write_run_scene(out_dir, given, p))
+    return seconds
 
-    p = sub("biometrics")
-    bio_inputs = [out_dir / "volume_biometrics.tsv", out_dir / "surface_biometrics.tsv"]
-    if (out_dir / "vessel_labels.nii.gz").is_file():
-        bio_inputs.append(out_dir / "vessel_labels.nii.gz")
-    cache.run("biometrics", bio_inputs, {}, lambda: [_merge_biometrics(out_dir, p)])
 
-    if "report" not in plan:
+
+#: the single stages whose results the review loop may reuse, and their cache inputs in a results folder
+RECORDED_STAGES = {"surfaces": "labels.nii.gz", "hexmesh": "centerlines.vtp", "flow": "centerlines.vtp"}
+
+
+def record_stage(out_dir: Path, stage: str, input_path: Path, result) -> None:
+    """Record a stage run on its own (``brainmesh surfaces``, the Slicer module's stage buttons)
+    in the folder's stage cache, under the key ``run`` and ``update`` give it, so that a later
+    review reuses it instead of recomputing it. Stages other than RECORDED_STAGES are ignored.
+    """
+    from .cache import StageCache
+    if stage not in RECORDED_STAGES:
         return
-    t1_path = given["T1"]
-    p = sub("report")
-    cache.run("report", [t1_path] + _report_inputs(out_dir), {}, lambda: _write_run_report(out_dir, t1_path, p))
-    p = sub("scene")
-    cache.run("scene", _scene_inputs(out_dir, given), {}, lambda: write_run_scene(out_dir, given, p))
-
+    cache = StageCache(out_dir)
+    outputs = [f for f in _written(result) if f.name != "biometrics.tsv" and Path(f).is_file()]
+    cache.record(stage, cache.key(stage, [Path(input_path)], {}), outputs)
 
 #: the run's input paths, kept so that the review loop can rebuild report and scene
 RUN_INPUTS = Path(".brainmesh") / "inputs.json"
@@ -304,7 +335,8 @@ def _edited_labels(edited, reference, what: str, allowed) -> "object":
     return image
 
 
-def run_update(out_dir: Path, labels=None, vessel_labels=None, progress: Optional[Progress] = None) -> dict:
+def run_update(out_dir: Path, labels=None, vessel_labels=None, progress: Optional[Progress] = None,
+               skip=()) -> dict:
     """The review loop: an edited segmentation replaces its stage's result, and only the stages
     that depend on it run again.
 
@@ -318,15 +350,21 @@ def run_update(out_dir: Path, labels=None, vessel_labels=None, progress: Optiona
 
     Parameters
     ----------
-    out_dir : a results folder of ``brainmesh run`` / ``compartments`` (or the Slicer module).
+    out_dir : a results folder of ``brainmesh run`` / ``compartments`` / ``vessels`` (or of
+        the Slicer modules).
     labels : edited compartments: label image or path (NIfTI/NRRD on the T1 grid, or a
         .seg.nrrd as Slicer saves it; resampled onto the T1 grid by nearest neighbour).
-    vessel_labels : edited vessels (labels 9 and 10), same forms.
+    vessel_labels : edited vessels (labels 9 and 10), same forms; put on the grid of the
+        folder's labels.nii.gz (else of its vessel_labels.nii.gz).
+    skip : downstream stages to leave out (e.g. ("hexmesh", "flow") when switched off).
 
     Returns
     -------
-    dict: "log" (list of (stage, "edited" | "unchanged" | "ran" | "reused")).
+    dict: "log" (list of (stage, "edited" | "unchanged" | "ran" | "reused")), "seconds"
+    (stage -> wall time of the stages that ran), "paths" (the files those stages wrote).
     """
+    import time
+
     import SimpleITK as sitk
     import numpy as np
 
@@ -339,37 +377,46 @@ def run_update(out_dir: Path, labels=None, vessel_labels=None, progress: Optiona
 
     progress = progress or silent()
     out_dir = Path(out_dir)
-    current_path = out_dir / "labels.nii.gz"
-    if not current_path.is_file():
-        raise InputError(f"--out: {out_dir} holds no compartments (labels.nii.gz): run brainmesh first")
+    current_path, current_vessels = out_dir / "labels.nii.gz", out_dir / "vessel_labels.nii.gz"
     if labels is None and vessel_labels is None:
         raise InputError("nothing to update: give the edited --labels or --vessel-labels")
-    current = sitk.ReadImage(str(current_path), sitk.sitkUInt8)
+    if labels is not None and not current_path.is_file():
+        raise InputError(f"--out: {out_dir} holds no compartments (labels.nii.gz) to update: run brainmesh first")
+    if vessel_labels is not None and not current_vessels.is_file():
+        raise InputError(f"--out: {out_dir} holds no vessels (vessel_labels.nii.gz) to update: run brainmesh first")
+    grid_path = current_path if current_path.is_file() else current_vessels
+    grid = sitk.ReadImage(str(grid_path), sitk.sitkUInt8)
     # every edited input is read and checked before anything is written
-    compartments = (_edited_labels(labels, current, "--labels", [v for v in L.BY_VALUE if 0 < v < L.ARTERIES])
+    compartments = (_edited_labels(labels, grid, "--labels", [v for v in L.BY_VALUE if 0 < v < L.ARTERIES])
                     if labels is not None else None)
-    vessels = (_edited_labels(vessel_labels, current, "--vessel-labels", [L.ARTERIES, L.VEINS])
+    vessels = (_edited_labels(vessel_labels, grid, "--vessel-labels", [L.ARTERIES, L.VEINS])
                if vessel_labels is not None else None)
-    if vessels is not None and not (out_dir / "centerlines.vtp").is_file() and not (out_dir / "vessel_labels.nii.gz").is_file():
-        raise InputError(f"--vessel-labels: {out_dir} holds no vessel results to update")
     cache = StageCache(out_dir)
     given = _read_run_inputs(out_dir)
-    has_vessels = vessels is not None or (out_dir / "centerlines.vtp").is_file()
+    has_compartments, has_vessels = current_path.is_file(), (out_dir / "centerlines.vtp").is_file() or vessels is not None
     plan = (["compartments"] if compartments is not None else []) + (["vessels"] if vessels is not None else [])
-    plan += _downstream_plan(has_vessels, "T1" in given)
+    plan += [s for s in _downstream_plan(has_vessels, "T1" in given, has_compartments) if s not in skip]
     step = {stage: (i / len(plan), (i + 1) / len(plan)) for i, stage in enumerate(plan)}
+    seconds = {}
 
     def sub(stage):
         return progress.sub(stage, *step[stage])
 
-    def same(image, path):
-        return path.is_file() and np.array_equal(sitk.GetArrayViewFromImage(image),
-                                                 sitk.GetArrayViewFromImage(sitk.ReadImage(str(path), sitk.sitkUInt8)))
+    def unchanged(stage, image, path):
+        """The edit equals the reviewer's last edit of this stage, or the file when that is the
+        stage's recorded result."""
+        edit = sitk.GetArrayFromImage(image)   # copies: a view of a temporary image would dangle
+        last = out_dir / ".brainmesh" / f"edited_{path.name}"
+        if last.is_file() and np.array_equal(edit, sitk.GetArrayFromImage(sitk.ReadImage(str(last), sitk.sitkUInt8))):
+            return True
+        recorded = cache.records.get(stage, {}).get("outputs", {}).get(path.name)
+        return (np.array_equal(edit, sitk.GetArrayFromImage(sitk.ReadImage(str(path), sitk.sitkUInt8)))
+                and recorded in (None, file_digest(path)))
 
     if compartments is not None:
+        started = time.perf_counter()
         sub("compartments")(0.0, "taking the edited compartments")
-        recorded = cache.records.get("compartments", {}).get("outputs", {}).get("labels.nii.gz")
-        if same(compartments, current_path) and recorded in (None, file_digest(current_path)):
+        if unchanged("compartments", compartments, current_path):
             cache.log.append(("compartments", "unchanged"))
         else:  # also a labels.nii.gz edited in place: its stage record follows the edit
             outputs = [write_image(compartments, current_path),
@@ -379,26 +426,31 @@ def run_update(out_dir: Path, labels=None, vessel_labels=None, progress: Optiona
             if not (out_dir / "surface_biometrics.tsv").is_file():  # a folder of `brainmesh compartments`
                 outputs.append(write_biometrics_tsv(rows, out_dir / "biometrics.tsv"))
             cache.adopt("compartments", outputs)
+            write_image(compartments, out_dir / ".brainmesh" / "edited_labels.nii.gz")
             cache.log.append(("compartments", "edited"))
-    if not (out_dir / "volume_biometrics.tsv").is_file():   # folders the Slicer module wrote stage by stage
+            seconds["compartments"] = time.perf_counter() - started
+    if has_compartments and not (out_dir / "volume_biometrics.tsv").is_file():  # folders written stage by stage
         write_biometrics_tsv(volume_biometrics(sitk.ReadImage(str(current_path), sitk.sitkUInt8)),
                              out_dir / "volume_biometrics.tsv")
     if vessels is not None:
+        started = time.perf_counter()
         p = sub("vessels")
-        recorded = cache.records.get("vessels", {}).get("outputs", {}).get("vessel_labels.nii.gz")
-        current_vessels = out_dir / "vessel_labels.nii.gz"
-        if same(vessels, current_vessels) and recorded in (None, file_digest(current_vessels)):
+        if unchanged("vessels", vessels, current_vessels):
             cache.log.append(("vessels", "unchanged"))
+            p(1.0, "the vessels are as they were")
         else:
             from VesselLib.pipeline import run_vessels_from_labels
             edited = write_image(vessels, out_dir / ".brainmesh" / "edited_vessel_labels.nii.gz")
-            cache.adopt("vessels", _written(run_vessels_from_labels(edited, out_dir, reference=current_path,
+            cache.adopt("vessels", _written(run_vessels_from_labels(edited, out_dir, reference=grid_path,
                                                                     progress=p)))
             cache.log.append(("vessels", "edited"))
-    _run_downstream(cache, out_dir, given, sub, vessels=has_vessels)
+            seconds["vessels"] = time.perf_counter() - started
+    seconds.update(_run_downstream(cache, out_dir, given, sub, vessels=has_vessels,
+                                   compartments=has_compartments, skip=skip))
     ran = [s for s, what in cache.log if what in ("ran", "edited")]
+    paths = {rel: out_dir / rel for s in ran for rel in cache.records.get(s, {}).get("outputs", {})}
     progress(1.0, f"updated {out_dir}: {', '.join(ran) or 'nothing changed'}")
-    return {"log": cache.log}
+    return {"log": cache.log, "seconds": seconds, "paths": paths}
 
 def _merge_biometrics(out_dir: Path, progress: Progress) -> Path:
     """biometrics.tsv = volume rows (compartments and, when present, vessels) + surface rows."""

@@ -199,7 +199,7 @@ def stitch_stations(stations: List[sitk.Image], *, rigid: bool = False, match_in
         to_station.append(pair)
         if match_intensity:
             on_prev = sitk.Resample(stations[k], placed[k - 1], pair, sitk.sitkLinear, 0.0, sitk.sitkFloat32)
-            m = sitk.GetArrayViewFromImage(_overlap_mask(placed[k - 1], stations[k], pair)) > 0
+            m = sitk.GetArrayFromImage(_overlap_mask(placed[k - 1], stations[k], pair)) > 0
             a = sitk.GetArrayViewFromImage(placed[k - 1])[m]
             b = sitk.GetArrayViewFromImage(on_prev)[m]
             ratio = float(a.mean()) / float(b.mean()) if b.size and b.mean() > 0 and a.mean() > 0 else 1.0
