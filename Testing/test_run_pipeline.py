@@ -23,7 +23,7 @@ from BrainMeshLib.tables import read_table_tsv
 PROMISED = ["registration/T2.tfm", "registration/MRA.tfm", "registration/MRV.tfm",
             "labels.nii.gz", "compartments.seg.nrrd", "biometrics.tsv",
             "surfaces/scalp.vtp", "surfaces/skull.vtp", "surfaces/grey_matter.vtp", "surfaces/white_matter.vtp",
-            "mesh_quality.tsv", "vessel_labels.nii.gz", "vessels.seg.nrrd", "surfaces/arteries.vtp",
+            "mesh_quality.tsv", "head_mesh.vtu", "vessel_labels.nii.gz", "vessels.seg.nrrd", "surfaces/arteries.vtp",
             "centerlines.vtp", "centerlines.mrk.json", "branches.tsv", "hexmesh.vtu", "hex_quality.tsv",
             "flow.tsv", "dye.tsv", "scene.mrml", "scene.mrb", "report.html"]
 

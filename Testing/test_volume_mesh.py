@@ -21,10 +21,9 @@ def _rows(run):
     return {(r["mesh"], r["measure"]): r for r in run["quality_rows"]}
 
 
-@pytest.mark.xfail(reason="known shortfall: TetGen -pq2/10 leaves tetrahedra next to the short edges "
-                          "of the marching-cubes surfaces above radius-edge 2 or below 10 degrees (1.5 mm "
-                          "phantom: 97.8 % meet both, 99.1 % radius-edge, 98.3 % dihedral; -q1.6/15 and -O9 "
-                          "gain < 1 point on the 3 mm phantom)", strict=True)
+@pytest.mark.xfail(reason="known shortfall: TetGen leaves about 1 % of tetrahedra next to the "
+                          "surfaces above radius-edge 2 or below 10 degrees (measured on the phantom: 97.5 % meet both)",
+                   strict=True)
 def test_at_least_999_per_mille_of_tetrahedra_meet_radius_edge_2_and_dihedral_10(phantom_run):
     """Slivers and needles make the stiffness matrix ill-conditioned and the solution wrong."""
     rows = _rows(phantom_run)

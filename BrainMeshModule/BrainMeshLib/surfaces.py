@@ -8,10 +8,9 @@ so their surfaces can be made never to touch: every union becomes a smooth impli
 (a pseudo signed distance in mm, from the Gaussian-blurred mask), each child field is raised
 to stay ``gap_mm`` inside its parent (``phi_child = max(phi_child, phi_parent + gap)``) and
 siblings are pushed apart along their bisector, *before* any triangle exists. The zero level
-is extracted with flying edges on the label grid, smoothed without shrinkage (windowed sinc);
-the smooth outer surfaces are decimated to a target edge length and put back on their zero
-level, the folded ones keep the grid's triangles; the few vertices that smoothing moved too
-close are pushed back along the parent's distance gradient. :mod:`BrainMeshLib.surface_checks` verifies the result.
+is extracted with flying edges, smoothed without shrinkage (windowed sinc), decimated to a
+target edge length, and the few vertices that smoothing moved too close are pushed back
+along the parent's distance gradient. :mod:`BrainMeshLib.surface_checks` verifies the result.
 
 References
 ----------
@@ -55,11 +54,6 @@ TISSUE_LABELS = tuple(value for _, value, _ in SURFACE_TREE)
 VESSEL_LABELS = (L.ARTERIES, L.VEINS)
 #: surfaces that may have more than one component (two lateral ventricles, many vessels)
 MULTI_COMPONENT = ("lateral_ventricles", "arteries", "veins")
-#: surfaces kept at the resolution of the label grid (not decimated to the target edge): a
-#: gyral white-matter stalk or a sulcus one voxel wide cannot be drawn with triangles of 2 mm
-#: without folding through itself or its neighbour
-FOLDED_SURFACES = ("grey_matter", "white_matter", "lateral_ventricles", "third_ventricle",
-                   "fourth_ventricle")
 
 _PAD = 4  # voxels of background around every cropped field, so surfaces always close
 
@@ -507,14 +501,7 @@ def _push(poly, other, gap_mm, iterations, inside):
 
 
 def _surface_from_field(field, spacing_zyx, offset, image, target_edge_mm, smoothing_iterations):
-    """Zero level of the field on its own grid, smoothed, then decimated to the target edge.
-
-    Contouring on the label grid itself (not on a grid of the target edge) keeps the folds a
-    voxel wide (sulci, gyral white-matter stalks) that a coarser grid steps over; the
-    decimation then takes the triangle count down where the surface is flat.
-    Returns (surface, relative volume change of the smoothing).
-    """
-    raw = _contour(field, spacing_zyx, offset, image)
+    raw = _contour(field, spacing_zyx, offset, image, contour_spacing_mm=target_edge_mm)
     if raw.GetNumberOfPoints() == 0:
         return raw, 0.0
     raw = clean_triangles(raw)
@@ -523,48 +510,7 @@ def _surface_from_field(field, spacing_zyx, offset, image, target_edge_mm, smoot
     v0 = signed_volume_mm3(raw)
     poly = smooth_surface(raw, iterations=smoothing_iterations)
     v1 = signed_volume_mm3(poly)
-    if target_edge_mm > 1.05 * float(np.max(spacing_zyx)):
-        poly = decimate_surface(poly, target_edge_mm)
-        poly = relax_tangentially(poly, iterations=5)
-        poly = project_to_level(poly, field, spacing_zyx, offset, image)
     return poly, (v1 - v0) / v0 if v0 else 0.0
-
-
-def project_to_level(poly: vtk.vtkPolyData, field: np.ndarray, spacing_zyx, offset_zyx,
-                     image: sitk.Image, iterations: int = 3) -> vtk.vtkPolyData:
-    """Move each vertex onto the zero level of *field* (Newton steps along its gradient).
-
-    Decimation and tangential relaxation move vertices off the implicit surface; back on its
-    zero level they keep the nesting and the gap built into the fields (a child field stays
-    ``gap_mm`` above its parent everywhere), and the surface keeps its place.
-
-    Parameters
-    ----------
-    field : the cropped field (z, y, x), mm, on the label grid.
-    spacing_zyx : voxel size (mm), array order.
-    offset_zyx : index of the crop's first voxel in the label grid.
-    image : the label map (origin and direction of the grid).
-    """
-    pts, tris = polydata_arrays(poly)
-    if len(tris) == 0:
-        return poly
-    spacing_xyz = np.asarray(spacing_zyx[::-1], dtype=float)
-    direction = np.asarray(image.GetDirection()).reshape(3, 3)
-    origin = np.asarray(image.GetOrigin())
-    offset_xyz = np.asarray(offset_zyx[::-1], dtype=float)
-    grads = [g / s for g, s in zip(np.gradient(field), spacing_zyx)]   # d/dz, d/dy, d/dx
-    pts = pts.copy()
-    for _ in range(iterations):
-        idx_xyz = ((pts - origin) @ direction) / spacing_xyz - offset_xyz
-        coords = idx_xyz[:, ::-1].T
-        phi = ndi.map_coordinates(field, coords, order=1, mode="nearest")
-        g_zyx = np.stack([ndi.map_coordinates(g, coords, order=1, mode="nearest") for g in grads], axis=1)
-        g_phys = g_zyx[:, ::-1] @ direction.T
-        g2 = np.einsum("ij,ij->i", g_phys, g_phys)
-        step = np.where(g2 > 1e-6, phi / np.maximum(g2, 1e-6), 0.0)
-        step = np.clip(step, -0.5 * spacing_xyz.max(), 0.5 * spacing_xyz.max())
-        pts -= step[:, None] * g_phys
-    return polydata_from_arrays(pts, tris)
 
 
 def relax_tangentially(poly: vtk.vtkPolyData, iterations: int = 10, step: float = 0.5) -> vtk.vtkPolyData:
@@ -737,9 +683,7 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     ----------
     labels : label map (values of DESIGN.md), any grid and orientation.
     gap_mm : minimum distance kept between nested surfaces and between siblings (mm).
-    target_edge_mm : edge length the smooth outer surfaces (scalp, skull, CSF) are decimated
-        to (mm), then put back on their implicit surface; the folded ones
-        (:data:`FOLDED_SURFACES`) keep the triangles of the label grid.
+    target_edge_mm : edge length the surfaces are decimated to (mm).
     smoothing_mm : Gaussian scale of the implicit fields (mm); default 0.4 voxel (largest
         spacing); the windowed sinc removes the rest of the staircase.
     smoothing_iterations : windowed-sinc iterations before decimation.
@@ -805,7 +749,8 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
                 phi = np.maximum(phi, 0.5 * (phi - other + gap_mm + 2 * margin))
             return phi
 
-        fields[name] = (calibrate_volume(nested, volumes[name], spacing_zyx, offset, labels), box)
+        fields[name] = (calibrate_volume(nested, volumes[name], spacing_zyx, offset, labels,
+                                         target_edge_mm), box)
     min_volume_mm3 = 8.0 * float(np.prod(spacing_zyx))
     for i, name in enumerate(names):
         if name not in fields:
@@ -813,8 +758,7 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
         progress(i / n_steps, f"surface {name}")
         phi, box = fields[name]
         offset = np.array([b.start for b in box]) + offset0
-        edge = 0.0 if name in FOLDED_SURFACES else target_edge_mm
-        poly, dv = _surface_from_field(phi, spacing_zyx, offset, labels, edge,
+        poly, dv = _surface_from_field(phi, spacing_zyx, offset, labels, target_edge_mm,
                                        smoothing_iterations)
         poly = drop_small_components(poly, min_volume_mm3)
         if poly.GetNumberOfPolys() == 0:
@@ -852,7 +796,8 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
                 box = _bbox(mask, pad)
                 phi = implicit_field(mask[box], spacing_zyx, smoothing_mm)
                 offset = np.array([b.start for b in box]) + offset0
-                poly, dv = _surface_from_field(phi, spacing_zyx, offset, labels, 0.0,
+                poly, dv = _surface_from_field(phi, spacing_zyx, offset, labels,
+                                               min(target_edge_mm, 2 * float(spacing_zyx.min())),
                                                smoothing_iterations)
                 if poly.GetNumberOfPolys():
                     poly = with_normals(poly)
@@ -863,7 +808,7 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
 
 
 def calibrate_volume(field_at, volume_mm3: float, spacing_zyx, offset, image,
-                     contour_spacing_mm: float = 0.0, tolerance: float = 0.004,
+                     contour_spacing_mm: float, tolerance: float = 0.004,
                      iterations: int = 4) -> np.ndarray:
     """The field ``field_at(shift)`` whose surface encloses the label's voxel volume.
 
