@@ -339,6 +339,17 @@ def set_segment_array(segmentation_node, segment_name: str, mask, reference_imag
 
 # ------------------------------------------------------------------ the runs the Logic tests share
 
+def _apply(scene, logic, p) -> dict:
+    """What the Apply button does: the Logic's process with the stages the parameter node switches on.
+    Returns "parameters", "logic", "added" (the nodes the run added to *scene*) and "seconds"."""
+    before = {scene.GetNthNode(i).GetID() for i in range(scene.GetNumberOfNodes())}
+    started = time.perf_counter()
+    logic.process(p, logic.checkedStages(p))
+    seconds = time.perf_counter() - started
+    added = [scene.GetNthNode(i) for i in range(scene.GetNumberOfNodes()) if scene.GetNthNode(i).GetID() not in before]
+    return {"parameters": p, "logic": logic, "added": added, "seconds": seconds}
+
+
 def brainmesh_run(tmp_path_factory) -> dict:
     """BrainMeshModuleLogic.process on the phantom's T1 and T2 volume nodes with the stages the Apply button
     would run for them (registration, compartments, surfaces and tetrahedra), once per session.
@@ -354,14 +365,7 @@ def brainmesh_run(tmp_path_factory) -> dict:
         with installed(scene):
             logic = module.BrainMeshModuleLogic()
             p = parameters("BrainMeshModule", t1Volume=volumes["T1"], t2Volume=volumes["T2"], outputDirectory=out)
-            before = {scene.GetNthNode(i).GetID() for i in range(scene.GetNumberOfNodes())}
-            started = time.perf_counter()
-            logic.process(p, logic.checkedStages(p))
-            seconds = time.perf_counter() - started
-            added = [scene.GetNthNode(i) for i in range(scene.GetNumberOfNodes())
-                     if scene.GetNthNode(i).GetID() not in before]
-        return {"scene": scene, "volumes": volumes, "parameters": p, "logic": logic, "added": added, "out": out,
-                "phantom": folder, "seconds": seconds}
+            return dict(_apply(scene, logic, p), scene=scene, volumes=volumes, out=out, phantom=folder)
     return shared_run("brainmesh run", tmp_path_factory, make)
 
 
@@ -377,12 +381,5 @@ def vessel_run(tmp_path_factory) -> dict:
             logic = module.VesselModuleLogic()
             p = parameters("VesselModule", mraVolume=volumes["MRA"], mrvVolume=volumes["MRV"],
                            referenceVolume=volumes["T1"], outputDirectory=out)
-            before = {scene.GetNthNode(i).GetID() for i in range(scene.GetNumberOfNodes())}
-            started = time.perf_counter()
-            logic.process(p, logic.checkedStages(p))
-            seconds = time.perf_counter() - started
-            added = [scene.GetNthNode(i) for i in range(scene.GetNumberOfNodes())
-                     if scene.GetNthNode(i).GetID() not in before]
-        return {"scene": scene, "volumes": volumes, "parameters": p, "logic": logic, "added": added, "out": out,
-                "phantom": folder, "seconds": seconds}
+            return dict(_apply(scene, logic, p), scene=scene, volumes=volumes, out=out, phantom=folder)
     return shared_run("vessel run", tmp_path_factory, make)

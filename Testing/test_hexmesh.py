@@ -183,20 +183,26 @@ def _straight(a, b, r0, r1, n=12):
             "type": 0}
 
 
+def _mesh_closed(segs, expected, open_message):
+    """Mesh the segments (branch ids in order); assert the (segments, bifurcations) meshed equal *expected*,
+    every scaled Jacobian above the bound and a closed lumen. Returns the HexMeshResult."""
+    for i, sg in enumerate(segs):
+        sg["branch_id"] = i
+    r = build_hexmesh(VesselGraph.from_polydata(polydata_from_segments(segs)))
+    assert (r.segments_meshed, r.junctions_meshed) == expected, \
+        f"coverage {r.segments_meshed}/{expected[0]} segments, {r.junctions_meshed}/{expected[1]} bifurcations: {r.notes}"
+    sj = vtk_to_numpy(r.grid.GetCellData().GetArray("ScaledJacobian"))
+    assert sj.min() > MIN_SCALED_JACOBIAN, f"worst scaled Jacobian {sj.min():.3f}"
+    assert _open_edges(_lumen_surface(r.grid)) == 0, open_message
+    return r
+
+
 def test_two_bifurcations_closer_than_their_radius_are_meshed_as_one_junction():
     """Real trees have bifurcations a millimetre apart; they must be meshed, not left as holes in the mesh."""
     a, b = [0, 0, 0.0], [0, 0, 1.2]                   # 1.2 mm apart, radius 1.3 mm between them
     segs = [_straight([0, 0, -20], a, 1.5, 1.5), _straight(a, [15, 0, 3], 1.0, 0.9), _straight(a, b, 1.3, 1.3, 4),
             _straight(b, [-12, 0, 12], 1.0, 0.9), _straight(b, [0, 12, 12], 1.0, 0.9)]
-    for i, sg in enumerate(segs):
-        sg["branch_id"] = i
-    g = VesselGraph.from_polydata(polydata_from_segments(segs))
-    r = build_hexmesh(g)
-    assert (r.segments_meshed, r.junctions_meshed) == (5, 2), \
-        f"coverage {r.segments_meshed}/5 segments, {r.junctions_meshed}/2 bifurcations: {r.notes}"
-    sj = vtk_to_numpy(r.grid.GetCellData().GetArray("ScaledJacobian"))
-    assert sj.min() > MIN_SCALED_JACOBIAN, f"worst scaled Jacobian {sj.min():.3f}"
-    assert _open_edges(_lumen_surface(r.grid)) == 0, "the lumen around the close bifurcations is not closed"
+    r = _mesh_closed(segs, (5, 2), "the lumen around the close bifurcations is not closed")
     ratio = r.lumen_volume_mm3 / r.tube_volume_mm3
     assert abs(ratio - 1) <= 0.05, f"lumen {r.lumen_volume_mm3:.1f} vs tubes {r.tube_volume_mm3:.1f} mm^3"
 
@@ -207,15 +213,7 @@ def test_a_stub_shorter_than_its_radius_is_meshed_and_capped_with_its_junction()
     stub_end = [0.8, 0.1, -0.3]                                           # 0.86 mm long, radius 1.0 mm
     segs = [_straight([0, 0, -20], a, 1.5, 1.5), _straight(a, [12, 0, 12], 1.1, 1.0),
             _straight(a, [-12, 0, 12], 1.1, 1.0), _straight(a, stub_end, 1.0, 1.0, 4)]
-    for i, sg in enumerate(segs):
-        sg["branch_id"] = i
-    g = VesselGraph.from_polydata(polydata_from_segments(segs))
-    r = build_hexmesh(g)
-    assert (r.segments_meshed, r.junctions_meshed) == (4, 1), \
-        f"coverage {r.segments_meshed}/4 segments, {r.junctions_meshed}/1 bifurcation: {r.notes}"
-    sj = vtk_to_numpy(r.grid.GetCellData().GetArray("ScaledJacobian"))
-    assert sj.min() > MIN_SCALED_JACOBIAN, f"worst scaled Jacobian {sj.min():.3f}"
-    assert _open_edges(_lumen_surface(r.grid)) == 0, "the lumen around the stub is not closed"
+    r = _mesh_closed(segs, (4, 1), "the lumen around the stub is not closed")
     centers = vtk.vtkCellCenters()
     centers.SetInputData(r.boundary)
     centers.Update()
