@@ -43,3 +43,27 @@ def phantom_dir(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("phantom")
     write_phantom(out, seed=0, spacing_mm=SMALL_PHANTOM_SPACING_MM, progress=silent())
     return out
+
+
+def true_t2_transform(phantom: Path):
+    """The phantom's true T2 -> T1 transform (truth/transforms.json) as a SimpleITK transform."""
+    import json
+    import numpy as np
+    import SimpleITK as sitk
+    m = np.array(json.loads((phantom / "truth" / "transforms.json").read_text(encoding="utf-8"))["T2"]["matrix"])
+    return sitk.AffineTransform(m[:3, :3].ravel().tolist(), m[:3, 3].tolist())
+
+
+@pytest.fixture(scope="session")
+def segmented_phantom(phantom_dir):
+    """(CompartmentResult, truth label array) of the session phantom segmented from its T1
+    and T2 (true T2 transform): the labels a user of the demo gets, shared by the
+    compartment tests and the meshing tests of segmented labels."""
+    import SimpleITK as sitk
+    from BrainMeshLib.compartments import segment_compartments
+    from BrainMeshLib.progress import silent
+    t1 = sitk.ReadImage(str(phantom_dir / "T1.nii.gz"), sitk.sitkFloat32)
+    t2 = sitk.ReadImage(str(phantom_dir / "T2.nii.gz"), sitk.sitkFloat32)
+    result = segment_compartments(t1, t2, t2_to_t1=true_t2_transform(phantom_dir), progress=silent())
+    truth = sitk.GetArrayFromImage(sitk.ReadImage(str(phantom_dir / "truth" / "labels.nii.gz")))
+    return result, truth
