@@ -1086,12 +1086,17 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
         volumes = {name: slicer.util.loadVolume(str(folder / f"{name}.nii.gz")) for name in ("T1", "T2")}
         return folder, volumes
 
-    def _parameters(self, logic, volumes, outDir):
+    def _prepared(self):
+        """(phantom folder, loaded volumes, a fresh logic, its parameter node with T1 and T2 set, an empty
+        output folder): the set-up every phantom test starts from."""
+        folder, volumes = self._phantom()
+        logic = BrainMeshModuleLogic()
+        outDir = pathlib.Path(tempfile.mkdtemp(prefix="BrainMeshSelfTest-"))
         p = logic.getParameterNode()
         p.t1Volume = volumes["T1"]
         p.t2Volume = volumes.get("T2")
-        p.outputDirectory = pathlib.Path(outDir)
-        return p
+        p.outputDirectory = outDir
+        return folder, volumes, logic, p, outDir
 
     def _nodeIds(self):
         return {slicer.mrmlScene.GetNthNode(i).GetID() for i in range(slicer.mrmlScene.GetNumberOfNodes())}
@@ -1116,9 +1121,7 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
         """A user who presses Cancel must find the scene exactly as before the run."""
         from BrainMeshLib.errors import Cancelled
         self.delayDisplay("Cancel leaves the scene as it was")
-        _folder, volumes = self._phantom()
-        logic = BrainMeshModuleLogic()
-        p = self._parameters(logic, volumes, tempfile.mkdtemp(prefix="BrainMeshSelfTest-"))
+        _folder, _volumes, logic, p, _outDir = self._prepared()
         before = self._nodeIds()
         with self.assertRaises(Cancelled):
             logic.process(p, ["compartments", "surfaces"], lambda stage, fraction, message: True)
@@ -1131,10 +1134,7 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
         import SimpleITK as sitk
         from BrainMeshLib import labels as label_table
         self.delayDisplay("Compartments of the 3 mm phantom")
-        folder, volumes = self._phantom()
-        logic = BrainMeshModuleLogic()
-        outDir = pathlib.Path(tempfile.mkdtemp(prefix="BrainMeshSelfTest-"))
-        p = self._parameters(logic, volumes, outDir)
+        folder, _volumes, logic, p, outDir = self._prepared()
         logic.process(p, ["compartments", "surfaces"])
 
         segmentation = p.outputSegmentation
@@ -1167,10 +1167,7 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
         from scipy import ndimage
         from BrainMeshLib.tables import read_table_tsv
         self.delayDisplay("Update after editing the skull")
-        _folder, volumes = self._phantom()
-        logic = BrainMeshModuleLogic()
-        outDir = pathlib.Path(tempfile.mkdtemp(prefix="BrainMeshSelfTest-"))
-        p = self._parameters(logic, volumes, outDir)
+        _folder, volumes, logic, p, outDir = self._prepared()
         logic.process(p, ["compartments", "surfaces"])
         skullFile = outDir / "surfaces" / "skull.vtp"
         skullBefore = skullFile.read_bytes()
@@ -1215,10 +1212,7 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
         models, tables, transform and moved volume) must come back with its data."""
         from BrainMeshLib import mrml
         self.delayDisplay("Save as .mrb and reopen")
-        _folder, volumes = self._phantom()
-        logic = BrainMeshModuleLogic()
-        outDir = pathlib.Path(tempfile.mkdtemp(prefix="BrainMeshSelfTest-"))
-        p = self._parameters(logic, volumes, outDir)
+        _folder, _volumes, logic, p, outDir = self._prepared()
         logic.process(p, ["registration", "compartments"])
 
         def summary():
