@@ -55,9 +55,7 @@ def _phantom_dices(result, truth):
 
 # ------------------------------------------------------------------ phantom, default noise
 
-@pytest.mark.parametrize("name", ["scalp", "skull", "grey matter", pytest.param(
-    "white matter", marks=pytest.mark.xfail(strict=False, reason="measured WM Dice 0.945 on the "
-                                            "1.5 mm phantom of 10:47 UTC (GM 0.960, scalp 0.997, skull 0.969)"))])
+@pytest.mark.parametrize("name", ["scalp", "skull", "grey matter", "white matter"])
 def test_each_compartment_matches_the_phantom(phantom, name):
     """A head model is only as good as its compartments: each must overlap the phantom's
     truth with Dice >= 0.95 at the default noise (3 %) and bias (20 %)."""
@@ -65,8 +63,6 @@ def test_each_compartment_matches_the_phantom(phantom, name):
     assert d >= 0.95, f"{name} overlaps the phantom truth with Dice {d:.3f} < 0.95"
 
 
-@pytest.mark.xfail(strict=False, reason="measured all-CSF Dice 0.927 at 1.5 mm (sulci 1.6 mm wide: "
-                   "partial volume); the best single T1 threshold reaches 0.97")
 def test_all_csf_matches_the_phantom(phantom):
     """CSF carries the flow of the model: all CSF labels together need Dice >= 0.95."""
     d = _phantom_dices(*phantom)["all CSF"]
@@ -130,9 +126,8 @@ def test_scalp_and_skull_survive_strong_noise_and_bias(noisy_phantom, name):
     assert d >= 0.90, f"{name}: Dice {d:.3f} < 0.90 at noise 9 %, bias 40 %"
 
 
-@pytest.mark.xfail(strict=False, reason="measured at noise 9 %, bias 40 %, 1.5 mm (11:34 UTC): all CSF "
-                   "0.886, GM 0.808, WM 0.768; the best single threshold of the denoised T1 splits GM/WM "
-                   "at 0.80 only, the mixture's spatial prior is not strong enough yet")
+@pytest.mark.xfail(strict=True, reason="measured at noise 9 %, bias 40 %, 1.5 mm (15:45 UTC): all CSF "
+                   "0.895, GM 0.863, WM 0.813")
 @pytest.mark.parametrize("name", ["all CSF", "grey matter", "white matter"])
 def test_tissues_survive_strong_noise_and_bias(noisy_phantom, name):
     """Scanners differ: at 9 % noise and 40 % bias each compartment still needs Dice >= 0.90."""

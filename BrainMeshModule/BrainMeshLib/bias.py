@@ -89,3 +89,58 @@ def correct_bias(image: sitk.Image, mask: Optional[sitk.Image] = None, *,
         corrected = sitk.CurvatureFlow(corrected, timeStep=0.0625, numberOfIterations=int(denoise_iterations))
     corrected = sitk.Cast(corrected, sitk.sitkFloat32)
     return BiasResult(corrected=corrected, log_field=log_field, mask=mask)
+
+
+def bias_from_tissues(image: sitk.Image, classes: sitk.Image, posteriors: np.ndarray, *,
+                      sigma_mm: float = 20.0, min_posterior: float = 0.9,
+                      tissue_classes=(2, 3)) -> sitk.Image:
+    """Residual bias removed with the tissue classes as a model (Wells et al. 1996).
+
+    N4 sharpens the histogram of the whole head; with strong noise and bias it leaves a
+    field of several per cent, as large as the grey/white contrast. Once the brain is
+    classified, each confidently classified voxel (posterior >= *min_posterior*) of
+    *tissue_classes* (grey and white matter) measures the field as its intensity over its
+    class's median; a normalised Gaussian smoothing of width *sigma_mm* interpolates the
+    field between them, and the image is divided by it. Voxels without a tissue voxel near
+    them keep their value.
+
+    Parameters
+    ----------
+    image : the image the classes were computed on (or a second channel on its grid).
+    classes : uint8 classes (:class:`BrainMeshLib.tissues.TissueResult`), 0 outside the brain.
+    posteriors : float (3, z, y, x) posteriors of CSF, GM, WM.
+    sigma_mm : smoothness of the field (mm).
+
+    Returns
+    -------
+    float32 image on the same grid.
+
+    References
+    ----------
+    Wells WM et al. Adaptive segmentation of MRI data. IEEE TMI 15(4):429, 1996.
+    doi:10.1109/42.511747
+    """
+    a = sitk.GetArrayFromImage(image).astype(np.float32)
+    c = sitk.GetArrayViewFromImage(classes)
+    weight = np.zeros(a.shape, np.float32)
+    ratio = np.zeros(a.shape, np.float32)
+    for j in tissue_classes:
+        sel = (c == j) & (posteriors[j - 1] >= min_posterior)
+        if np.count_nonzero(sel) < 100:
+            continue
+        ratio[sel] = a[sel] / max(float(np.median(a[sel])), 1e-6)
+        weight[sel] = 1.0
+
+    def smooth(x):
+        im = sitk.GetImageFromArray(x)
+        im.CopyInformation(image)
+        return sitk.GetArrayFromImage(sitk.SmoothingRecursiveGaussian(im, float(sigma_mm)))
+
+    if not weight.any():
+        return sitk.Cast(image, sitk.sitkFloat32)
+    w = smooth(weight)
+    field = np.where(w > 1e-3, smooth(ratio) / np.maximum(w, 1e-3), 1.0)
+    field[(c == 0) | ~(field > 0.2)] = 1.0
+    out = sitk.GetImageFromArray(a / field)
+    out.CopyInformation(image)
+    return out

@@ -24,7 +24,7 @@ import SimpleITK as sitk
 from scipy import ndimage as ndi
 
 from . import labels as L
-from .bias import correct_bias
+from .bias import bias_from_tissues, correct_bias
 from .brain import close_mm, dilate_mm, erode_mm, extract_brain, is_brain_extracted, largest_component
 from .csf import csf_from_t2, split_ventricles
 from .errors import InputError
@@ -32,16 +32,18 @@ from .imageio import validate_image
 from .progress import Progress, silent
 from .separation import sulcal_seam
 from .skull_scalp import head_mask, outer_skull, outer_table_from_t1
-from .tissues import CSF_CLASS, GM_CLASS, WM_CLASS, classify_tissues
+from .tissues import CSF_CLASS, GM_CLASS, WM_CLASS, classify_tissues, refine_grey_white
 
 #: default options of :func:`segment_compartments` (override by keyword)
 DEFAULTS = dict(
     mrf_beta=0.35,            # Potts weight of the tissue mixture
     check_bias_correction=True,  # keep N4 only if it sharpens grey/white (see source)
     refine_bias_in_cavity=False,  # second N4 pass in the cavity: flattens GM/WM contrast on the phantom
-    denoise_iterations=3,     # curvature-flow iterations on the T1 before the mixture  # second N4 pass fitted in the cranial cavity
+    denoise_iterations=3,     # curvature-flow iterations on the T1 before the mixture
     pv_majority=True,         # partial-volume voxels go to the tissue filling most of them
-    use_t2_channel=False,     # T2 as a second channel of the tissue mixture
+    use_t2_channel=False,     # T2 as a second channel of the whole tissue mixture
+    grey_white_t2=True,       # with a T2: grey and white split again on T1 and T2 together
+    tissue_bias_iterations=2,  # residual bias removed with the tissue classes as model, then reclassified
     brain_erosion_mm=3.5,     # erosion that cuts the brain from the scalp (brain.py)
     max_brain_ml=1800.0,      # a larger extracted brain means scalp was included
     skull_thickness_mm=7.0,   # T1-only cavity: the outer table surface eroded by this
@@ -51,6 +53,7 @@ DEFAULTS = dict(
     csf_histogram_margin_mm=2.0,  # T2 Otsu classes computed in the brain dilated by this
     seam_min_csf_posterior=0.1,  # a sulcal seam is cut only where P(CSF) reaches this
     csf_source="t1_mixture",  # CSF inside the cavity: "t1_mixture" or "t2_otsu" (the paper)
+    t1_cavity_edge=True,      # with a T2: the cavity's edge redrawn at the CSF/bone midpoint of the T1
 )
 
 
@@ -135,27 +138,45 @@ def sharper_tissue_contrast(corrected: sitk.Image, plain: sitk.Image, head: np.n
     return corrected
 
 
-def refine_cavity_edge(icv: np.ndarray, t2: sitk.Image, csf: np.ndarray, head: np.ndarray,
-                       spacing_mm, reach_mm: float = 2.5) -> np.ndarray:
-    """Move the cavity's edge to the CSF/bone partial-volume midpoint on T2.
+def refine_cavity_edge(icv: np.ndarray, image: sitk.Image, csf: np.ndarray, head: np.ndarray,
+                       spacing_mm, reach_mm: float = 2.5, trim: bool = False) -> np.ndarray:
+    """Move the cavity's edge to the CSF/bone partial-volume midpoint of *image*.
 
-    The Otsu CSF threshold lies between grey matter and CSF, above the midpoint between CSF
-    and bone, so the cavity it draws stops short of the inner skull by up to a voxel. Voxels
-    within *reach_mm* outside it whose T2 is above that midpoint (median T2 of the CSF and of
-    the dark voxels just outside) join the cavity when they touch it.
+    CSF is brighter than bone on T2 and on the phantom-like T1 gradient echo alike. The
+    midpoint is halfway between the CSF level (median of *image* in the core of *csf*)
+    and the bone level (median of the darker half of the voxels within *reach_mm* outside
+    it). Voxels within *reach_mm* outside the cavity and above the midpoint join it when they
+    touch it. With *trim*, cavity voxels within *reach_mm* of its edge and below the midpoint
+    leave it when they touch the outside, so the edge moves both ways: on T2 the Otsu CSF
+    threshold lies above the midpoint (the cavity stops short of the inner skull), while
+    the T2's coarser grid and the closing of the CSF candidates round the edge outwards
+    elsewhere; the T1's finer grid then draws it (phantom at 1.5 mm: cavity Dice 0.988 ->
+    0.998, all-CSF 0.926 -> 0.96).
     """
-    a = sitk.GetArrayViewFromImage(t2)
+    a = sitk.GetArrayViewFromImage(image)
     shell = dilate_mm(icv, reach_mm, spacing_mm) & ~icv & head
-    if not shell.any() or not csf.any():
+    if not shell.any() or not np.any(csf & icv):
         return icv
-    csf_level = float(np.median(a[csf & icv]))
+    # pure CSF: the candidates' core (ventricles, cisterns), free of the partial volume with
+    # tissue that thin sulcal CSF carries
+    core = csf & icv & erode_mm(csf, max(spacing_mm) * 1.01, spacing_mm)
+    csf_level = float(np.median(a[core if np.count_nonzero(core) >= 100 else csf & icv]))
     outside = a[shell]
     bone_level = float(np.median(outside[outside < np.median(outside)]))
+    if not csf_level > bone_level:
+        return icv
     half = 0.5 * (csf_level + bone_level)
     grow = shell & (a > half)
     lab, _ = ndi.label(grow | icv)
     keep = np.unique(lab[icv])
-    return icv | (np.isin(lab, keep[keep > 0]) & grow)
+    out = icv | (np.isin(lab, keep[keep > 0]) & grow)
+    if trim:
+        rim = out & ~erode_mm(out, reach_mm, spacing_mm) & (a <= half)
+        lab, _ = ndi.label(rim | ~out)
+        outer_ids = np.unique(lab[~out])
+        out = out & ~(np.isin(lab, outer_ids[outer_ids > 0]) & rim)
+        out = largest_component(out)
+    return out
 
 
 def merge_disjoint(masks: Dict[str, np.ndarray], reference: sitk.Image) -> sitk.Image:
@@ -257,6 +278,8 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         icv = ndi.binary_fill_holes(close_mm(brain_arr | csf_t2, 3.0, sp))
         icv = largest_component(icv)
         icv = refine_cavity_edge(icv, t2c, csf_t2, head_arr, sp)
+        if opt["t1_cavity_edge"]:
+            icv = refine_cavity_edge(icv, t1c, csf_t2, head_arr, sp, trim=True)
     else:
         # T1 only: CSF and bone are both dark; the cavity is the outer table surface (brain
         # grown through the dark band to the bright scalp) less a skull thickness, and never
@@ -277,8 +300,17 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         # second N4 pass inside the cavity only: scalp fat and bone no longer pull the field
         t1_tissue = correct_bias(t1, icv_img, iterations=(50, 40, 30),
                                  denoise_iterations=opt["denoise_iterations"]).corrected
-    tis = classify_tissues(t1_tissue, icv_img, t2c if opt["use_t2_channel"] else None,
-                           mrf_beta=opt["mrf_beta"], pv_majority=opt["pv_majority"])
+    t2_tissue = t2c
+    for it in range(int(opt["tissue_bias_iterations"]) + 1):
+        if it:
+            # residual bias measured on the classified grey and white matter (Wells 1996)
+            t1_tissue = bias_from_tissues(t1_tissue, tis.classes, tis.posteriors)
+            if t2_tissue is not None:
+                t2_tissue = bias_from_tissues(t2_tissue, tis.classes, tis.posteriors)
+        tis = classify_tissues(t1_tissue, icv_img, t2_tissue if opt["use_t2_channel"] else None,
+                               mrf_beta=opt["mrf_beta"], pv_majority=opt["pv_majority"])
+        if t2_tissue is not None and opt["grey_white_t2"] and not opt["use_t2_channel"]:
+            tis = refine_grey_white(tis, t1_tissue, t2_tissue, mrf_beta=opt["mrf_beta"])
     post = tis.posteriors
     cls = sitk.GetArrayViewFromImage(tis.classes)
     if csf_t2 is not None and opt["csf_source"] == "t2_otsu":
