@@ -14,6 +14,9 @@ Shattuck DW et al. Magnetic resonance image tissue classification using a partia
 model. NeuroImage 13(5):856, 2001. doi:10.1006/nimg.2000.0730
 Dogdas B, Shattuck DW, Leahy RM. Segmentation of skull and scalp in 3-D human MRI using
 mathematical morphology. Hum Brain Mapp 26(4):273, 2005. doi:10.1002/hbm.20159
+Maurer CR, Qi R, Raghavan V. A linear time algorithm for computing exact Euclidean distance
+transforms of binary images in arbitrary dimensions. IEEE TPAMI 25(2):265, 2003.
+doi:10.1109/TPAMI.2003.1177156 (the distance maps behind the *_mm morphology)
 """
 
 from dataclasses import dataclass
@@ -50,50 +53,96 @@ def ball(radius_mm: float, spacing_mm: Tuple[float, float, float]) -> np.ndarray
     return (zz * sz) ** 2 + (yy * sy) ** 2 + (xx * sx) ** 2 <= radius_mm ** 2 + 1e-6
 
 
-def _edt(mask: np.ndarray, spacing_zyx) -> np.ndarray:
-    return ndi.distance_transform_edt(mask, sampling=spacing_zyx)
+def _margin_vox(radius_mm: float, spacing_mm) -> Tuple[int, int, int]:
+    """Voxels (z, y, x) that a radius of *radius_mm* spans on a grid of *spacing_mm* (x, y, z)."""
+    return tuple(int(np.ceil(radius_mm / s)) + 1 for s in tuple(spacing_mm)[::-1])
+
+
+def _crop(mask: np.ndarray, margin) -> Tuple[Tuple[slice, ...], list]:
+    """Bounding box of *mask* grown by *margin* voxels (z, y, x): the slices of the box that lie
+    on the grid and, per axis, how far the box reaches beyond the grid on either side."""
+    slices, beyond = [], []
+    for axis, m in enumerate(margin):
+        other = tuple(i for i in range(3) if i != axis)
+        idx = np.flatnonzero(mask.any(axis=other))
+        lo, hi = int(idx[0]) - m, int(idx[-1]) + 1 + m
+        slices.append(slice(max(lo, 0), min(hi, mask.shape[axis])))
+        beyond.append((max(0, -lo), max(0, hi - mask.shape[axis])))
+    return tuple(slices), beyond
+
+
+def _squared_distance_mm2(mask: np.ndarray, spacing_mm) -> np.ndarray:
+    """Squared Euclidean distance (mm^2) of every voxel outside *mask* to the nearest voxel of
+    *mask* (Maurer et al. 2003, SimpleITK's SignedMaurerDistanceMap; <= 0 inside)."""
+    img = sitk.GetImageFromArray(mask.astype(np.uint8))
+    img.SetSpacing(tuple(float(s) for s in spacing_mm))
+    d = sitk.SignedMaurerDistanceMap(img, insideIsPositive=False, squaredDistance=True,
+                                     useImageSpacing=True)
+    return sitk.GetArrayFromImage(d)
 
 
 def dilate_mm(mask: np.ndarray, radius_mm: float, spacing_mm) -> np.ndarray:
     """Exact Euclidean dilation of a boolean (z, y, x) array by *radius_mm*.
 
-    *spacing_mm* is in SimpleITK (x, y, z) order. Distance-map morphology costs the same for
-    any radius, unlike a structuring element."""
-    if radius_mm <= 0:
-        return mask.astype(bool)
-    return _edt(~mask.astype(bool), tuple(spacing_mm)[::-1]) <= radius_mm
+    *spacing_mm* is in SimpleITK (x, y, z) order. The distance map (Maurer's linear-time
+    exact transform) costs the same for any radius, unlike a structuring element, and is
+    computed only on the bounding box of the mask grown by the radius."""
+    mask = np.asarray(mask, bool)
+    if radius_mm <= 0 or not mask.any():
+        return mask.copy()
+    box, _ = _crop(mask, _margin_vox(radius_mm, spacing_mm))
+    out = np.zeros(mask.shape, bool)
+    out[box] = _squared_distance_mm2(mask[box], spacing_mm) <= radius_mm ** 2 + 1e-6
+    return out
 
 
 def erode_mm(mask: np.ndarray, radius_mm: float, spacing_mm, *, open_border: bool = False) -> np.ndarray:
-    """Exact Euclidean erosion by *radius_mm*.
+    """Exact Euclidean erosion by *radius_mm*: the voxels farther than *radius_mm* from any
+    voxel outside the mask.
 
     Voxels outside the grid count as outside, unless *open_border*: then the mask continues
     beyond the grid as it ends on it (a head cut by the field of view is not eroded from the
     cut)."""
-    if radius_mm <= 0:
-        return mask.astype(bool)
-    if open_border:
-        pad = int(np.ceil(radius_mm / min(spacing_mm))) + 1
-        m = np.pad(mask.astype(bool), pad, mode="edge")
-        m = _edt(np.pad(m, 1), tuple(spacing_mm)[::-1])[1:-1, 1:-1, 1:-1] > radius_mm
-        return m[pad:-pad, pad:-pad, pad:-pad]
-    padded = np.pad(mask.astype(bool), 1)
-    return (_edt(padded, tuple(spacing_mm)[::-1]) > radius_mm)[1:-1, 1:-1, 1:-1]
+    mask = np.asarray(mask, bool)
+    if radius_mm <= 0 or not mask.any():
+        return mask.copy()
+    box, beyond = _crop(mask, (1, 1, 1))
+    sub = mask[box]
+    # where the box meets the grid's edge: continue the mask (open border) or close it
+    reach = _margin_vox(radius_mm, spacing_mm) if open_border else (0, 0, 0)
+    pads = [(r if b0 else 0, r if b1 else 0) for r, (b0, b1) in zip(reach, beyond)]
+    sub = np.pad(sub, pads, mode="edge") if open_border else sub
+    sub = np.pad(sub, 1)
+    inside = _squared_distance_mm2(~sub, spacing_mm) > radius_mm ** 2 + 1e-6
+    inner = tuple(slice(1 + p0, inside.shape[i] - 1 - p1) for i, (p0, p1) in enumerate(pads))
+    out = np.zeros(mask.shape, bool)
+    out[box] = inside[inner]
+    return out
 
 
 def close_mm(mask: np.ndarray, radius_mm: float, spacing_mm) -> np.ndarray:
-    """Closing (dilation then erosion) by *radius_mm*, computed on a padded grid so that
-    objects touching the border are not eroded from outside."""
-    pad = int(np.ceil(radius_mm / min(spacing_mm))) + 1
-    m = np.pad(mask.astype(bool), pad)
-    m = dilate_mm(m, radius_mm, spacing_mm)
-    m = _edt(m, tuple(spacing_mm)[::-1]) > radius_mm
-    return m[pad:-pad, pad:-pad, pad:-pad]
+    """Closing (dilation then erosion) by *radius_mm*, computed on a padded bounding box so
+    that objects touching the border are not eroded from outside."""
+    mask = np.asarray(mask, bool)
+    if radius_mm <= 0 or not mask.any():
+        return mask.copy()
+    margin = _margin_vox(radius_mm, spacing_mm)
+    box, beyond = _crop(mask, margin)
+    # room beyond the grid for the dilation to grow into (and one ring of background)
+    pads = [(m + 1 if b0 or s.start == 0 else 1, m + 1 if b1 or s.stop == n else 1)
+            for m, (b0, b1), s, n in zip(margin, beyond, box, mask.shape)]
+    sub = np.pad(mask[box], pads)
+    grown = _squared_distance_mm2(sub, spacing_mm) <= radius_mm ** 2 + 1e-6
+    closed = _squared_distance_mm2(~grown, spacing_mm) > radius_mm ** 2 + 1e-6
+    inner = tuple(slice(p0, closed.shape[i] - p1) for i, (p0, p1) in enumerate(pads))
+    out = np.zeros(mask.shape, bool)
+    out[box] = closed[inner]
+    return out | mask
 
 
 def open_mm(mask: np.ndarray, radius_mm: float, spacing_mm) -> np.ndarray:
     """Opening (erosion then dilation) by *radius_mm*."""
-    return dilate_mm(erode_mm(mask, radius_mm, spacing_mm), radius_mm, spacing_mm) & mask.astype(bool)
+    return dilate_mm(erode_mm(mask, radius_mm, spacing_mm), radius_mm, spacing_mm) & np.asarray(mask, bool)
 
 
 def largest_component(mask: np.ndarray, connectivity: int = 1) -> np.ndarray:
