@@ -126,9 +126,12 @@ def test_scalp_and_skull_survive_strong_noise_and_bias(noisy_phantom, name):
     assert d >= 0.90, f"{name}: Dice {d:.3f} < 0.90 at noise 9 %, bias 40 %"
 
 
-@pytest.mark.xfail(strict=True, reason="measured at noise 9 %, bias 40 %, 1.5 mm (15:45 UTC): all CSF "
-                   "0.895, GM 0.863, WM 0.813")
-@pytest.mark.parametrize("name", ["all CSF", "grey matter", "white matter"])
+@pytest.mark.parametrize("name", [
+    pytest.param("all CSF", marks=pytest.mark.xfail(strict=True, reason="measured at noise 9 %, bias 40 %, "
+                                                    "1.5 mm (16:25 UTC): all CSF 0.893")),
+    "grey matter",
+    pytest.param("white matter", marks=pytest.mark.xfail(strict=True, reason="measured at noise 9 %, "
+                                                         "bias 40 %, 1.5 mm (16:25 UTC): WM 0.868"))])
 def test_tissues_survive_strong_noise_and_bias(noisy_phantom, name):
     """Scanners differ: at 9 % noise and 40 % bias each compartment still needs Dice >= 0.90."""
     d = _phantom_dices(*noisy_phantom)[name]

@@ -4,11 +4,20 @@ MR intensities carry a smooth multiplicative field from coil sensitivity. N4 (Tu
 al. 2010) models its logarithm as a B-spline and sharpens the intensity histogram inside a
 mask. We fit N4 on a shrunk copy (fast) and apply the fitted log field at full resolution,
 then smooth noise with a few iterations of curvature flow, which keeps tissue edges.
+Strong noise (noise level comparable to the grey/white contrast) is further removed by
+non-local means (:func:`denoise_nonlocal`), which averages voxels whose neighbourhoods look
+alike rather than voxels that are near, and so keeps thin cortex and white-matter blades;
+the noise level is measured on the image itself (:func:`noise_sigma`).
 
 References
 ----------
 Tustison NJ et al. N4ITK: improved N3 bias correction. IEEE TMI 29(6):1310, 2010.
 doi:10.1109/TMI.2010.2046908
+Buades A, Coll B, Morel JM. A non-local algorithm for image denoising. CVPR 2005.
+doi:10.1109/CVPR.2005.38
+Coupe P et al. An optimized blockwise nonlocal means denoising filter for 3-D magnetic
+resonance images. IEEE TMI 27(4):425, 2008. doi:10.1109/TMI.2007.906087
+Immerkaer J. Fast noise variance estimation. CVIU 64(2):300, 1996. doi:10.1006/cviu.1996.0060
 """
 
 from dataclasses import dataclass
@@ -142,5 +151,56 @@ def bias_from_tissues(image: sitk.Image, classes: sitk.Image, posteriors: np.nda
     field = np.where(w > 1e-3, smooth(ratio) / np.maximum(w, 1e-3), 1.0)
     field[(c == 0) | ~(field > 0.2)] = 1.0
     out = sitk.GetImageFromArray(a / field)
+    out.CopyInformation(image)
+    return out
+
+
+def noise_sigma(image: sitk.Image, mask: sitk.Image) -> float:
+    """Standard deviation of the image noise inside *mask* (image units), after Immerkaer (1996).
+
+    The 6-neighbour Laplacian cancels smooth signal; on white noise of deviation sigma its
+    output has deviation sqrt(42) sigma. The median absolute value (x 1.4826) inside the mask
+    makes the estimate robust to the tissue edges the Laplacian also answers to.
+    """
+    lap = sitk.GetArrayFromImage(sitk.Laplacian(sitk.Cast(image, sitk.sitkFloat64), useImageSpacing=False))
+    m = sitk.GetArrayViewFromImage(mask) > 0
+    if not m.any():
+        return 0.0
+    return float(1.4826 * np.median(np.abs(lap[m])) / np.sqrt(42.0))
+
+
+def denoise_nonlocal(image: sitk.Image, mask: sitk.Image, *, sigma: Optional[float] = None,
+                     h_factor: float = 0.2, patch_size: int = 3, patch_distance: int = 2,
+                     margin_voxels: int = 3) -> sitk.Image:
+    """Non-local means denoising (Buades 2005; blockwise for 3-D MRI, Coupe 2008) in the box of *mask*.
+
+    Each voxel becomes the weighted mean of the voxels within *patch_distance* voxels whose
+    *patch_size*-cube neighbourhoods differ from its own by no more than noise of deviation
+    *sigma* would make them (weight 1), with weights falling off over *h_factor* x sigma beyond
+    that (scikit-image's ``denoise_nl_means`` with its noise-variance correction). Voxels
+    outside the mask's bounding box (grown by *margin_voxels*) keep their value.
+
+    Parameters
+    ----------
+    image : scalar image (e.g. the bias-corrected T1).
+    mask : uint8 mask whose bounding box is denoised (e.g. the cranial cavity).
+    sigma : noise deviation in image units (default :func:`noise_sigma` in the mask).
+
+    Returns
+    -------
+    float32 image on the same grid.
+    """
+    from skimage.restoration import denoise_nl_means
+    a = sitk.GetArrayFromImage(image).astype(np.float32)
+    m = sitk.GetArrayViewFromImage(mask) > 0
+    if not m.any():
+        return sitk.Cast(image, sitk.sitkFloat32)
+    if sigma is None:
+        sigma = noise_sigma(image, mask)
+    idx = np.nonzero(m)
+    box = tuple(slice(max(int(i.min()) - margin_voxels, 0), int(i.max()) + margin_voxels + 1) for i in idx)
+    a[box] = denoise_nl_means(a[box], patch_size=int(patch_size), patch_distance=int(patch_distance),
+                              h=float(h_factor) * float(sigma), sigma=float(sigma), fast_mode=True)
+    out = sitk.GetImageFromArray(a)
     out.CopyInformation(image)
     return out

@@ -24,7 +24,7 @@ import SimpleITK as sitk
 from scipy import ndimage as ndi
 
 from . import labels as L
-from .bias import bias_from_tissues, correct_bias
+from .bias import bias_from_tissues, correct_bias, denoise_nonlocal, noise_sigma
 from .brain import close_mm, dilate_mm, erode_mm, extract_brain, is_brain_extracted, largest_component
 from .csf import csf_from_t2, split_ventricles
 from .errors import InputError
@@ -44,6 +44,7 @@ DEFAULTS = dict(
     use_t2_channel=False,     # T2 as a second channel of the whole tissue mixture
     grey_white_t2=True,       # with a T2: grey and white split again on T1 and T2 together
     tissue_bias_iterations=2,  # residual bias removed with the tissue classes as model, then reclassified
+    nonlocal_below_cnr=3.0,   # non-local means on the T1 when grey/white contrast / noise is below this (0: never)
     brain_erosion_mm=3.5,     # erosion that cuts the brain from the scalp (brain.py)
     max_brain_ml=1800.0,      # a larger extracted brain means scalp was included
     skull_thickness_mm=7.0,   # T1-only cavity: the outer table surface eroded by this
@@ -119,6 +120,14 @@ def grey_white_separation(image: sitk.Image, mask: np.ndarray) -> float:
     m.CopyInformation(image)
     r = classify_tissues(image, m, mrf_beta=0.0, iterations=6, pv_majority=False)
     return float((r.means[2, 0] - r.means[1, 0]) / np.sqrt(r.stds[1, 0] ** 2 + r.stds[2, 0] ** 2 + 1e-12))
+
+
+def grey_white_cnr(image: sitk.Image, mask: sitk.Image) -> float:
+    """Grey/white contrast-to-noise ratio (mu_WM - mu_GM) / sigma_noise of *image* in *mask*:
+    class means of a quick 3-class T1 mixture, noise deviation by :func:`BrainMeshLib.bias.noise_sigma`."""
+    sigma = noise_sigma(image, mask)
+    r = classify_tissues(image, mask, mrf_beta=0.0, iterations=6, pv_majority=False)
+    return float((r.means[2, 0] - r.means[1, 0]) / sigma) if sigma > 0 else float("inf")
 
 
 def sharper_tissue_contrast(corrected: sitk.Image, plain: sitk.Image, head: np.ndarray, spacing_mm,
@@ -301,6 +310,11 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         t1_tissue = correct_bias(t1, icv_img, iterations=(50, 40, 30),
                                  denoise_iterations=opt["denoise_iterations"]).corrected
     t2_tissue = t2c
+    cnr = grey_white_cnr(t1_tissue, icv_img)
+    if cnr < opt["nonlocal_below_cnr"]:
+        # noise as large as a third of the grey/white contrast: curvature flow is not enough
+        # (phantom at 9 % noise: CNR 2.6, GM 0.86 -> 0.90; at 3 %: CNR 3.8, left alone)
+        t1_tissue = denoise_nonlocal(t1_tissue, icv_img)
     for it in range(int(opt["tissue_bias_iterations"]) + 1):
         if it:
             # residual bias measured on the classified grey and white matter (Wells 1996)
@@ -357,4 +371,4 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     progress(1.0, "compartments done")
     return CompartmentResult(labels=labels, masks=masks, t1_corrected=t1c, t2_on_t1=t2c,
                              head=head, intracranial=icv_img, brain=_image(brain_arr, t1),
-                             brain_extracted=extracted, tissue_means=tis.means, options=dict(opt, stds=tis.stds.ravel().round(1).tolist()))
+                             brain_extracted=extracted, tissue_means=tis.means, options=dict(opt, stds=tis.stds.ravel().round(1).tolist(), grey_white_cnr=round(cnr, 2)))
