@@ -53,6 +53,18 @@ def sulcal_seam(grey: np.ndarray, white: np.ndarray, spacing_mm, *,
     white = white.astype(bool)
     if not grey.any() or not white.any():
         return np.zeros(grey.shape, bool)
+    # the feature transform (and its index arrays) only on the box around the tissue
+    both = grey | white
+    box = tuple(slice(max(0, int(np.flatnonzero(both.any(axis=tuple(j for j in range(3) if j != i)))[0]) - 1),
+                      int(np.flatnonzero(both.any(axis=tuple(j for j in range(3) if j != i)))[-1]) + 2)
+                for i in range(3))
+    if any(b.stop - b.start < grey.shape[i] for i, b in enumerate(box)):
+        evidence = None if csf_evidence is None else csf_evidence[box]
+        seam = np.zeros(grey.shape, bool)
+        seam[box] = sulcal_seam(grey[box], white[box], spacing_mm, csf_evidence=evidence,
+                                min_evidence=min_evidence, jump_factor=jump_factor,
+                                min_depth_mm=min_depth_mm)
+        return seam
     sp = np.array(tuple(spacing_mm)[::-1], float)        # z, y, x
     dist, idx = ndi.distance_transform_edt(~white, sampling=sp, return_indices=True)
     near = idx.astype(np.float32) * sp[:, None, None, None].astype(np.float32)   # mm
