@@ -36,9 +36,6 @@ def seg3d():
     return result, folder
 
 
-@pytest.mark.xfail(strict=False, reason="T1 only: measured intracranial Dice 0.941 (the cavity "
-                   "is the outer table surface less 7 mm of skull; the skull base and the thick "
-                   "vertex skull vary more than that)")
 def test_the_intracranial_volume_matches_the_seg3d_brain_mask(seg3d):
     """Intracranial volume is what head models and ICV normalisation rely on: labels 3..8
     against the Seg3D Brain mask (brain and CSF inside the skull), Dice >= 0.95."""
@@ -48,9 +45,13 @@ def test_the_intracranial_volume_matches_the_seg3d_brain_mask(seg3d):
     assert d >= 0.95, f"intracranial volume against Seg3D Brain.nrrd: Dice {d:.3f} < 0.95"
 
 
-@pytest.mark.xfail(strict=False, reason="T1 only, 8-bit patient scan with electrodes: measured "
-                   "skull Dice 0.677 (one skull thickness everywhere; the outer table surface "
-                   "leaks into the skull base and neck)")
+@pytest.mark.xfail(strict=True, reason="T1 only, patient scan with electrodes: measured skull "
+                   "Dice 0.679. The outer table is what is wrong: with Seg3D's own outer surface "
+                   "and our cavity the skull would score 0.90, with our outer surface and Seg3D's "
+                   "cavity 0.66. Our outer surface stops at the bright diploe over the vertex "
+                   "(3-5 voxels short), runs ~1.3 mm past Seg3D's into the dark galea elsewhere, "
+                   "and takes dark skull-base structures Seg3D leaves out (75 mL of the 130 mL "
+                   "outside Seg3D's skull lie in the lowest 45 mm of the scan)")
 def test_the_skull_matches_the_seg3d_skull_mask(seg3d):
     """The skull's conductivity dominates EEG/tDCS models: skull against Seg3D Skull.nrrd,
     Dice >= 0.80, compared in physical space."""
