@@ -4,7 +4,9 @@ the same brain mask) on the phantom. Prints one JSON object.
 
     .venv/bin/python benchmarks/compartments.py [--out DIR] [--skip-peer] [--skip-real]
 
-Atropos runs in the peer environment (.venv-peers, see peer_env.py) as a subprocess on
+"seconds" is wall time; "cpu_seconds" the CPU time of all threads of the segmentation, and the
+load average before and after shows whether other jobs shared the two cores (wall time then
+grows while CPU time does not). Atropos runs in the peer environment (.venv-peers, see peer_env.py) as a subprocess on
 files written here, so its numpy/scipy pins never touch ours. Targets (issue 4): <= 60 s and
 <= 4 GB for a 1 mm head on 2 cores, and better GM/WM Dice than Atropos.
 """
@@ -50,15 +52,20 @@ if args.get("matrix"):
     import numpy as np
     m = np.array(args["matrix"])
     tr = sitk.AffineTransform(m[:3, :3].ravel().tolist(), m[:3, 3].tolist())
-t0 = time.perf_counter()
+import os
+load0 = os.getloadavg()[0]
+t0 = time.perf_counter(); c0 = time.process_time()
 r = segment_compartments(t1, t2, t2_to_t1=tr)
-dt = time.perf_counter() - t0
+dt = time.perf_counter() - t0; cpu = time.process_time() - c0
 sitk.WriteImage(r.labels, args["out"])
 sitk.WriteImage(r.intracranial, args["mask"])
 # VmHWM: this process's own peak resident memory (ru_maxrss would carry the parent's over exec)
 hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM")]
 peak = int(hwm[0].split()[1]) / 1024 if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-print(json.dumps({"seconds": dt, "peak_rss_mb": peak}))
+# cpu_seconds: this process's CPU time over all its threads; with 2 cores to itself the wall
+# time is at least half of it. load_average_1min before/after shows sharing with other jobs.
+print(json.dumps({"seconds": round(dt, 1), "cpu_seconds": round(cpu, 1), "peak_rss_mb": round(peak),
+                  "load_average_1min": [round(load0, 2), round(os.getloadavg()[0], 2)]}))
 """
 
 

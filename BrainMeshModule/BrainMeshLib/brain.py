@@ -81,18 +81,41 @@ def _squared_distance_mm2(mask: np.ndarray, spacing_mm) -> np.ndarray:
     return sitk.GetArrayFromImage(d)
 
 
+#: structuring elements up to this many voxels are applied directly (scipy's binary
+#: morphology is faster than a distance map for radii of a voxel or two)
+_SMALL_BALL = 125
+
+
+def _grow(mask: np.ndarray, radius_mm: float, spacing_mm) -> np.ndarray:
+    """Voxels within *radius_mm* of *mask* (the array is assumed to leave room for them)."""
+    se = ball(radius_mm, spacing_mm)
+    if se.sum() <= _SMALL_BALL:
+        return ndi.binary_dilation(mask, structure=se)
+    return _squared_distance_mm2(mask, spacing_mm) <= radius_mm ** 2 + 1e-6
+
+
+def _shrink(mask: np.ndarray, radius_mm: float, spacing_mm) -> np.ndarray:
+    """Voxels of *mask* farther than *radius_mm* from every voxel outside it (beyond the array
+    counts as outside)."""
+    se = ball(radius_mm, spacing_mm)
+    if se.sum() <= _SMALL_BALL:
+        return ndi.binary_erosion(mask, structure=se, border_value=0)
+    inside = _squared_distance_mm2(~np.pad(mask, 1), spacing_mm) > radius_mm ** 2 + 1e-6
+    return inside[1:-1, 1:-1, 1:-1]
+
+
 def dilate_mm(mask: np.ndarray, radius_mm: float, spacing_mm) -> np.ndarray:
     """Exact Euclidean dilation of a boolean (z, y, x) array by *radius_mm*.
 
-    *spacing_mm* is in SimpleITK (x, y, z) order. The distance map (Maurer's linear-time
-    exact transform) costs the same for any radius, unlike a structuring element, and is
-    computed only on the bounding box of the mask grown by the radius."""
+    *spacing_mm* is in SimpleITK (x, y, z) order. Above a voxel or two the distance map
+    (Maurer's linear-time exact transform) costs the same for any radius, unlike a structuring
+    element; either is computed only on the bounding box of the mask grown by the radius."""
     mask = np.asarray(mask, bool)
     if radius_mm <= 0 or not mask.any():
         return mask.copy()
     box, _ = _crop(mask, _margin_vox(radius_mm, spacing_mm))
     out = np.zeros(mask.shape, bool)
-    out[box] = _squared_distance_mm2(mask[box], spacing_mm) <= radius_mm ** 2 + 1e-6
+    out[box] = _grow(mask[box], radius_mm, spacing_mm)
     return out
 
 
@@ -108,13 +131,14 @@ def erode_mm(mask: np.ndarray, radius_mm: float, spacing_mm, *, open_border: boo
         return mask.copy()
     box, beyond = _crop(mask, (1, 1, 1))
     sub = mask[box]
-    # where the box meets the grid's edge: continue the mask (open border) or close it
-    reach = _margin_vox(radius_mm, spacing_mm) if open_border else (0, 0, 0)
-    pads = [(r if b0 else 0, r if b1 else 0) for r, (b0, b1) in zip(reach, beyond)]
-    sub = np.pad(sub, pads, mode="edge") if open_border else sub
-    sub = np.pad(sub, 1)
-    inside = _squared_distance_mm2(~sub, spacing_mm) > radius_mm ** 2 + 1e-6
-    inner = tuple(slice(1 + p0, inside.shape[i] - 1 - p1) for i, (p0, p1) in enumerate(pads))
+    pads = [(0, 0)] * 3
+    if open_border:
+        # where the box meets the grid's edge the mask continues beyond it
+        reach = _margin_vox(radius_mm, spacing_mm)
+        pads = [(r if b0 else 0, r if b1 else 0) for r, (b0, b1) in zip(reach, beyond)]
+        sub = np.pad(sub, pads, mode="edge")
+    inside = _shrink(sub, radius_mm, spacing_mm)
+    inner = tuple(slice(p0, inside.shape[i] - p1) for i, (p0, p1) in enumerate(pads))
     out = np.zeros(mask.shape, bool)
     out[box] = inside[inner]
     return out
@@ -128,12 +152,11 @@ def close_mm(mask: np.ndarray, radius_mm: float, spacing_mm) -> np.ndarray:
         return mask.copy()
     margin = _margin_vox(radius_mm, spacing_mm)
     box, beyond = _crop(mask, margin)
-    # room beyond the grid for the dilation to grow into (and one ring of background)
-    pads = [(m + 1 if b0 or s.start == 0 else 1, m + 1 if b1 or s.stop == n else 1)
+    # room beyond the grid for the dilation to grow into
+    pads = [(m if b0 or s.start == 0 else 0, m if b1 or s.stop == n else 0)
             for m, (b0, b1), s, n in zip(margin, beyond, box, mask.shape)]
     sub = np.pad(mask[box], pads)
-    grown = _squared_distance_mm2(sub, spacing_mm) <= radius_mm ** 2 + 1e-6
-    closed = _squared_distance_mm2(~grown, spacing_mm) > radius_mm ** 2 + 1e-6
+    closed = _shrink(_grow(sub, radius_mm, spacing_mm), radius_mm, spacing_mm)
     inner = tuple(slice(p0, closed.shape[i] - p1) for i, (p0, p1) in enumerate(pads))
     out = np.zeros(mask.shape, bool)
     out[box] = closed[inner]
