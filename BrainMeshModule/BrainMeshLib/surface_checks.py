@@ -3,15 +3,13 @@
 A surface a mesher (TetGen) or a simulation can take must be closed (no boundary edge),
 manifold (no edge shared by more than two triangles), free of self-intersections and
 outward-facing; nested surfaces must not cross each other and must keep a minimum gap.
-Edges are counted with VTK's feature-edge filter; intersections are found with exact
-segment-triangle tests (Moller-Trumbore) on the triangle pairs whose bounding boxes overlap
-(boxes hashed into a uniform grid), which takes seconds on whole-head surfaces where VTK's
-collision filter takes minutes; gaps are exact point-to-surface distances from VTK.
+Edges are counted with VTK's feature-edge filter; crossing triangles are found with
+MeshLib's collision search over bounding-box trees (under a second on a whole-head surface,
+where VTK's collision filter takes minutes); gaps are exact point-to-surface distances from VTK.
 
 References
 ----------
-Moller T, Trumbore B. Fast, minimum storage ray-triangle intersection. J Graph Tools
-1997;2(1):21-28. doi:10.1080/10867651.1997.10487468
+MeshLib, the open-source mesh processing library (meshlib on PyPI). https://meshlib.io
 Si H. TetGen, a Delaunay-based quality tetrahedral mesh generator. ACM TOMS 2015;41(2):11.
 doi:10.1145/2629697
 """
@@ -30,6 +28,7 @@ from .surfaces import (MULTI_COMPONENT, SURFACE_TREE, near_distances, polydata_a
 VESSEL_SURFACES = ("arteries", "veins")
 _SELF_CACHE: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
 _PAIR_CACHE: dict = {}
+_MESH_CACHE: dict = {}
 
 
 def edge_counts(poly: vtk.vtkPolyData) -> Tuple[int, int]:
@@ -57,121 +56,45 @@ def component_count(poly: vtk.vtkPolyData) -> int:
     return int(f.GetNumberOfExtractedRegions())
 
 
-def _segment_hits(p0, p1, a, b, c, eps=1e-9):
-    """Does segment p0-p1 cross triangle abc strictly inside (vectorised Moller-Trumbore)?"""
-    d = p1 - p0
-    e1, e2 = b - a, c - a
-    h = np.cross(d, e2)
-    det = np.einsum("ij,ij->i", e1, h)
-    ok = np.abs(det) > 1e-14
-    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-    s = p0 - a
-    u = inv * np.einsum("ij,ij->i", s, h)
-    q = np.cross(s, e1)
-    v = inv * np.einsum("ij,ij->i", d, q)
-    t = inv * np.einsum("ij,ij->i", e2, q)
-    return ok & (u > eps) & (v > eps) & (u + v < 1 - eps) & (t > eps) & (t < 1 - eps)
+def _mesh(pts: np.ndarray, tris: np.ndarray):
+    """The MeshLib mesh of a triangle surface (float32 points), kept by geometry."""
+    import meshlib.mrmeshnumpy as mn
+    key = ("mesh", _key(pts, tris))
+    if key not in _MESH_CACHE:
+        if len(_MESH_CACHE) > 32:
+            _MESH_CACHE.clear()
+        _MESH_CACHE[key] = mn.meshFromFacesVerts(np.ascontiguousarray(tris, dtype=np.int32),
+                                                 np.ascontiguousarray(pts, dtype=np.float32))
+    return _MESH_CACHE[key]
 
 
-def _triangles_cross(ta: np.ndarray, tb: np.ndarray) -> np.ndarray:
-    """Pairs of triangles (n, 3, 3) that intersect: an edge of one crosses the other."""
-    hit = np.zeros(len(ta), dtype=bool)
-    for x, y in ((ta, tb), (tb, ta)):
-        for i in range(3):
-            hit |= _segment_hits(x[:, i], x[:, (i + 1) % 3], y[:, 0], y[:, 1], y[:, 2])
-    return hit
-
-
-def _box_pairs(lo: np.ndarray, hi: np.ndarray, split: Optional[int] = None,
-               max_entries: int = 20_000_000):
-    """Pairs (i < j) of axis-aligned boxes that overlap, by hashing boxes into a uniform grid.
-
-    Each box is entered in every grid cell it touches (cell size: twice the median box size);
-    boxes sharing a cell are paired once, in the cell that holds the lower corner of their
-    overlap, and kept when they really overlap. With *split*, only pairs i < split <= j.
-    """
-    n = len(lo)
-    cell = 2.0 * float(np.median((hi - lo).max(axis=1))) + 1e-9
-    c0 = np.floor(lo / cell).astype(np.int64)
-    c1 = np.floor(hi / cell).astype(np.int64)
-    span = c1 - c0 + 1
-    count = span.prod(axis=1)
-    if count.sum() > max_entries:
-        raise MemoryError("surface too large for the intersection check")
-    owner = np.repeat(np.arange(n), count)
-    k = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)
-    sy, sz = span[owner, 1], span[owner, 2]
-    cells = np.stack([c0[owner, 0] + k // (sy * sz), c0[owner, 1] + (k // sz) % sy,
-                      c0[owner, 2] + k % sz], axis=1)
-    key = (cells[:, 0] * 73856093) ^ (cells[:, 1] * 19349663) ^ (cells[:, 2] * 83492791)
-    order = np.argsort(key, kind="stable")
-    key, owner, cells = key[order], owner[order], cells[order]
-    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-    sizes = np.diff(np.r_[starts, len(key)])
-    group_end = np.repeat(starts + sizes, sizes)
-    pos = np.arange(len(key))
-    m = group_end - pos - 1                       # partners after this entry in its cell
-    total = int(m.sum())
-    if total > 5 * max_entries:
-        raise MemoryError("surface too large for the intersection check")
-    first = np.repeat(pos, m)
-    second = first + 1 + (np.arange(total) - np.repeat(np.cumsum(m) - m, m))
-    i, j = owner[first], owner[second]
-    here = cells[first]
-    i, j = np.minimum(i, j), np.maximum(i, j)
-    keep = i != j
-    if split is not None:
-        keep &= (i < split) & (j >= split)
-    i, j, here = i[keep], j[keep], here[keep]
-    keep = np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)
-    i, j, here = i[keep], j[keep], here[keep]
-    ref = np.floor(np.maximum(lo[i], lo[j]) / cell).astype(np.int64)
-    keep = np.all(ref == here, axis=1)             # count each pair in one cell only
-    return i[keep], j[keep]
-
-
-def _candidate_pairs(pa, ta, pb=None, tb=None):
-    """Triangle pairs whose bounding boxes overlap (within a surface, or across two)."""
-    if pb is None:
-        boxes = pa[ta]
-        return _box_pairs(boxes.min(axis=1), boxes.max(axis=1))
-    # only the triangles that come near the other surface take part
-    ca, cb = pa[ta].mean(axis=1), pb[tb].mean(axis=1)
-    ra = np.linalg.norm(pa[ta] - ca[:, None], axis=2).max(axis=1)
-    rb = np.linalg.norm(pb[tb] - cb[:, None], axis=2).max(axis=1)
-    da, _ = cKDTree(cb).query(ca, k=1)
-    db, _ = cKDTree(ca).query(cb, k=1)
-    sa = np.flatnonzero(da <= ra + rb.max())
-    sb = np.flatnonzero(db <= rb + ra.max())
-    if len(sa) == 0 or len(sb) == 0:
+def _face_pairs(pairs) -> Tuple[np.ndarray, np.ndarray]:
+    if len(pairs) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    boxes = np.concatenate([pa[ta[sa]], pb[tb[sb]]])
-    na = len(sa)
-    i, j = _box_pairs(boxes.min(axis=1), boxes.max(axis=1), split=na)
-    return sa[i], sb[j - na]
+    ij = np.array([(p.aFace.get(), p.bFace.get()) for p in pairs], dtype=np.int64)
+    return ij[:, 0], ij[:, 1]
 
 
 def self_intersecting_pairs(poly: vtk.vtkPolyData) -> Tuple[np.ndarray, np.ndarray]:
     """Indices (i, j) of the pairs of triangles of a surface that cross each other.
 
-    Triangles sharing an edge are not tested (they meet along it by construction); triangles
-    sharing one vertex are, with that vertex excluded.
+    Triangles that only touch (a shared edge or vertex) do not count. MeshLib's AABB-tree
+    collision search on the float32 points (the stage rounds its points to float32, so the
+    geometry checked is the geometry written).
     """
+    import meshlib.mrmeshpy as mr
     pts, tris = polydata_arrays(poly)
     if len(tris) < 2:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    key = hashlib.sha1(pts.tobytes() + tris.tobytes()).hexdigest()
-    if key in _SELF_CACHE:            # the same geometry was checked already (by untangle)
+    key = _key(pts, tris)
+    if key in _SELF_CACHE:            # the same geometry was checked already
         return _SELF_CACHE[key]
-    i, j = _candidate_pairs(pts, tris)
-    shared = (tris[i][:, :, None] == tris[j][:, None, :]).sum(axis=(1, 2))
-    keep = shared < 2
-    i, j = i[keep], j[keep]
-    hit = _triangles_cross(pts[tris[i]], pts[tris[j]])
+    found = _face_pairs(mr.findSelfCollidingTriangles(mr.MeshPart(_mesh(pts, tris)),
+                                                      touchIsIntersection=False))
     if len(_SELF_CACHE) > 64:
         _SELF_CACHE.clear()
-    _SELF_CACHE[key] = (i[hit], j[hit])
-    return i[hit], j[hit]
+    _SELF_CACHE[key] = found
+    return found
 
 
 def self_intersections(poly: vtk.vtkPolyData) -> int:
@@ -203,11 +126,9 @@ def intersecting_pairs(a: vtk.vtkPolyData, b: vtk.vtkPolyData) -> Tuple[np.ndarr
     key = ("cross", _key(pa, ta), _key(pb, tb))
     if key in _PAIR_CACHE:
         return _PAIR_CACHE[key]
-    i, j = _candidate_pairs(pa, ta, pb, tb)
-    if len(i) == 0:
-        return _remember(_PAIR_CACHE, key, (i, j))
-    hit = _triangles_cross(pa[ta[i]], pb[tb[j]])
-    return _remember(_PAIR_CACHE, key, (i[hit], j[hit]))
+    import meshlib.mrmeshpy as mr
+    found = _face_pairs(mr.findCollidingTriangles(mr.MeshPart(_mesh(pa, ta)), mr.MeshPart(_mesh(pb, tb))))
+    return _remember(_PAIR_CACHE, key, found)
 
 
 def surface_intersections(a: vtk.vtkPolyData, b: vtk.vtkPolyData) -> int:

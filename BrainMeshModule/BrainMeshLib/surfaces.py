@@ -4,13 +4,24 @@ Each compartment is bounded by the surface of a *union* of labels: the scalp sur
 the whole head, the skull surface everything inside the scalp, the CSF surface (inner skull)
 the intracranial space, the grey-matter (pial) surface the brain, the white-matter surface the
 white matter with the ventricles, and each ventricle its own cavity. These unions are nested,
-so their surfaces can be made never to touch: every union becomes a smooth implicit field
-(a pseudo signed distance in mm, from the Gaussian-blurred mask), each child field is raised
-to stay ``gap_mm`` inside its parent (``phi_child = max(phi_child, phi_parent + gap)``) and
-siblings are pushed apart along their bisector, *before* any triangle exists. The zero level
-is extracted with flying edges, smoothed without shrinkage (windowed sinc), decimated to a
-target edge length, and the few vertices that smoothing moved too close are pushed back
-along the parent's distance gradient. :mod:`BrainMeshLib.surface_checks` verifies the result.
+so their surfaces are made clean by construction, not by repair:
+
+1. every union becomes a smooth implicit field (a signed distance in mm, Gaussian-smoothed),
+   sampled on ONE contouring grid for all surfaces; on that grid each child field is raised
+   to stay a field gap inside its parent (``phi_child >= phi_parent + gap``) and siblings'
+   fields sum to at least the gap, and each level is shifted to enclose the label volume;
+2. marching tetrahedra (:func:`marching_tetrahedra`) extracts the exact zero set of each
+   field's piecewise-linear interpolant: closed, manifold, free of self-intersections, and
+   disjoint from the others, a field gap apart (the interpolant of the difference of two
+   fields is the difference of their interpolants);
+3. windowed-sinc smoothing and a tangential relaxation move the vertices; an exact check of
+   the whole set (self-intersections, crossings, vertex-to-surface gaps) puts back to their
+   raw position the vertices around every problem, until none is left
+   (:func:`settle_to_exact`: it ends, at worst on the raw surfaces, which pass);
+4. quadric decimation that keeps vertices in place runs the same way: faces near a problem
+   are not decimated in the next round (:func:`decimate_to_exact`).
+
+:mod:`BrainMeshLib.surface_checks` verifies the result with the same exact checks.
 
 References
 ----------
@@ -22,6 +33,8 @@ Schroeder W, Maynard R, Geveci B. Flexible isosurfaces: simplifying and displayi
 topology using the contour tree (flying edges). IEEE LDAV 2015. doi:10.1109/LDAV.2015.7348069
 Garland M, Heckbert PS. Surface simplification using quadric error metrics. SIGGRAPH 1997.
 doi:10.1145/258734.258849
+Doi A, Koide A. An efficient method of triangulating equi-valued surfaces by using
+tetrahedral cells. IEICE Trans Inf Syst 1991;E74-D(1):214-224.
 """
 
 import math
@@ -396,34 +409,6 @@ def near_distances(points: np.ndarray, surface: vtk.vtkPolyData, within_mm: floa
     return idx[near], d[near], g[near]
 
 
-def _drop_outside(poly: vtk.vtkPolyData, parent: vtk.vtkPolyData) -> vtk.vtkPolyData:
-    """Remove the components of *poly* that lie (mostly) outside *parent* (left by dropped
-    specks of the parent); the gap repair then pulls in what pokes out."""
-    conn = vtk.vtkPolyDataConnectivityFilter()
-    conn.SetInputData(poly)
-    conn.SetExtractionModeToAllRegions()
-    conn.ColorRegionsOn()
-    conn.Update()
-    n = conn.GetNumberOfExtractedRegions()
-    out = conn.GetOutput()
-    pts, tris = polydata_arrays(out)
-    region = _cell_regions(out, tris)
-    if n <= 1:
-        return poly
-    # up to 64 vertices of each piece vote
-    rng = np.random.default_rng(0)
-    vertex_region = np.zeros(len(pts), dtype=np.int64)
-    vertex_region[tris.ravel()] = np.repeat(region, 3)
-    sample = np.concatenate([rng.permutation(np.flatnonzero(vertex_region == r))[:64] for r in range(n)])
-    d, _ = _signed_distance_to(pts[sample], parent)
-    inside = np.bincount(vertex_region[sample], weights=(d < 0).astype(float), minlength=n)
-    total = np.bincount(vertex_region[sample], minlength=n)
-    keep = inside > 0.5 * np.maximum(total, 1)      # most of the piece lies inside
-    if keep.all():
-        return poly
-    return clean_triangles(polydata_from_arrays(pts, tris[keep[region]]))
-
-
 def keep_inside(child: vtk.vtkPolyData, parent: vtk.vtkPolyData, gap_mm: float,
                 iterations: int = 4) -> Tuple[vtk.vtkPolyData, int]:
     """Push the child's vertices that are not at least gap_mm inside *parent* inward.
@@ -571,30 +556,6 @@ def _cell_regions(poly: vtk.vtkPolyData, tris: np.ndarray) -> np.ndarray:
     return region if len(region) == len(tris) else region[tris[:, 0]]
 
 
-def _settle(poly, parent, siblings, gap_mm, rounds: int = 4):
-    """Alternate the gap repair and the unfolding until the surface is clean (or rounds run out).
-
-    Returns (surface, clean): clean when no fold and no crossing is left.
-    """
-    from .surface_checks import intersecting_pairs, self_intersecting_pairs
-    for _ in range(rounds):
-        if parent is not None:
-            poly, _ = keep_inside(poly, parent, gap_mm)
-        for other in siblings:
-            poly, _ = keep_apart(poly, other, gap_mm)
-        poly = untangle(poly)
-        folds = len(self_intersecting_pairs(poly)[0])
-        crossings = 0
-        for other, inside in ([(parent, True)] if parent is not None else []) + [(o, False) for o in siblings]:
-            i, _ = intersecting_pairs(poly, other)
-            if len(i):
-                crossings += len(i)
-                poly = _pull_off(poly, other, np.unique(i), gap_mm, inside)
-        if folds == 0 and crossings == 0:
-            return poly, True
-    return poly, False
-
-
 def _pull_off(poly, other, cells, gap_mm, inside):
     """Move the vertices of the given triangles (that cross *other*) to the right side of it.
 
@@ -612,36 +573,6 @@ def _pull_off(poly, other, cells, gap_mm, inside):
     else:
         step = np.maximum(goal - d, goal)
         pts[idx] += step[:, None] * g
-    return polydata_from_arrays(pts, tris)
-
-
-def restore_volume(poly: vtk.vtkPolyData, volume_mm3: float, parent: Optional[vtk.vtkPolyData],
-                   siblings: Sequence[vtk.vtkPolyData], gap_mm: float, iterations: int = 2) -> vtk.vtkPolyData:
-    """Move the free vertices along their normals so the surface encloses *volume_mm3*.
-
-    Windowed-sinc smoothing and the gap repair take a little volume from thin parts; the
-    vertices farther than three gaps from the parent and the siblings move by the uniform
-    offset ``dV / free area`` (first order), the others stay where the gap holds them.
-    """
-    if abs(signed_volume_mm3(poly) - volume_mm3) <= 1e-3 * volume_mm3:
-        return poly                    # already there: the same object, nothing to settle
-    pts, tris = polydata_arrays(poly)
-    pts = pts.copy()
-    free = np.ones(len(pts), dtype=bool)
-    for other in ([parent] if parent is not None else []) + list(siblings):
-        idx, _, _ = near_distances(pts, other, 3 * gap_mm + 0.5)
-        free[idx] = False
-    if not free.any():
-        return poly
-    for _ in range(iterations):
-        cur = polydata_from_arrays(pts, tris)
-        vol = signed_volume_mm3(cur)
-        if abs(vol - volume_mm3) <= 1e-3 * volume_mm3:
-            break
-        normals = nps.vtk_to_numpy(with_normals(cur).GetPointData().GetNormals()).astype(np.float64)
-        area = surface_area_mm2(cur) * free.mean()
-        c = float(np.clip((volume_mm3 - vol) / max(area, 1e-9), -gap_mm, gap_mm))
-        pts[free] += c * normals[free]
     return polydata_from_arrays(pts, tris)
 
 
@@ -672,9 +603,373 @@ def untangle(poly: vtk.vtkPolyData, rounds: int = 6, iterations: int = 10) -> vt
             pts[active] += 0.5 * (mean[active] - pts[active])
     return polydata_from_arrays(pts, tris)
 
+def marching_tetrahedra(field: np.ndarray, min_abs: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
+    """Zero level of a sampled field as the exact zero set of its piecewise-linear interpolant.
+
+    Every grid cube is split into the six Kuhn (Freudenthal) tetrahedra around its main
+    diagonal; the split is the same in every cube, so neighbouring cubes share their face
+    triangles and the tetrahedra tile the grid. In a tetrahedron the linear interpolant is
+    zero on a plane, giving one triangle (one corner apart from the other three) or one
+    planar quad (two and two). Unlike the cube tables of marching cubes, the result is the
+    level set of one continuous piecewise-linear function, with three consequences the
+    surfaces stage relies on: it is closed and manifold (no node exactly on the level: zero
+    values are nudged outward), it cannot intersect itself, and two fields sampled on the
+    same grid with ``f_a >= f_b + g`` at every node give disjoint surfaces (the interpolant
+    of ``f_a - f_b`` is at least ``g`` everywhere), whatever smoothing the fields had.
+
+    Parameters
+    ----------
+    field : float array (z, y, x) sampled on a grid; negative inside.
+    min_abs : node values closer to zero than this are set to -min_abs or +min_abs (same
+        side), so that no vertex lies within a few percent of an edge of a grid node: no
+        sliver triangle, no near-coincident vertices. The nudge is monotone, so nested fields
+        stay nested (their difference shrinks by at most 2 min_abs).
+
+    Returns
+    -------
+    (points (n, 3) in continuous grid index (z, y, x), triangles (m, 3) int64), triangles
+    oriented so that their normals point to positive field values (outward).
+
+    References
+    ----------
+    Doi A, Koide A. An efficient method of triangulating equi-valued surfaces by using
+    tetrahedral cells. IEICE Trans 1991;E74(1):214-224.
+    Freudenthal H. Simplizialzerlegungen von beschraenkter Flachheit. Ann Math 1942;43(3):580-582.
+    doi:10.2307/1968813
+    """
+    f = np.ascontiguousarray(field, dtype=np.float32).copy()
+    eps = np.float32(max(float(min_abs), 1e-6))
+    near = np.abs(f) < eps                # no node on the level: a manifold, no degenerate triangle
+    f[near] = np.where(f[near] < 0, -eps, eps)
+    nz, ny, nx = f.shape
+    if min(f.shape) < 2:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    inside = f < 0
+    # cubes with corners on both sides of the level
+    corners = [inside[dz:nz - 1 + dz, dy:ny - 1 + dy, dx:nx - 1 + dx]
+               for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)]
+    n_in = np.zeros((nz - 1, ny - 1, nx - 1), dtype=np.int8)
+    for c in corners:
+        n_in += c
+    cz, cy, cx = np.nonzero((n_in > 0) & (n_in < 8))
+    if len(cz) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    base = (cz.astype(np.int64) * ny + cy) * nx + cx
+    step = np.array([ny * nx, nx, 1], dtype=np.int64)          # node id step along z, y, x
+    flat = f.ravel()
+    keys, tri_keys, ref_nodes = [], [], []
+    import itertools
+    for perm in itertools.permutations(range(3)):
+        # Kuhn tetrahedron: corner 0 -> + e_a -> + e_b -> + e_c (the far corner)
+        n0 = base
+        n1 = n0 + step[perm[0]]
+        n2 = n1 + step[perm[1]]
+        n3 = n2 + step[perm[2]]
+        nodes = np.stack([n0, n1, n2, n3], axis=1)
+        ins = flat[nodes] < 0
+        cnt = ins.sum(axis=1)
+        # one corner apart (1 or 3 inside): a triangle around that corner
+        one = (cnt == 1) | (cnt == 3)
+        if one.any():
+            nd, iv = nodes[one], ins[one]
+            lone_is_in = cnt[one] == 1
+            lone = np.where(lone_is_in, np.argmax(iv, axis=1), np.argmax(~iv, axis=1))
+            others = np.stack([np.flatnonzero(np.arange(4) != k) for k in range(4)])[lone]
+            rows = np.arange(len(nd))
+            L_ = nd[rows, lone]
+            e = [np.sort(np.stack([L_, nd[rows, others[:, k]]], axis=1), axis=1) for k in range(3)]
+            tri_keys.append(np.stack(e, axis=1))                         # (m, 3 edges, 2 nodes)
+            # an inside node of the tetrahedron, to orient the triangle
+            ref_nodes.append(np.where(lone_is_in, L_, nd[rows, others[:, 0]]))
+        two = cnt == 2
+        if two.any():
+            nd, iv = nodes[two], ins[two]
+            order = np.argsort(~iv, axis=1, kind="stable")                # inside first
+            i1, i2, o1, o2 = (nd[np.arange(len(nd)), order[:, k]] for k in range(4))
+            q = [np.sort(np.stack(p, axis=1), axis=1) for p in ((i1, o1), (i1, o2), (i2, o2), (i2, o1))]
+            # the quad is planar (a level of a linear function): split on either diagonal
+            tri_keys.append(np.stack([q[0], q[1], q[2]], axis=1))
+            tri_keys.append(np.stack([q[0], q[2], q[3]], axis=1))
+            ref_nodes.append(i1)
+            ref_nodes.append(i1)
+    edges = np.concatenate(tri_keys)                                       # (m, 3, 2)
+    ref = np.concatenate(ref_nodes)
+    n_nodes = np.int64(f.size)
+    ekey = edges[..., 0] * n_nodes + edges[..., 1]
+    uniq, inv = np.unique(ekey.ravel(), return_inverse=True)
+    a, b = uniq // n_nodes, uniq % n_nodes
+    fa, fb = flat[a].astype(np.float64), flat[b].astype(np.float64)
+    t = fa / (fa - fb)
+
+    def coords(ids):
+        z = ids // (ny * nx)
+        y = (ids // nx) % ny
+        x = ids % nx
+        return np.stack([z, y, x], axis=1).astype(np.float64)
+
+    pa, pb = coords(a), coords(b)
+    points = pa + t[:, None] * (pb - pa)
+    tris = inv.reshape(-1, 3).astype(np.int64)
+    # orient: the normal points away from an inside node of the tetrahedron
+    p0, p1, p2 = points[tris[:, 0]], points[tris[:, 1]], points[tris[:, 2]]
+    normal = np.cross(p1 - p0, p2 - p0)
+    flip = np.einsum("ij,ij->i", normal, p0 - coords(ref)) < 0
+    tris[flip] = tris[flip][:, [0, 2, 1]]
+    # the index space is (z, y, x): a mirror of (x, y, z), so the orientation flips there
+    return points, tris
+
+
+def _coarse_steps(spacing_zyx, contour_spacing_mm: float) -> np.ndarray:
+    """Fine-grid index step of one contouring-grid step per axis (1 when no coarser grid)."""
+    spacing_zyx = np.asarray(spacing_zyx, dtype=float)
+    if contour_spacing_mm > 1.05 * spacing_zyx.max():
+        return contour_spacing_mm / spacing_zyx
+    return np.ones(3)
+
+
+def _to_contour_grid(phi: np.ndarray, box: Tuple[slice, ...], steps: np.ndarray):
+    """A field of the fine (padded) grid box sampled (trilinear) at the contour-grid nodes in it.
+
+    The contour grid is one grid for all surfaces (node k at fine index k * step), so that
+    every nesting inequality imposed on it holds on the grid the surfaces are extracted from.
+    Returns (values, box in contour-grid indices).
+    """
+    if np.all(steps == 1):
+        return phi, box
+    lo = [int(math.ceil(b.start / s - 1e-9)) for b, s in zip(box, steps)]
+    hi = [int(math.floor((b.stop - 1) / s + 1e-9)) + 1 for b, s in zip(box, steps)]
+    axes = [k * s - b.start for k0, k1, s, b in zip(lo, hi, steps, box) for k in [np.arange(k0, k1)]]
+    grid = np.meshgrid(*axes, indexing="ij")
+    values = ndi.map_coordinates(phi, grid, order=1, mode="nearest").astype(np.float32)
+    return values, tuple(slice(a, b) for a, b in zip(lo, hi))
+
+
+def _tetra_surface(field: np.ndarray, cbox, steps, spacing_zyx, pad: int,
+                   image: sitk.Image) -> vtk.vtkPolyData:
+    """Marching-tetrahedra zero level of a contour-grid field, in LPS physical mm, outward."""
+    h_mm = float(np.min(steps * np.asarray(spacing_zyx, dtype=float)))
+    pts, tris = marching_tetrahedra(field, min_abs=0.03 * h_mm)
+    if len(tris) == 0:
+        return vtk.vtkPolyData()
+    fine = (pts + np.array([b.start for b in cbox])) * steps - pad       # label-grid index (z, y, x)
+    phys = np.asarray(image.GetOrigin()) + (fine[:, ::-1] * np.asarray(spacing_zyx[::-1])) \
+        @ np.asarray(image.GetDirection()).reshape(3, 3).T
+    poly = polydata_from_arrays(phys, tris)
+    if signed_volume_mm3(poly) < 0:
+        poly = polydata_from_arrays(phys, tris[:, ::-1])
+    return poly
+
+
+def _rings(tris: np.ndarray, mask: np.ndarray, rings: int) -> np.ndarray:
+    """Grow a vertex mask by *rings* edge rings."""
+    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    edges = np.concatenate([edges, edges[:, ::-1]])
+    for _ in range(rings):
+        grow = mask.copy()
+        grow[edges[mask[edges[:, 0]], 1]] = True
+        mask = grow
+    return mask
+
+
+def settle_to_exact(raw: Dict[str, vtk.vtkPolyData], smooth: Dict[str, vtk.vtkPolyData],
+                    pairs: Sequence[Tuple[str, str]], gap_mm: float, rings: int = 2,
+                    max_rounds: int = 50, progress: Optional[Progress] = None):
+    """Keep the smoothing wherever the exact checks pass; elsewhere fall back to the raw level.
+
+    *raw* surfaces (marching tetrahedra of nested fields) are clean by construction: closed,
+    manifold, free of self-intersections, disjoint, a field gap apart. *smooth* ones have the
+    same triangles with moved vertices. Each round checks the smoothed set exactly
+    (self-intersections, crossings of every pair, vertex-to-surface gaps) and returns the
+    vertices of every offending triangle pair and near point, with *rings* rings around them,
+    to their raw position. A problem always involves a moved vertex (the raw set has none), so
+    each round returns at least one more vertex, and the loop ends; in the worst case on the
+    raw surfaces themselves.
+
+    Returns
+    -------
+    (surfaces, reverted): name -> surface, and name -> number of vertices put back.
+    """
+    from scipy.spatial import cKDTree
+    from .surface_checks import intersecting_pairs, self_intersecting_pairs
+    progress = progress or silent()
+    arrays = {n: polydata_arrays(raw[n]) for n in raw}
+    moved = {n: polydata_arrays(smooth[n])[0] - arrays[n][0] for n in raw}
+
+    def at(n):   # current points, float32-exact: the geometry checked is the one written
+        return (arrays[n][0] + moved[n] * keep[n][:, None]).astype(np.float32).astype(np.float64)
+
+    keep = {n: np.ones(len(arrays[n][0]), dtype=bool) for n in raw}
+    current = {n: polydata_from_arrays(at(n), arrays[n][1]) for n in raw}
+    # how far a point of a triangle can be from its nearest vertex, at most (mm)
+    reach = {}
+    for n in raw:
+        p, t = polydata_arrays(smooth[n])
+        reach[n] = float(np.linalg.norm(p[t] - p[t[:, [1, 2, 0]]], axis=2).max()) if len(t) else 0.0
+        p, t = arrays[n]
+        reach[n] = max(reach[n], float(np.linalg.norm(p[t] - p[t[:, [1, 2, 0]]], axis=2).max()) if len(t) else 0.0)
+    dirty = set(raw)                        # surfaces whose geometry changed since last check
+    clean_pairs: set = set()
+    for rnd in range(max_rounds):
+        bad = {n: np.zeros(len(arrays[n][0]), dtype=bool) for n in raw}
+        for n in raw:
+            if n in dirty and keep[n].any():
+                i, j = self_intersecting_pairs(current[n])
+                if len(i):
+                    bad[n][arrays[n][1][np.concatenate([i, j])].ravel()] = True
+        for a, b in pairs:
+            if (a, b) in clean_pairs and a not in dirty and b not in dirty:
+                continue
+            if not (keep[a].any() or keep[b].any()):
+                continue
+            i, j = intersecting_pairs(current[a], current[b])
+            if len(i):
+                bad[a][arrays[a][1][i].ravel()] = True
+                bad[b][arrays[b][1][j].ravel()] = True
+            found = len(i) > 0
+            for x, y in ((a, b), (b, a)):
+                px = at(x)
+                idx, _, _ = near_distances(px, current[y], gap_mm * (1 + 1e-6))
+                if len(idx):
+                    found = True
+                    bad[x][idx] = True
+                    py = at(y)
+                    edge = gap_mm + reach[y]
+                    near = cKDTree(py).query_ball_point(px[idx], edge)
+                    bad[y][np.unique(np.concatenate([np.asarray(v, dtype=np.int64) for v in near]))] = True
+            if not found:
+                clean_pairs.add((a, b))
+        dirty = set()
+        for n in raw:
+            hit = bad[n] & keep[n]
+            if hit.any():
+                grown = _rings(arrays[n][1], hit, rings)
+                keep[n] &= ~grown
+                dirty.add(n)
+                current[n] = polydata_from_arrays(at(n), arrays[n][1])
+        if not dirty:
+            break
+        for n in dirty:
+            clean_pairs = {p for p in clean_pairs if n not in p}
+        progress(min(rnd / 10, 0.99), "kept clean: " + ", ".join(
+            f"{n} {int((~keep[n]).sum())} vertices raw" for n in sorted(dirty)))
+    reverted = {n: int((~keep[n]).sum()) for n in raw}
+    return current, reverted
+
+
+def _decimate(points: np.ndarray, tris: np.ndarray, region: np.ndarray, max_error_mm: float,
+              max_edge_mm: float) -> Tuple[np.ndarray, np.ndarray]:
+    """MeshLib quadric decimation of the faces in *region* only, vertices kept in place.
+
+    Collapses go into one of the edge's vertices (no new positions), the vertices on the
+    border of the region stay, and the estimated deviation stays under *max_error_mm*, so the
+    faces outside the region and the vertices kept are those of the input.
+    """
+    import meshlib.mrmeshnumpy as mn
+    import meshlib.mrmeshpy as mr
+    mesh = mn.meshFromFacesVerts(np.ascontiguousarray(tris, dtype=np.int32),
+                                 np.ascontiguousarray(points, dtype=np.float32))
+    s = mr.DecimateSettings()
+    s.strategy = mr.DecimateStrategy.MinimizeError
+    s.maxError = float(max_error_mm)
+    s.maxEdgeLen = float(max_edge_mm)
+    s.maxTriangleAspectRatio = 8.0
+    s.maxAngleChange = 0.3            # edge flips toward Delaunay triangles (radians of fold)
+    s.optimizeVertexPos = False
+    s.touchBdVerts = False
+    s.packMesh = True
+    if not region.all():
+        s.region = mn.faceBitSetFromBools(np.ascontiguousarray(region, dtype=bool))
+    mr.decimateMesh(mesh, s)
+    return (mn.getNumpyVerts(mesh).astype(np.float64),
+            mn.getNumpyFaces(mesh.topology).astype(np.int64))
+
+
+def decimate_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[str, str]],
+                      gap_mm: float, target_edge_mm: float, max_error_mm: float,
+                      max_rounds: int = 8, progress: Optional[Progress] = None):
+    """Decimate clean surfaces and keep them clean: where a check fails, do not decimate there.
+
+    Each round decimates every surface outside its locked faces (:func:`_decimate`: vertices
+    stay on the clean input), then checks the set exactly (self-intersections, crossings,
+    gaps) and locks the input faces within one long edge of each problem. A changed triangle
+    always has a vertex inside the decimated region, so every problem locks new faces; the
+    surfaces that still fail after *max_rounds* are given back undecimated (clean input).
+
+    Returns
+    -------
+    (surfaces, locked): name -> surface, and name -> fraction of its faces left undecimated.
+    """
+    from scipy.spatial import cKDTree
+    from .surface_checks import intersecting_pairs, self_intersecting_pairs
+    progress = progress or silent()
+    arrays = {n: polydata_arrays(p) for n, p in surfaces.items()}
+    centroids = {n: cKDTree(p[t].mean(axis=1)) for n, (p, t) in arrays.items()}
+    locked = {n: np.zeros(len(t), dtype=bool) for n, (_, t) in arrays.items()}
+    reach = 2.0 * target_edge_mm + gap_mm
+    current: Dict[str, vtk.vtkPolyData] = {}
+    dirty = set(arrays)
+    done = set()
+    for rnd in range(max_rounds + 1):
+        for n in dirty:
+            p, t = arrays[n]
+            if rnd == max_rounds:
+                locked[n][:] = True
+            if locked[n].all():
+                current[n] = surfaces[n]
+            else:
+                current[n] = polydata_from_arrays(*_decimate(p, t, ~locked[n], max_error_mm,
+                                                             2.0 * target_edge_mm))
+        problems: Dict[str, List[np.ndarray]] = {n: [] for n in arrays}
+        for n in dirty:
+            if locked[n].all():
+                continue
+            i, j = self_intersecting_pairs(current[n])
+            if len(i):
+                p, t = polydata_arrays(current[n])
+                problems[n].append(p[t[np.concatenate([i, j])].ravel()])
+        for a, b in pairs:
+            if (a, b) in done and a not in dirty and b not in dirty:
+                continue
+            found = False
+            i, j = intersecting_pairs(current[a], current[b])
+            if len(i):
+                found = True
+                pa, ta = polydata_arrays(current[a])
+                pb, tb = polydata_arrays(current[b])
+                where = np.concatenate([pa[ta[i]].reshape(-1, 3), pb[tb[j]].reshape(-1, 3)])
+                problems[a].append(where)
+                problems[b].append(where)
+            for x, y in ((a, b), (b, a)):
+                px, _ = polydata_arrays(current[x])
+                idx, _, _ = near_distances(px, current[y], gap_mm * (1 + 1e-6))
+                if len(idx):
+                    found = True
+                    problems[x].append(px[idx])
+                    problems[y].append(px[idx])
+            if not found:
+                done.add((a, b))
+        dirty = set()
+        for n, where in problems.items():
+            if not where or locked[n].all():
+                continue
+            near = centroids[n].query_ball_point(np.concatenate(where), reach)
+            hit = np.unique(np.concatenate([np.asarray(v, dtype=np.int64) for v in near]))
+            if len(hit) and not locked[n][hit].all():
+                locked[n][hit] = True
+            else:                  # nothing left to lock near the problem: give it back whole
+                locked[n][:] = True
+            dirty.add(n)
+        if not dirty:
+            break
+        done = {pr for pr in done if not (set(pr) & dirty)}
+        progress(min(rnd / max_rounds, 0.99), "decimation kept off: " + ", ".join(
+            f"{n} {100 * locked[n].mean():.1f} % of faces" for n in sorted(dirty)))
+    return current, {n: float(locked[n].mean()) for n in arrays}
+
 
 def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm: float = 2.0,
                      smoothing_mm: Optional[float] = None, smoothing_iterations: int = 15,
+                     smoothing_margin_mm: float = 0.3, decimation_error_mm: float = 0.5,
                      include_vessels: bool = False,
                      progress: Optional[Progress] = None) -> Dict[str, vtk.vtkPolyData]:
     """Closed, nested, non-touching surfaces of the compartments of a label map.
@@ -683,10 +978,14 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     ----------
     labels : label map (values of DESIGN.md), any grid and orientation.
     gap_mm : minimum distance kept between nested surfaces and between siblings (mm).
-    target_edge_mm : edge length the surfaces are decimated to (mm).
+    target_edge_mm : spacing of the contouring grid (mm), about the triangle edge length;
+        the label grid when it is not coarser.
     smoothing_mm : Gaussian scale of the implicit fields (mm); default 0.4 voxel (largest
         spacing); the windowed sinc removes the rest of the staircase.
-    smoothing_iterations : windowed-sinc iterations before decimation.
+    smoothing_iterations : windowed-sinc iterations.
+    smoothing_margin_mm : field gap beyond *gap_mm* kept for the smoothing to move vertices in
+        (mm): the larger, the fewer vertices go back to their raw position.
+    decimation_error_mm : largest deviation the decimation may cause (mm).
     include_vessels : also return stand-alone "arteries" / "veins" surfaces when labelled.
     progress : progress reporter.
 
@@ -695,107 +994,108 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     dict name -> vtkPolyData (triangles, LPS physical mm, outward orientation, point normals),
     names from :mod:`BrainMeshLib.labels`, ordered from the outside in. Each surface encloses
     its own label and every label nested in it (see :data:`SURFACE_TREE`). Field data
-    ``SmoothingVolumeChange`` records the relative volume change of the smoothing.
+    ``SmoothingVolumeChange`` records the relative volume change of the smoothing and
+    ``RawVertices`` the number of vertices kept at their unsmoothed position.
     """
+    from .surface_checks import structural_pairs
     progress = progress or silent()
     arr = sitk.GetArrayFromImage(labels).astype(np.uint8)
     spacing_zyx = np.asarray(labels.GetSpacing(), dtype=float)[::-1]
     if smoothing_mm is None:
         smoothing_mm = 0.4 * float(spacing_zyx.max())
-    pad = _PAD + int(math.ceil(3 * smoothing_mm / spacing_zyx.min()))
+    steps = _coarse_steps(spacing_zyx, target_edge_mm)
+    pad = _PAD + int(math.ceil(3 * smoothing_mm / spacing_zyx.min())) + int(math.ceil(steps.max()))
     present = [int(v) for v in np.unique(arr) if v]
     tissue = tissue_map(arr, spacing_zyx)
     tree = surface_label_sets(np.unique(tissue))
     # padded grid: every surface closes even when a compartment touches the image border
     tissue = np.pad(tissue, pad)
-    offset0 = -pad
-    fields: Dict[str, Tuple[np.ndarray, Tuple[slice, ...]]] = {}
-    volumes: Dict[str, float] = {}
-    raw_fields: Dict[str, Tuple[np.ndarray, Tuple[slice, ...]]] = {}
-    out: Dict[str, vtk.vtkPolyData] = {}
-    margin = 0.05   # mm of headroom for interpolation; the mesh repair does the rest
+    voxel_mm3 = float(np.prod(spacing_zyx))
     names = list(tree)
-    n_steps = len(names) + 1
-    for name in names:
-        mask = clean_mask(np.isin(tissue, tree[name]["union"]), spacing_zyx)
+    n_steps = len(names) + 3
+    raw_fields: Dict[str, Tuple[np.ndarray, Tuple[slice, ...]]] = {}
+    volumes: Dict[str, float] = {}
+    for i, name in enumerate(names):
+        progress(0.5 * i / n_steps, f"field {name}")
+        union = np.isin(tissue, tree[name]["union"])
+        mask = clean_mask(union, spacing_zyx)
         if not mask.any():
             continue
-        box = _bbox(mask, pad)
-        phi = implicit_field(mask[box], spacing_zyx, smoothing_mm)
-        offset = np.array([b.start for b in box]) + offset0
-        raw_fields[name] = (phi, box)
+        box = _bbox(mask, pad - 1)
+        raw_fields[name] = _to_contour_grid(implicit_field(mask[box], spacing_zyx, smoothing_mm),
+                                            box, steps)
         # the label volume (before specks are dropped) is what the surface must enclose
-        volumes[name] = float(np.isin(tissue, tree[name]["union"]).sum()) * float(np.prod(spacing_zyx))
-    # enforce nesting and separation in the implicit fields, top-down; the level of each
-    # field is shifted so that the surface still encloses the label volume (what the gap
-    # takes where two surfaces touch is given back where they do not)
-    for i, name in enumerate(names):
+        volumes[name] = float(union.sum()) * voxel_mm3
+    # nesting and separation are imposed on the contour-grid fields, top-down: a child stays a
+    # field gap inside its parent, siblings a field gap apart (their fields sum to at least
+    # the gap). Marching tetrahedra then gives disjoint surfaces at least about that gap apart.
+    field_gap = gap_mm + smoothing_margin_mm
+    fields: Dict[str, Tuple[np.ndarray, Tuple[slice, ...]]] = {}
+    for name in names:
         if name not in raw_fields:
             continue
-        raw, box = raw_fields[name]
+        raw, cbox = raw_fields[name]
         parent = tree[name]["parent"]
         siblings = [s for s in names if s != name and s in raw_fields and parent is not None
                     and tree[s]["parent"] == parent]
-        offset = np.array([b.start for b in box]) + offset0
 
-        def nested(shift, raw=raw, box=box, parent=parent, siblings=siblings):
+        def nested(shift, raw=raw, cbox=cbox, parent=parent, siblings=siblings):
             phi = raw - shift
             if parent in fields:
                 pphi, pbox = fields[parent]
-                phi = np.maximum(phi, _crop(pphi, pbox, box, fill=np.inf) + (gap_mm + margin))
+                phi = np.maximum(phi, _crop(pphi, pbox, cbox, fill=np.inf) + field_gap)
             for s in siblings:
-                sphi, sbox = raw_fields[s]
-                other = _crop(sphi, sbox, box, fill=np.inf)
-                phi = np.maximum(phi, 0.5 * (phi - other + gap_mm + 2 * margin))
+                if s in fields:     # settled sibling: the two fields sum to the gap at least
+                    sphi, sbox = fields[s]
+                    phi = np.maximum(phi, field_gap - _crop(sphi, sbox, cbox, fill=np.inf))
+                else:               # the bisector with the raw sibling shares the gap between them
+                    sphi, sbox = raw_fields[s]
+                    other = _crop(sphi, sbox, cbox, fill=np.inf)
+                    phi = np.maximum(phi, 0.5 * (phi - other + field_gap))
             return phi
 
-        fields[name] = (calibrate_volume(nested, volumes[name], spacing_zyx, offset, labels,
-                                         target_edge_mm), box)
-    min_volume_mm3 = 8.0 * float(np.prod(spacing_zyx))
+        fields[name] = (calibrate_volume(nested, volumes[name], cbox, steps, spacing_zyx, pad,
+                                         labels), cbox)
+    min_volume_mm3 = 8.0 * voxel_mm3
+    raw_surfaces: Dict[str, vtk.vtkPolyData] = {}
+    smooth: Dict[str, vtk.vtkPolyData] = {}
+    changes: Dict[str, float] = {}
     for i, name in enumerate(names):
         if name not in fields:
             continue
-        progress(i / n_steps, f"surface {name}")
-        phi, box = fields[name]
-        offset = np.array([b.start for b in box]) + offset0
-        poly, dv = _surface_from_field(phi, spacing_zyx, offset, labels, target_edge_mm,
-                                       smoothing_iterations)
-        poly = drop_small_components(poly, min_volume_mm3)
+        progress(0.5 + 0.3 * i / len(names), f"surface {name}")
+        phi, cbox = fields[name]
+        poly = drop_small_components(_tetra_surface(phi, cbox, steps, spacing_zyx, pad, labels),
+                                     min_volume_mm3)
         if poly.GetNumberOfPolys() == 0:
             continue
-        parent = tree[name]["parent"]
-        if parent in out:
-            poly = _drop_outside(poly, out[parent])
-        if poly.GetNumberOfPolys() == 0:
-            continue
-        # the few vertices that smoothing moved too close are pushed back, the volume given
-        # back to the free vertices, and the folds this may leave relaxed
-        siblings = [out[s] for s in out if parent is not None and tree[s]["parent"] == parent]
-        poly, clean = _settle(poly, out.get(parent), siblings, gap_mm)
-        restored = restore_volume(poly, volumes[name], out.get(parent), siblings, gap_mm)
-        if restored is not poly or not clean:
-            poly, _ = _settle(restored, out.get(parent), siblings, gap_mm)
-        poly = with_normals(poly)
-        _tag(poly, "SmoothingVolumeChange", dv)
+        raw_surfaces[name] = poly
+        # windowed sinc takes the staircase off; the tangential relaxation evens out the
+        # slivers of the tetrahedra cuts (TetGen keeps every surface vertex)
+        smooth[name] = relax_tangentially(smooth_surface(poly, iterations=smoothing_iterations))
+        v0 = signed_volume_mm3(poly)
+        changes[name] = (signed_volume_mm3(smooth[name]) - v0) / v0 if v0 else 0.0
+    present_tree = surface_label_sets([tree[n]["value"] for n in raw_surfaces])
+    pairs = [(a, b) for a, b, _ in structural_pairs(present_tree)]
+    settled, reverted = settle_to_exact(raw_surfaces, smooth, pairs, gap_mm,
+                                        progress=progress.sub("exact checks", 0.8, 0.97))
+    settled, undecimated = decimate_to_exact(settled, pairs, gap_mm, target_edge_mm,
+                                             decimation_error_mm,
+                                             progress=progress.sub("decimation", 0.97, 0.99))
+    out: Dict[str, vtk.vtkPolyData] = {}
+    for name in raw_surfaces:
+        poly = with_normals(settled[name])
+        _tag(poly, "SmoothingVolumeChange", changes[name])
+        _tag(poly, "RawVertices", reverted[name])
+        _tag(poly, "UndecimatedFraction", undecimated[name])
         out[name] = poly
-    # a last pass over the whole set: crossings and gaps that settling one surface at a time
-    # left (a later sibling, a fold near the parent) are pushed apart before anyone meshes them
-    from .surface_checks import repair_surfaces
-    repaired, notes = repair_surfaces(out, gap_mm=gap_mm, min_volume_mm3=0.0)
-    for name, poly in repaired.items():
-        if poly is not out[name]:
-            fixed = with_normals(poly)
-            fixed.GetFieldData().ShallowCopy(out[name].GetFieldData())
-            out[name] = fixed
-    for note in notes:
-        progress(0.99, f"repaired: {note}")
     if include_vessels:
         for value, name in ((L.ARTERIES, "arteries"), (L.VEINS, "veins")):
             if value in present:
                 mask = clean_mask(np.pad(arr == value, pad), spacing_zyx, min_part_mm3=1.0)
                 box = _bbox(mask, pad)
                 phi = implicit_field(mask[box], spacing_zyx, smoothing_mm)
-                offset = np.array([b.start for b in box]) + offset0
+                offset = np.array([b.start for b in box]) - pad
                 poly, dv = _surface_from_field(phi, spacing_zyx, offset, labels,
                                                min(target_edge_mm, 2 * float(spacing_zyx.min())),
                                                smoothing_iterations)
@@ -807,12 +1107,11 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     return out
 
 
-def calibrate_volume(field_at, volume_mm3: float, spacing_zyx, offset, image,
-                     contour_spacing_mm: float, tolerance: float = 0.004,
-                     iterations: int = 4) -> np.ndarray:
+def calibrate_volume(field_at, volume_mm3: float, cbox, steps, spacing_zyx, pad, image,
+                     tolerance: float = 0.004, iterations: int = 4) -> np.ndarray:
     """The field ``field_at(shift)`` whose surface encloses the label's voxel volume.
 
-    Smoothing and marching cubes lose volume on thin parts (a one-voxel sheet of white
+    Smoothing and contouring lose volume on thin parts (a one-voxel sheet of white
     matter, a slit ventricle), and the gap takes some where surfaces touch; lowering the
     level by ``shift = dV / area`` (first order, repeated) restores the voxel volume within
     *tolerance* (relative). *field_at* maps a level shift (mm) to the field.
@@ -821,10 +1120,9 @@ def calibrate_volume(field_at, volume_mm3: float, spacing_zyx, offset, image,
     limit = float(np.max(spacing_zyx))
     for _ in range(iterations):
         phi = field_at(shift)
-        poly = _contour(phi, spacing_zyx, offset, image, contour_spacing_mm)
+        poly = _tetra_surface(phi, cbox, steps, spacing_zyx, pad, image)
         if poly.GetNumberOfPoints() == 0:
             return phi
-        poly = clean_triangles(poly)
         vol = abs(signed_volume_mm3(poly))
         if abs(vol - volume_mm3) <= tolerance * volume_mm3:
             return phi
