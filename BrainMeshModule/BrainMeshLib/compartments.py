@@ -311,7 +311,8 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
                                  denoise_iterations=opt["denoise_iterations"]).corrected
     t2_tissue = t2c
     cnr = grey_white_cnr(t1_tissue, icv_img)
-    if cnr < opt["nonlocal_below_cnr"]:
+    noisy = cnr < opt["nonlocal_below_cnr"]
+    if noisy:
         # noise as large as a third of the grey/white contrast: curvature flow is not enough
         # (phantom at 9 % noise: CNR 2.6, GM 0.86 -> 0.90; at 3 %: CNR 3.8, left alone)
         t1_tissue = denoise_nonlocal(t1_tissue, icv_img)
@@ -319,12 +320,19 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         if it:
             # residual bias measured on the classified grey and white matter (Wells 1996)
             t1_tissue = bias_from_tissues(t1_tissue, tis.classes, tis.posteriors)
-            if t2_tissue is not None:
+            if t2_tissue is not None and not noisy:
+                # (classes of a noisy T1 put partial-volume CSF, bright on T2, into the T2
+                # field: phantom at 9 % noise, residual T2 field 0.96-1.04 -> 0.93-1.06)
                 t2_tissue = bias_from_tissues(t2_tissue, tis.classes, tis.posteriors)
         tis = classify_tissues(t1_tissue, icv_img, t2_tissue if opt["use_t2_channel"] else None,
                                mrf_beta=opt["mrf_beta"], pv_majority=opt["pv_majority"])
         if t2_tissue is not None and opt["grey_white_t2"] and not opt["use_t2_channel"]:
-            tis = refine_grey_white(tis, t1_tissue, t2_tissue, mrf_beta=opt["mrf_beta"])
+            joint = None
+            if noisy:
+                # the T1's own "pure" voxels are picked by its noise: take them from T1+T2
+                joint = classify_tissues(t1_tissue, icv_img, t2_tissue, mrf_beta=opt["mrf_beta"],
+                                         pv_majority=opt["pv_majority"])
+            tis = refine_grey_white(tis, t1_tissue, t2_tissue, mrf_beta=opt["mrf_beta"], pure_from=joint)
     post = tis.posteriors
     cls = sitk.GetArrayViewFromImage(tis.classes)
     if csf_t2 is not None and opt["csf_source"] == "t2_otsu":

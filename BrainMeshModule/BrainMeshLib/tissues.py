@@ -174,7 +174,8 @@ def classify_tissues(t1: sitk.Image, mask: sitk.Image, t2: Optional[sitk.Image] 
 
 def refine_grey_white(result: TissueResult, t1: sitk.Image, t2: sitk.Image, *,
                       mrf_beta: float = 0.35, pure_posterior: float = 0.97,
-                      iterations: int = 4, em_iterations: int = 0) -> TissueResult:
+                      iterations: int = 4, em_iterations: int = 0,
+                      pure_from: Optional[TissueResult] = None) -> TissueResult:
     """Split grey from white matter again with the T2 as a second channel.
 
     On T2 grey and white matter differ by about half the white-matter signal, on T1 by a
@@ -188,11 +189,18 @@ def refine_grey_white(result: TissueResult, t1: sitk.Image, t2: sitk.Image, *,
     *em_iterations* of them also re-fit means, covariance and proportions (EM). EM helps a
     noisy T1 whose "pure" voxels are unreliable (phantom at 9 % noise: GM 0.86 -> 0.90) but
     drifts on a blurred template T2 (MNI avg152: WM 0.83 -> 0.68), hence 0 by default.
+    With a noisy T1 the voxels its mixture calls pure are picked by T1 noise as much as by
+    tissue (pure GM too dark, pure WM too bright), which exaggerates the T1 contrast; the
+    pure voxels are then taken from *pure_from*, a joint T1+T2 mixture (phantom at 9 % noise,
+    40 % bias: WM 0.87 -> 0.90, GM 0.90 -> 0.92; at 3 % it is not used, it gives WM 0.94).
 
     Parameters
     ----------
     result : the T1 mixture (:func:`classify_tissues`).
     t1, t2 : the images it was computed on and the T2 on the same grid (bias-corrected).
+    pure_from : optional mixture on the same grid (e.g. :func:`classify_tissues` on T1 and T2)
+        whose confident grey and white voxels give the class means and covariance
+        (default *result*); the relabelled region stays *result*'s grey and white matter.
 
     Returns
     -------
@@ -208,7 +216,9 @@ def refine_grey_white(result: TissueResult, t1: sitk.Image, t2: sitk.Image, *,
     post_in = result.posteriors[:, box[0], box[1], box[2]]
     x = np.stack([sitk.GetArrayViewFromImage(img)[box][m].astype(np.float64) for img in (t1, t2)], axis=1)
     x = (x - x.mean(axis=0)) / (x.std(axis=0) + 1e-12)
-    pure = [(c == j) & (post_in[j - 1][m] >= pure_posterior) for j in (GM_CLASS, WM_CLASS)]
+    src = result if pure_from is None else pure_from
+    c_src = sitk.GetArrayViewFromImage(src.classes)[box][m]
+    pure = [(c_src == j) & (src.posteriors[j - 1][box][m] >= pure_posterior) for j in (GM_CLASS, WM_CLASS)]
     if min(int(p.sum()) for p in pure) < 50:
         return result
     means = [x[p].mean(axis=0) for p in pure]
