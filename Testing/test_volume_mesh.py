@@ -21,8 +21,10 @@ def _rows(run):
     return {(r["mesh"], r["measure"]): r for r in run["quality_rows"]}
 
 
-@pytest.mark.xfail(reason="known shortfall: TetGen leaves about 1 % of tetrahedra next to the "
-                          "surfaces above radius-edge 2 or below 10 degrees (measured on the phantom: 97.5 % meet both)",
+@pytest.mark.xfail(reason="known shortfall: TetGen leaves 2.5 % of tetrahedra above radius-edge 2 or below "
+                          "10 degrees (1.5 mm phantom: 97.5 % meet both), 63 % of them with all four nodes on "
+                          "surfaces; volume_mesh.improve_quality (MMG3D, surfaces frozen) reaches 99.05 % but "
+                          "costs ~380 s CPU, the rest sit on short surface edges (GM/WM p1 edge 0.73 mm)",
                    strict=True)
 def test_at_least_999_per_mille_of_tetrahedra_meet_radius_edge_2_and_dihedral_10(phantom_run):
     """Slivers and needles make the stiffness matrix ill-conditioned and the solution wrong."""
@@ -163,6 +165,79 @@ def test_the_4mm_phantom_mesh_keeps_each_tissue_volume_within_3_percent(coarse_r
         ref = float((tissue == value).sum()) * voxel
         err = mesh_vol.get(value, 0.0) / ref - 1
         assert abs(err) <= 0.03, f"{L.BY_VALUE[value].name}: mesh volume {100 * err:+.1f} % off the label map"
+
+
+def _nested_spheres():
+    """Two nested icospheres (radius 10 and 6 mm), vertices jittered by 15 % of an edge so that
+    the triangles are uneven like those of real surfaces: a small two-region PLC."""
+    import vtk
+    from vtk.util import numpy_support as nps
+    polys = []
+    for seed, (radius, levels) in enumerate(((10.0, 3), (6.0, 2))):
+        ico = vtk.vtkPlatonicSolidSource()
+        ico.SetSolidTypeToIcosahedron()
+        sub = vtk.vtkLinearSubdivisionFilter()
+        sub.SetInputConnection(ico.GetOutputPort())
+        sub.SetNumberOfSubdivisions(levels)
+        clean = vtk.vtkCleanPolyData()
+        clean.SetInputConnection(sub.GetOutputPort())
+        clean.Update()
+        poly = clean.GetOutput()
+        pts = nps.vtk_to_numpy(poly.GetPoints().GetData()).astype(float)
+        pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+        pts += 0.15 * np.random.default_rng(seed).normal(size=pts.shape) / 2 ** levels
+        pts *= radius / np.linalg.norm(pts, axis=1, keepdims=True)
+        poly.GetPoints().SetData(nps.numpy_to_vtk(pts, deep=True))
+        polys.append(poly)
+    return polys
+
+
+@pytest.fixture(scope="module")
+def improved_spheres():
+    """TetGen mesh of two nested spheres with the surfaces kept, before and after improve_quality."""
+    from BrainMeshLib.volume_mesh import (_plc_arrays, _run_tetgen, improve_quality, quality_ok,
+                                          tetgen_attempts)
+    points, faces = _plc_arrays(_nested_spheres())
+    kept = tetgen_attempts(2.0, 10.0, None, surface_kept_first=True)[0][1]
+    nodes, elems, attrib = _run_tetgen(points, faces, kept)
+    elems = np.asarray(elems, dtype=np.int64)[:, :4]
+    region = np.asarray(attrib).reshape(-1).astype(np.int64)
+    after = improve_quality(nodes, elems, region)
+    return {"points": points, "faces": faces, "before": (nodes, elems, region),
+            "after": after, "ok_before": quality_ok(nodes, elems), "ok_after": quality_ok(after[0], after[1])}
+
+
+def test_quality_improvement_leaves_fewer_bad_tetrahedra(improved_spheres):
+    """The MMG3D step exists to remove the slivers and needles TetGen leaves on the surfaces."""
+    before, after = improved_spheres["ok_before"], improved_spheres["ok_after"]
+    notes = improved_spheres["after"][3]
+    assert not notes, f"the improvement did not run: {notes}"
+    assert (~before).sum() > 0, "the test mesh has no bad tetrahedron to improve (make it coarser)"
+    assert (~after).sum() < 0.5 * (~before).sum(), \
+        f"{(~after).sum()} tetrahedra still miss the bounds, {(~before).sum()} before the improvement"
+    nodes, elems, _, _ = improved_spheres["after"]
+    assert np.all(tet_volumes(nodes, elems) > 0), "the improvement left inverted or flat tetrahedra"
+
+
+def test_quality_improvement_keeps_the_surfaces_and_each_region_volume(improved_spheres):
+    """The surfaces are the anatomy: improving the tetrahedra must not move a surface node, may
+    re-triangulate only a few surface edges (MMG3D swaps some despite required triangles), and
+    each tissue must keep its volume."""
+    from BrainMeshLib.volume_mesh import _tet_faces
+    nodes, elems, region, _ = improved_spheres["after"]
+    points, faces = improved_spheres["points"], improved_spheres["faces"]
+    from scipy.spatial import cKDTree
+    d, idx = cKDTree(nodes).query(points, k=1)
+    assert d.max() < 1e-9, f"a surface vertex moved by {d.max():.2e} mm"
+    mesh_faces = {tuple(f) for f in _tet_faces(elems).tolist()}
+    missing = sum(tuple(sorted(idx[f].tolist())) not in mesh_faces for f in faces)
+    assert missing <= 0.01 * len(faces), \
+        f"{missing} of {len(faces)} surface triangles are no longer faces of the mesh (more than 1 %)"
+    n0, e0, r0 = improved_spheres["before"]
+    v0, v1 = np.abs(tet_volumes(n0, e0)), np.abs(tet_volumes(nodes, elems))
+    for r in np.unique(r0):
+        a, b = v0[r0 == r].sum(), v1[region == r].sum()
+        assert abs(b / a - 1) < 1e-4, f"region {r}: volume changed by {100 * (b / a - 1):+.2e} %"
 
 
 def test_tetgen_writes_nothing_into_the_current_directory(coarse_run, tmp_path, monkeypatch):

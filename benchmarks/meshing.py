@@ -1,11 +1,12 @@
 """Benchmark: label map (1 mm head) -> all compartment surfaces -> tetrahedral head mesh.
 
 Prints one JSON object: wall time of each step (s), peak resident memory (MiB), sizes and the
-quality figures. Target (issue 5): at most 40 s on 2 cores from labels to the tet mesh
+quality figures; CPU seconds beside the wall times (other jobs share these 2 cores: the
+load average before and after is printed). Target (issue 5): at most 40 s on 2 cores from labels to the tet mesh
 (brain2mesh reports under 40 s). Input: the phantom's truth labels at 1 mm (made once into
 benchmarks/_output/phantom_1mm), or a label map given with --labels.
 
-    .venv/bin/python benchmarks/meshing.py [--labels FILE] [--spacing 1.0]
+    .venv/bin/python benchmarks/meshing.py [--labels FILE] [--spacing 1.0] [--improve]
 
 No peer runs side by side: brain2mesh/iso2mesh need MATLAB or Octave, which are not on
 these machines; its published figure is quoted instead.
@@ -13,6 +14,7 @@ these machines; its published figure is quoted instead.
 
 import argparse
 import json
+import os
 import resource
 import sys
 import time
@@ -22,10 +24,18 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "BrainMeshModule"))
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and its finished children (TetGen and MMG3D run in one)."""
+    me, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--labels", default=None, help="label map (default: phantom truth at --spacing)")
     ap.add_argument("--spacing", type=float, default=1.0, help="phantom voxel size, mm (default 1)")
+    ap.add_argument("--improve", action="store_true",
+                    help="TetGen -pY then MMG3D on the tetrahedra off the bounds (volume_mesh.improve_quality)")
     args = ap.parse_args()
     import SimpleITK as sitk
     from BrainMeshLib.mesh_quality import mesh_quality
@@ -43,11 +53,12 @@ def main() -> None:
     else:
         path = Path(args.labels)
     labels = sitk.ReadImage(str(path), sitk.sitkUInt8)
-    t0 = time.perf_counter()
+    load0 = os.getloadavg()[0]
+    t0, c0 = time.perf_counter(), _cpu_s()
     surfaces = extract_surfaces(labels)
-    t1 = time.perf_counter()
-    grid = tetrahedralize(surfaces, labels)
-    t2 = time.perf_counter()
+    t1, c1 = time.perf_counter(), _cpu_s()
+    grid = tetrahedralize(surfaces, labels, improve=args.improve)
+    t2, c2 = time.perf_counter(), _cpu_s()
     checks = check_surfaces(surfaces)
     t3 = time.perf_counter()
     rows = {r["measure"]: r for r in mesh_quality(grid, labels)}
@@ -56,12 +67,16 @@ def main() -> None:
         "labels": str(path), "size": list(labels.GetSize()), "spacing_mm": list(labels.GetSpacing()),
         "surfaces_s": round(t1 - t0, 2), "tetrahedra_s": round(t2 - t1, 2),
         "labels_to_tet_mesh_s": round(t2 - t0, 2), "target_s": 40.0,
+        "surfaces_cpu_s": round(c1 - c0, 2), "tetrahedra_cpu_s": round(c2 - c1, 2),
+        "load_average_1min": [round(load0, 2), round(os.getloadavg()[0], 2)],
+        "improve": bool(args.improve),
         "checks_s": round(t3 - t2, 2),
         "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "surface_triangles": int(sum(p.GetNumberOfPolys() for p in surfaces.values())),
         "tetrahedra": int(grid.GetNumberOfCells()),
         "fraction_radius_edge_ok": rows["radius_edge_ratio"]["fraction_ok"],
         "fraction_dihedral_ok": rows["min_dihedral_deg"]["fraction_ok"],
+        "fraction_both_ok": rows["both_bounds"]["fraction_ok"],
         "volume_errors": {k[len("volume_error_"):]: round(v["mean"], 4) for k, v in rows.items()
                           if k.startswith("volume_error_")},
         "surface_checks_ok": checks["ok"],

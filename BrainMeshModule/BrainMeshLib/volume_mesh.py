@@ -1,16 +1,28 @@
 """Tetrahedral multi-compartment head mesh from the nested compartment surfaces (TetGen).
 
 The closed, disjoint compartment surfaces together form a piecewise linear complex (PLC);
-TetGen meshes it with quality bounds (radius-edge ratio, minimum dihedral angle) and every
-surface triangle becomes a union of tetrahedron faces, so the mesh conforms across each
-interface. TetGen numbers the regions the surfaces enclose (``-A``); each region takes the
-label of the compartment the label map holds at most of its tetrahedron centroids, which
-is the label of the surface that bounds it from outside.
+TetGen meshes it and every surface triangle becomes a face (or a union of faces) of
+tetrahedra, so the mesh conforms across each interface. TetGen numbers the regions the
+surfaces enclose (``-A``); each region takes the label of the compartment the label map
+holds at most of its tetrahedron centroids, which is the label of the surface that bounds
+it from outside.
+
+TetGen's Delaunay refinement leaves the tetrahedra that lean on the surfaces bad (slivers
+over two nearly coplanar surface triangles, needles on short surface edges: 2.5 % on the
+1.5 mm phantom, 63 % of them with all four nodes on surfaces). On request (``improve``)
+TetGen meshes the surfaces as they are (``-pY``: every surface triangle a face of the
+mesh) and the tetrahedra that miss the bounds are improved with MMG3D (mmgpy): the bad tetrahedra and two
+rings of neighbours are cut out, remeshed with every surface and every cut face frozen
+(``-nosurf``, required triangles), and stitched back, so the mesh stays conforming and the
+surface nodes stay where they are.
 
 References
 ----------
 Si H. TetGen, a Delaunay-based quality tetrahedral mesh generator. ACM Trans Math Softw
 2015;41(2):11. doi:10.1145/2629697
+Dapogny C, Dobrzynski C, Frey P. Three-dimensional adaptive domain remeshing, implicit domain
+meshing, and applications to free and moving boundary problems (MMG3D). J Comput Phys
+2014;262:358-378. doi:10.1016/j.jcp.2014.01.005
 Tran AP, Yan S, Fang Q. Improving model-based fNIRS analysis using mesh-based anatomical and
 light-transport models (brain2mesh). Neurophotonics 2020;7(1):015008. doi:10.1117/1.NPh.7.1.015008
 """
@@ -36,6 +48,7 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
                    max_volume_mm3: Optional[float] = None,
                    radius_edge: float = TETGEN_RADIUS_EDGE,
                    min_dihedral_deg: float = TETGEN_MIN_DIHEDRAL_DEG,
+                   improve: bool = False,
                    progress: Optional[Progress] = None) -> vtk.vtkUnstructuredGrid:
     """Tetrahedra filling the scalp surface, conforming to every compartment surface.
 
@@ -45,8 +58,15 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
         only the compartment surfaces (:data:`surfaces.SURFACE_TREE`) are used.
     labels : the label map, to name the regions (vessels count as the tissue around them).
     max_volume_mm3 : largest tetrahedron volume (mm^3); default none (sizes follow the surfaces).
-    radius_edge : largest circumradius / shortest edge TetGen may leave.
-    min_dihedral_deg : smallest dihedral angle (degrees) TetGen aims at.
+    radius_edge : largest circumradius / shortest edge (dimensionless) a tetrahedron may have.
+    min_dihedral_deg : smallest dihedral angle (degrees) a tetrahedron may have.
+    improve : start from TetGen with the surfaces kept (``-pY``) and remesh the tetrahedra
+        that miss the bounds with MMG3D, surfaces frozen (:func:`improve_quality`). Off by
+        default: on the 1.5 mm phantom it raises the share within both bounds from 96.7 %
+        (TetGen ``-pY``; 97.5 % with TetGen's refinement) to 99.05 % but costs about 380 s of
+        CPU (MMG3D on nearly the whole mesh, since the bad
+        tetrahedra line every surface); the remaining ones sit on short surface edges that a
+        frozen surface cannot lose.
     progress : progress reporter.
 
     Returns
@@ -74,7 +94,8 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
         if drop is not None:
             kept.remove(drop)
         points, faces = _plc_arrays([surfaces[n] for n in kept])
-        for label, kw in tetgen_attempts(radius_edge, min_dihedral_deg, max_volume_mm3):
+        for label, kw in tetgen_attempts(radius_edge, min_dihedral_deg, max_volume_mm3,
+                                         surface_kept_first=improve):
             try:
                 nodes, elems, attrib = _run_tetgen(points, faces, kw)
             except RuntimeError as exc:
@@ -90,9 +111,14 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
             break
     if nodes is None:
         raise RuntimeError("TetGen failed on every strategy: " + "; ".join(errors))
-    progress(0.85, f"{len(elems)} tetrahedra; naming regions")
     elems = np.asarray(elems, dtype=np.int64)[:, :4]
     region = np.asarray(attrib).reshape(-1).astype(np.int64) if np.size(attrib) else np.zeros(len(elems), np.int64)
+    if improve:
+        progress(0.6, f"{len(elems)} tetrahedra; improving the ones off the quality bounds (MMG3D)")
+        nodes, elems, region, improve_notes = improve_quality(
+            nodes, elems, region, radius_edge=radius_edge, min_dihedral_deg=min_dihedral_deg)
+        notes.extend(improve_notes)
+    progress(0.85, f"{len(elems)} tetrahedra; naming regions")
     tet_label = region_labels(nodes, elems, region, labels)
     grid = tet_grid(nodes, elems, tet_label)
     _set_notes(grid, notes)
@@ -103,18 +129,23 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
 
 
 def tetgen_attempts(radius_edge: float, min_dihedral_deg: float,
-                    max_volume_mm3: Optional[float]) -> List[Tuple[str, dict]]:
+                    max_volume_mm3: Optional[float],
+                    surface_kept_first: bool = False) -> List[Tuple[str, dict]]:
     """The TetGen runs tried in turn, from the asked quality to a plain conforming mesh.
 
     1. quality (``-pq/a -A``) as asked; 2. the same without splitting the surface
     triangles (``-Y``: Steiner points only inside, which avoids ``split_subface`` /
     ``recoversubfaces`` failures on close, thin layers); 3. ``-Y`` with a looser quality
     (radius-edge 3, no dihedral bound); 4. ``-pY -A`` without quality refinement.
+    With *surface_kept_first* (the start for :func:`improve_quality`), 4 comes first: every
+    surface triangle stays a mesh face and TetGen takes a third of the time (20 s instead of
+    63 s of CPU on the 1.5 mm phantom; 96.7 % instead of 97.5 % of tetrahedra within both
+    bounds, the refinement leaving the same tetrahedra on the surfaces bad).
     """
     base = dict(plc=True, regionattrib=True, quiet=True, steinerleft=-1)
     vol = dict(fixedvolume=True, maxvolume=float(max_volume_mm3)) if max_volume_mm3 else {}
     quality = dict(quality=True, minratio=float(radius_edge), mindihedral=float(min_dihedral_deg))
-    return [
+    attempts = [
         ("with quality bounds", {**base, **quality, **vol}),
         ("with quality bounds, surface kept (-Y)", {**base, **quality, **vol, "nobisect": True}),
         ("with looser quality (radius-edge 3), surface kept (-Y)",
@@ -122,6 +153,7 @@ def tetgen_attempts(radius_edge: float, min_dihedral_deg: float,
           "mindihedral": 0.0, "nobisect": True}),
         ("without quality refinement, surface kept (-Y)", {**base, "nobisect": True}),
     ]
+    return attempts[-1:] + attempts[:-1] if surface_kept_first else attempts
 
 
 def _plc_arrays(polys: Sequence[vtk.vtkPolyData]) -> Tuple[np.ndarray, np.ndarray]:
@@ -161,6 +193,157 @@ def _tetgen_worker(points, faces, kw, workdir):
     os.chdir(workdir)
     nodes, elems, attrib, _ = tetgen.TetGen(points, faces).tetrahedralize(**kw)
     return np.asarray(nodes, dtype=np.float64), np.asarray(elems), np.asarray(attrib)
+
+
+def quality_ok(nodes: np.ndarray, elems: np.ndarray, radius_edge: float = TETGEN_RADIUS_EDGE,
+               min_dihedral_deg: float = TETGEN_MIN_DIHEDRAL_DEG) -> np.ndarray:
+    """Which tetrahedra meet both bounds (radius-edge <= *radius_edge*, dihedral >= *min_dihedral_deg*)."""
+    from .mesh_quality import min_dihedral_angles_deg, radius_edge_ratios
+    rer = radius_edge_ratios(nodes, elems)
+    dih = min_dihedral_angles_deg(tet_grid(nodes, elems, np.zeros(len(elems), np.uint8)))
+    return (rer <= radius_edge) & (dih >= min_dihedral_deg)
+
+
+def improve_quality(nodes: np.ndarray, elems: np.ndarray, region: np.ndarray, *,
+                    radius_edge: float = TETGEN_RADIUS_EDGE,
+                    min_dihedral_deg: float = TETGEN_MIN_DIHEDRAL_DEG,
+                    rings: int = 2, passes: int = 2) -> Tuple[np.ndarray, np.ndarray, np.ndarray, List[str]]:
+    """Remesh the tetrahedra that miss the quality bounds with MMG3D, surfaces and cut frozen.
+
+    Each pass cuts out the bad tetrahedra with *rings* rings of neighbours (tetrahedra that
+    share a node), gives the piece to MMG3D in optimisation mode with the surface frozen
+    (``-optim -nosurf``; the faces between regions and the faces where the piece was cut are
+    required triangles with required edges and vertices), and puts the result back in place
+    of the piece: the cut faces come back unchanged, so the mesh stays conforming, and no
+    surface node moves. MMG3D 5.8 still swaps a few interface edges (4 of 1600 interface
+    triangles on the jittered test spheres; region volumes change by less than 1e-4 of
+    their value), so the interfaces are the input surfaces up to those swaps.
+
+    Parameters
+    ----------
+    nodes : (n, 3) node coordinates (mm); elems : (m, 4) positively oriented tetrahedra;
+    region : (m,) region number of each tetrahedron (TetGen ``-A``), kept per tetrahedron.
+    radius_edge, min_dihedral_deg : the bounds (dimensionless, degrees).
+    rings : rings of neighbours remeshed with the bad tetrahedra.
+    passes : at most this many rounds (stops early when every tetrahedron meets the bounds
+        or a round does not help).
+
+    Returns
+    -------
+    (nodes, elems, region, notes): the improved mesh; notes say what was done or why not.
+    """
+    notes: List[str] = []
+    elems = np.asarray(elems, dtype=np.int64)
+    region = np.asarray(region, dtype=np.int64)
+    ok = quality_ok(nodes, elems, radius_edge, min_dihedral_deg)
+    for _ in range(passes):
+        n_bad = int((~ok).sum())
+        if n_bad == 0:
+            break
+        piece = _piece_around(elems, ~ok, rings)
+        try:
+            new_nodes, new_elems, new_region = _run_mmg(nodes, elems, region, piece)
+        except RuntimeError as exc:
+            notes.append(f"MMG3D quality improvement skipped: {str(exc).strip().splitlines()[0]}")
+            break
+        new_ok = quality_ok(new_nodes, new_elems, radius_edge, min_dihedral_deg)
+        if int((~new_ok).sum()) >= n_bad or np.any(tet_volumes(new_nodes, new_elems) <= 0):
+            break
+        nodes, elems, region, ok = new_nodes, new_elems, new_region, new_ok
+    return nodes, elems, region, notes
+
+
+def _piece_around(elems: np.ndarray, bad: np.ndarray, rings: int) -> np.ndarray:
+    """Tetrahedra within *rings* node-rings of the *bad* ones (boolean mask)."""
+    sel = np.asarray(bad, dtype=bool).copy()
+    n = int(elems.max()) + 1
+    for _ in range(rings):
+        mark = np.zeros(n, dtype=bool)
+        mark[elems[sel].ravel()] = True
+        sel = mark[elems].any(axis=1)
+    return sel
+
+
+def _tet_faces(elems: np.ndarray) -> np.ndarray:
+    """The 4 faces of every tetrahedron, node numbers sorted, (4 m, 3); face k of tet t at k m + t."""
+    return np.sort(np.concatenate([elems[:, [1, 2, 3]], elems[:, [0, 2, 3]],
+                                   elems[:, [0, 1, 3]], elems[:, [0, 1, 2]]]), axis=1)
+
+
+def _run_mmg(nodes, elems, region, piece):
+    """MMG3D on the tetrahedra *piece* of the mesh, in a child process; the mesh with it replaced."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+    from scipy.spatial import cKDTree
+    try:
+        import mmgpy  # noqa: F401
+    except ImportError:
+        raise RuntimeError("mmgpy is not installed") from None
+    used = np.unique(elems[piece])
+    local = np.full(len(nodes), -1, dtype=np.int64)
+    local[used] = np.arange(len(used))
+    sub = local[elems[piece]]
+    sub_region = region[piece]
+    faces = _tet_faces(sub)
+    key = (faces[:, 0] * len(used) + faces[:, 1]) * len(used) + faces[:, 2]
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    pair = ks[1:] == ks[:-1]
+    once = np.ones(len(key), dtype=bool)
+    once[order[:-1][pair]] = False
+    once[order[1:][pair]] = False
+    a, b = order[:-1][pair], order[1:][pair]
+    owner = np.tile(np.arange(len(sub)), 4)
+    between = sub_region[owner[a]] != sub_region[owner[b]]
+    cut = faces[once]                      # cut faces and the outer surface of the head
+    interfaces = faces[a[between]]        # surfaces between compartments inside the piece
+    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context(method)) as pool:
+        try:
+            v2, t2, r2 = pool.submit(_mmg_worker, nodes[used], sub, sub_region, cut, interfaces).result()
+        except BrokenProcessPool:
+            raise RuntimeError("MMG3D crashed") from None
+    if len(t2) == 0:
+        raise RuntimeError("MMG3D returned no tetrahedra")
+    # MMG scales coordinates to a unit box and back: kept nodes come back within rounding
+    dist, nearest = cKDTree(nodes[used]).query(v2, k=1)
+    kept = dist < 1e-6
+    fixed = used[np.unique(cut)]
+    if not np.all(np.isin(fixed, used[nearest[kept]])):
+        raise RuntimeError("MMG3D moved a node of the cut")
+    gid = np.empty(len(v2), dtype=np.int64)
+    gid[kept] = used[nearest[kept]]
+    gid[~kept] = len(nodes) + np.arange(int((~kept).sum()))
+    all_nodes = np.concatenate([nodes, v2[~kept]])
+    all_elems = np.concatenate([elems[~piece], gid[t2]])
+    all_region = np.concatenate([region[~piece], r2])
+    alive = np.unique(all_elems)           # nodes MMG removed inside the piece are dropped
+    renum = np.full(len(all_nodes), -1, dtype=np.int64)
+    renum[alive] = np.arange(len(alive))
+    return all_nodes[alive], renum[all_elems], all_region
+
+
+def _mmg_worker(points, tets, refs, cut, interfaces):
+    import mmgpy
+    tris = np.concatenate([cut, interfaces]).astype(np.int32)
+    edges = np.unique(np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [0, 2]]]), axis=1),
+                      axis=0).astype(np.int32)
+    mesh = mmgpy.MmgMesh3D()
+    mesh.set_mesh_size(vertices=len(points), tetrahedra=len(tets), triangles=len(tris), edges=len(edges))
+    mesh.set_vertices(np.ascontiguousarray(points, dtype=np.float64))
+    mesh.set_tetrahedra(np.ascontiguousarray(tets, dtype=np.int32), np.ascontiguousarray(refs, dtype=np.int32))
+    mesh.set_triangles(tris, np.concatenate([np.full(len(cut), 1), np.full(len(interfaces), 2)]).astype(np.int32))
+    # triangles, their edges and their vertices all required (MMG3D 5.8 in -optim mode still
+    # swaps a few interface edges: 4 of 1600 interface triangles on the test spheres)
+    mesh.set_required_triangles(np.arange(len(tris), dtype=np.int32))
+    mesh.set_edges(edges, np.ones(len(edges), dtype=np.int32))
+    mesh.set_required_edges(np.arange(len(edges), dtype=np.int32))
+    mesh.set_required_vertices(np.unique(tris).astype(np.int32))
+    mesh.remesh(optim=1, nosurf=1, verbose=-1)
+    out, out_refs = mesh.get_tetrahedra_with_refs()
+    return (np.asarray(mesh.get_vertices(), dtype=np.float64), np.asarray(out, dtype=np.int64),
+            np.asarray(out_refs, dtype=np.int64))
 
 
 def repair_plc(surfaces: Dict[str, vtk.vtkPolyData], gap_mm: float = 0.2,
