@@ -148,7 +148,8 @@ def sharper_tissue_contrast(corrected: sitk.Image, plain: sitk.Image, head: np.n
 
 
 def refine_cavity_edge(icv: np.ndarray, image: sitk.Image, csf: np.ndarray, head: np.ndarray,
-                       spacing_mm, reach_mm: float = 2.5, trim: bool = False) -> np.ndarray:
+                       spacing_mm, reach_mm: float = 2.5, trim: bool = False,
+                       min_ratio: float = 1.0) -> np.ndarray:
     """Move the cavity's edge to the CSF/bone partial-volume midpoint of *image*.
 
     CSF is brighter than bone on T2 and on the phantom-like T1 gradient echo alike. The
@@ -160,7 +161,10 @@ def refine_cavity_edge(icv: np.ndarray, image: sitk.Image, csf: np.ndarray, head
     threshold lies above the midpoint (the cavity stops short of the inner skull), while
     the T2's coarser grid and the closing of the CSF candidates round the edge outwards
     elsewhere; the T1's finer grid then draws it (phantom at 1.5 mm: cavity Dice 0.988 ->
-    0.998, all-CSF 0.926 -> 0.96).
+    0.998, all-CSF 0.926 -> 0.96). Where CSF is not at least *min_ratio* times as bright as
+    bone on *image* the edge is left alone; the T1 pass asks for 2: on an MPRAGE-like T1
+    (MNI avg152: CSF 0.47, bone 0.36; phantom 406 against 36) both are dark and the midpoint
+    falls inside the grey matter (MNI GM 0.824 -> 0.807).
     """
     a = sitk.GetArrayViewFromImage(image)
     shell = dilate_mm(icv, reach_mm, spacing_mm) & ~icv & head
@@ -172,7 +176,7 @@ def refine_cavity_edge(icv: np.ndarray, image: sitk.Image, csf: np.ndarray, head
     csf_level = float(np.median(a[core if np.count_nonzero(core) >= 100 else csf & icv]))
     outside = a[shell]
     bone_level = float(np.median(outside[outside < np.median(outside)]))
-    if not csf_level > bone_level:
+    if not csf_level > min_ratio * bone_level:
         return icv
     half = 0.5 * (csf_level + bone_level)
     grow = shell & (a > half)
@@ -288,7 +292,7 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         icv = largest_component(icv)
         icv = refine_cavity_edge(icv, t2c, csf_t2, head_arr, sp)
         if opt["t1_cavity_edge"]:
-            icv = refine_cavity_edge(icv, t1c, csf_t2, head_arr, sp, trim=True)
+            icv = refine_cavity_edge(icv, t1c, csf_t2, head_arr, sp, trim=True, min_ratio=2.0)
     else:
         # T1 only: CSF and bone are both dark; the cavity is the outer table surface (brain
         # grown through the dark band to the bright scalp) less a skull thickness, and never
