@@ -93,7 +93,7 @@ def phantom_truth(phantom_dir):
 
 @pytest.fixture(scope="module")
 def seg3d_run():
-    """Surfaces and checks of the real head (no tet mesh: see the report on TetGen there)."""
+    """Surfaces and checks of the real head (Seg3D masks at 2 mm; the tet mesh is not built here)."""
     surfaces = extract_surfaces(seg3d_label_map(), gap_mm=GAP_MM)
     return {"surfaces": surfaces, "checks": check_surfaces(surfaces, gap_mm=GAP_MM)}
 
@@ -204,9 +204,6 @@ def test_the_stage_writes_every_surface_file(phantom_run):
 
 # ------------------------------------------------------------------ real head
 
-@pytest.mark.xfail(run=False, reason="known failure: on the Seg3D head at 2 mm the skull surface keeps 21 "
-                                     "self-intersecting triangle pairs (thin bone) and crosses the scalp "
-                                     "(519 triangle pairs); the surfaces cost 5.4 min of CPU")
 def test_real_head_surfaces_are_closed_disjoint_and_keep_the_gap(seg3d_run):
     """The Seg3D head has thin skull and CSF and brain touching bone: the gap must be enforced."""
     checks = seg3d_run["checks"]
