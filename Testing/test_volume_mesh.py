@@ -21,10 +21,11 @@ def _rows(run):
     return {(r["mesh"], r["measure"]): r for r in run["quality_rows"]}
 
 
-@pytest.mark.xfail(reason="known shortfall: TetGen leaves 2.5 % of tetrahedra above radius-edge 2 or below "
-                          "10 degrees (1.5 mm phantom: 97.5 % meet both), 63 % of them with all four nodes on "
-                          "surfaces; volume_mesh.improve_quality (MMG3D, surfaces frozen) reaches 99.05 % but "
-                          "costs ~380 s CPU, the rest sit on short surface edges (GM/WM p1 edge 0.73 mm)",
+@pytest.mark.xfail(reason="known shortfall: TetGen leaves the tetrahedra on the surfaces off radius-edge 2 "
+                          "or 10 degrees (1.5 mm phantom: 95.5 % meet both with the marching-tetrahedra "
+                          "surfaces of 5831e5c, 97.5 % before, when 63 % of the bad ones had all four nodes on "
+                          "surfaces); volume_mesh.improve_quality (MMG3D, surfaces frozen) reached 99.05 % on "
+                          "the earlier surfaces but costs ~380 s CPU, the rest sit on short surface edges",
                    strict=True)
 def test_at_least_999_per_mille_of_tetrahedra_meet_radius_edge_2_and_dihedral_10(phantom_run):
     """Slivers and needles make the stiffness matrix ill-conditioned and the solution wrong."""
