@@ -13,8 +13,8 @@ over two nearly coplanar surface triangles, needles on short surface edges: 2.5 
 surfaces; 4.5 % with the marching-tetrahedra surfaces). On request (``improve``)
 TetGen meshes the surfaces as they are (``-pY``: every surface triangle a face of the
 mesh) and the tetrahedra that miss the bounds are improved with MMG3D (mmgpy): the bad
-tetrahedra and two rings of neighbours are cut out, remeshed with every surface and every cut face frozen
-(``-nosurf``, required triangles), and stitched back, so the mesh stays conforming and the
+tetrahedra and two rings of neighbours are cut out, remeshed with every surface and every
+cut face frozen (``-nosurf``, required triangles), and stitched back, so the mesh stays conforming and the
 surface nodes stay where they are.
 
 References
