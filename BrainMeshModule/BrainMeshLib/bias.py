@@ -48,7 +48,8 @@ def foreground_mask(image: sitk.Image) -> sitk.Image:
 
 
 def correct_bias(image: sitk.Image, mask: Optional[sitk.Image] = None, *,
-                 shrink_factor: int = 4, iterations: Sequence[int] = (30, 20),
+                 shrink_factor: Optional[int] = None, fit_spacing_mm: float = 6.0,
+                 iterations: Sequence[int] = (30, 20),
                  spline_distance_mm: float = 60.0, denoise_iterations: int = 3) -> BiasResult:
     """N4 bias correction fitted on a shrunk copy, applied at full resolution; then denoising.
 
@@ -56,7 +57,12 @@ def correct_bias(image: sitk.Image, mask: Optional[sitk.Image] = None, *,
     ----------
     image : sitk.Image, 3D scalar MRI (any intensity scale).
     mask : optional uint8 mask where the field is fitted (default :func:`foreground_mask`).
-    shrink_factor : integer shrink of the grid for the fit (4 on 1 mm: 4 mm voxels).
+    shrink_factor : integer shrink of the grid for the fit (default: the factor that makes
+        the finest input spacing about *fit_spacing_mm*).
+    fit_spacing_mm : voxel size of the fitting grid when *shrink_factor* is not given (mm).
+        The field is smooth on the scale of its control points (*spline_distance_mm*, and
+        half of it at the second level), so 6 mm voxels sample it densely: 4 x 4 x 4 at
+        1.5 mm, 6 x 6 x 6 at 1 mm (there 3.4 times fewer voxels to fit than 4 x 4 x 4).
     iterations : N4 iterations per fitting level (one level per entry).
     spline_distance_mm : approximate B-spline control point spacing of the field (mm).
     denoise_iterations : curvature-flow iterations after correction (0: none).
@@ -76,6 +82,8 @@ def correct_bias(image: sitk.Image, mask: Optional[sitk.Image] = None, *,
     shift = 1.0 - lo if lo < 1.0 else 0.0
     positive = image + shift if shift else image
 
+    if shrink_factor is None:
+        shrink_factor = int(round(float(fit_spacing_mm) / min(image.GetSpacing())))
     factor = [max(1, int(shrink_factor))] * 3
     small = sitk.Shrink(positive, factor)
     small_mask = sitk.Shrink(mask, factor)

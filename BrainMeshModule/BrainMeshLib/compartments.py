@@ -113,12 +113,30 @@ def t2_onto_t1(t1: sitk.Image, t2: sitk.Image, t2_to_t1: Optional[sitk.Transform
                          sitk.sitkFloat32)
 
 
+def every_other_voxel(mask: np.ndarray) -> np.ndarray:
+    """*mask* kept on every second voxel along each axis (an eighth of it, on a regular
+    lattice). A mixture without a spatial prior (``mrf_beta=0``) treats voxels as independent
+    samples, so its class means and deviations are the same on this subsample up to sampling
+    error (~0.1 % with the 10^5 voxels of a brain), at an eighth of the cost."""
+    out = np.zeros(mask.shape, bool)
+    out[::2, ::2, ::2] = mask[::2, ::2, ::2]
+    return out
+
+
+def _quick_mixture(image: sitk.Image, mask: np.ndarray):
+    """3-class T1 mixture without spatial prior on :func:`every_other_voxel` of *mask*."""
+    sub = every_other_voxel(mask)
+    if np.count_nonzero(sub) < 1000:
+        sub = mask
+    m = sitk.GetImageFromArray(sub.astype(np.uint8))
+    m.CopyInformation(image)
+    return classify_tissues(image, m, mrf_beta=0.0, iterations=6, pv_majority=False)
+
+
 def grey_white_separation(image: sitk.Image, mask: np.ndarray) -> float:
     """Fisher ratio (mu_WM - mu_GM) / sqrt(s_GM^2 + s_WM^2) of a quick 3-class T1 mixture in
     *mask*: how well grey and white matter separate on *image*."""
-    m = sitk.GetImageFromArray(mask.astype(np.uint8))
-    m.CopyInformation(image)
-    r = classify_tissues(image, m, mrf_beta=0.0, iterations=6, pv_majority=False)
+    r = _quick_mixture(image, np.asarray(mask, bool))
     return float((r.means[2, 0] - r.means[1, 0]) / np.sqrt(r.stds[1, 0] ** 2 + r.stds[2, 0] ** 2 + 1e-12))
 
 
@@ -126,7 +144,7 @@ def grey_white_cnr(image: sitk.Image, mask: sitk.Image) -> float:
     """Grey/white contrast-to-noise ratio (mu_WM - mu_GM) / sigma_noise of *image* in *mask*:
     class means of a quick 3-class T1 mixture, noise deviation by :func:`BrainMeshLib.bias.noise_sigma`."""
     sigma = noise_sigma(image, mask)
-    r = classify_tissues(image, mask, mrf_beta=0.0, iterations=6, pv_majority=False)
+    r = _quick_mixture(image, sitk.GetArrayViewFromImage(mask) > 0)
     return float((r.means[2, 0] - r.means[1, 0]) / sigma) if sigma > 0 else float("inf")
 
 
@@ -363,14 +381,15 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     progress(0.85, "skull and scalp")
     masks: Dict[str, np.ndarray] = {}
     if not extracted:
-        outer = sitk.GetArrayFromImage(outer_skull(t1c, head, icv_img, t2=t2c,
-                                                   min_skull_mm=opt["min_skull_mm"],
-                                                   min_scalp_mm=opt["min_scalp_mm"])) > 0
         if outer_t1 is not None:
             # the skull is the shell between cavity and outer table (marrow included)
             keep = dilate_mm(icv, opt["min_skull_mm"], sp)
             outer = ((outer_t1 | keep) & (erode_mm(head_arr, opt["min_scalp_mm"], sp, open_border=True) | keep)
                      & head_arr)
+        else:
+            outer = sitk.GetArrayFromImage(outer_skull(t1c, head, icv_img, t2=t2c,
+                                                       min_skull_mm=opt["min_skull_mm"],
+                                                       min_scalp_mm=opt["min_scalp_mm"])) > 0
         masks["scalp"] = head_arr & ~outer
         masks["skull"] = outer & ~icv
     masks["csf"] = csf_named == L.CSF

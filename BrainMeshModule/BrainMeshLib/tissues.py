@@ -48,16 +48,29 @@ def _bbox(mask: np.ndarray, margin: int = 1):
     return tuple(slice(max(int(i.min()) - margin, 0), int(i.max()) + margin + 1) for i in idx)
 
 
-def _init_kmeans(x: np.ndarray, k: int = 3, iterations: int = 20) -> np.ndarray:
-    """1-D k-means on the first channel, initialised at the 10/50/90 % quantiles."""
-    c = np.quantile(x[:, 0], np.linspace(0.1, 0.9, k))
+def _init_kmeans(x: np.ndarray, k: int = 3, iterations: int = 20, max_samples: int = 200_000) -> np.ndarray:
+    """1-D k-means on the first channel, initialised at the 10/50/90 % quantiles.
+
+    The centres are fitted on a regular subsample of at most *max_samples* values (they are
+    only the EM's starting point), then every voxel goes to its nearest centre."""
+    v = x[:: max(1, x.shape[0] // max_samples), 0]
+    c = np.quantile(v, np.linspace(0.1, 0.9, k))
     for _ in range(iterations):
-        lab = np.argmin(np.abs(x[:, :1] - c[None, :]), axis=1)
-        new = np.array([x[lab == j, 0].mean() if np.any(lab == j) else c[j] for j in range(k)])
+        lab = np.argmin(np.abs(v[:, None] - c[None, :]), axis=1)
+        new = np.array([v[lab == j].mean() if np.any(lab == j) else c[j] for j in range(k)])
         if np.allclose(new, c):
             break
         c = new
     return np.argmin(np.abs(x[:, :1] - c[None, :]), axis=1)
+
+
+def _rowwise_max(a: np.ndarray) -> np.ndarray:
+    """Maximum over the few columns of an (n, k) array (elementwise over columns: numpy's
+    reduction along a short last axis is several times slower)."""
+    out = a[:, 0].copy()
+    for j in range(1, a.shape[1]):
+        np.maximum(out, a[:, j], out=out)
+    return out
 
 
 def _mrf_posteriors(logp: np.ndarray, post_vol: np.ndarray, mask: np.ndarray, beta: float) -> np.ndarray:
@@ -70,9 +83,12 @@ def _mrf_posteriors(logp: np.ndarray, post_vol: np.ndarray, mask: np.ndarray, be
         for j in range(logp.shape[1]):
             nb = ndi.uniform_filter(post_vol[j], size=3, mode="constant") * 27.0 - post_vol[j]
             logp[:, j] += beta * (6.0 / 26.0) * nb[mask]
-    logp -= logp.max(axis=1, keepdims=True)
+    logp -= _rowwise_max(logp)[:, None]
     p = np.exp(logp)
-    p /= p.sum(axis=1, keepdims=True)
+    total = p[:, 0].copy()
+    for j in range(1, p.shape[1]):
+        total += p[:, j]
+    p /= total[:, None]
     for j in range(logp.shape[1]):
         post_vol[j][mask] = p[:, j]
     return p
