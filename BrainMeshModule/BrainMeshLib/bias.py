@@ -137,8 +137,17 @@ def bias_from_tissues(image: sitk.Image, classes: sitk.Image, posteriors: np.nda
     Wells WM et al. Adaptive segmentation of MRI data. IEEE TMI 15(4):429, 1996.
     doi:10.1109/42.511747
     """
-    a = sitk.GetArrayFromImage(image).astype(np.float32)
-    c = sitk.GetArrayViewFromImage(classes)
+    full = sitk.GetArrayFromImage(image).astype(np.float32)
+    c_full = sitk.GetArrayViewFromImage(classes)
+    if not np.any(c_full):
+        return sitk.Cast(image, sitk.sitkFloat32)
+    # the field is measured and applied in the classified region only: its bounding box with
+    # a voxel of zeros around it gives the same normalised smoothing (zero data outside)
+    idx = np.nonzero(c_full)
+    box = tuple(slice(max(int(i.min()) - 1, 0), int(i.max()) + 2) for i in idx)
+    a = full[box]
+    c = c_full[box]
+    posteriors = posteriors[(slice(None),) + box]
     weight = np.zeros(a.shape, np.float32)
     ratio = np.zeros(a.shape, np.float32)
     for j in tissue_classes:
@@ -150,7 +159,7 @@ def bias_from_tissues(image: sitk.Image, classes: sitk.Image, posteriors: np.nda
 
     def smooth(x):
         im = sitk.GetImageFromArray(x)
-        im.CopyInformation(image)
+        im.SetSpacing(image.GetSpacing())
         return sitk.GetArrayFromImage(sitk.SmoothingRecursiveGaussian(im, float(sigma_mm)))
 
     if not weight.any():
@@ -158,7 +167,8 @@ def bias_from_tissues(image: sitk.Image, classes: sitk.Image, posteriors: np.nda
     w = smooth(weight)
     field = np.where(w > 1e-3, smooth(ratio) / np.maximum(w, 1e-3), 1.0)
     field[(c == 0) | ~(field > 0.2)] = 1.0
-    out = sitk.GetImageFromArray(a / field)
+    full[box] = a / field
+    out = sitk.GetImageFromArray(full)
     out.CopyInformation(image)
     return out
 

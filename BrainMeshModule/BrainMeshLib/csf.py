@@ -105,8 +105,23 @@ def split_ventricles(csf: np.ndarray, parenchyma: np.ndarray, intracranial: np.n
     """
     out = np.zeros(csf.shape, np.uint8)
     out[csf] = CSF
-    if not csf.any() or not parenchyma.any():
+    if not csf.any() or not parenchyma.any() or not np.any(intracranial):
         return out
+    # all CSF lies in the cavity: work on its bounding box (a voxel of margin keeps the
+    # cavity's edge, from which depth is measured, inside the box)
+    idx = np.nonzero(intracranial)
+    box = tuple(slice(max(int(i.min()) - 1, 0), int(i.max()) + 2) for i in idx)
+    csf = csf[box] & intracranial[box]
+    out[box][csf] = _name_ventricles(csf, parenchyma[box], intracranial[box], spacing_mm, surface_mm,
+                                     deep_mm, opening_mm, min_volume_ml, min_depth_mm)[csf]
+    return out
+
+
+def _name_ventricles(csf, parenchyma, intracranial, spacing_mm, surface_mm, deep_mm, opening_mm,
+                     min_volume_ml, min_depth_mm) -> np.ndarray:
+    """:func:`split_ventricles` on arrays cropped to the cavity."""
+    out = np.zeros(csf.shape, np.uint8)
+    out[csf] = CSF
     sp = tuple(spacing_mm)
     voxel_ml = float(np.prod(sp)) / 1000.0
     depth = ndi.distance_transform_edt(np.pad(intracranial, 1), sampling=sp[::-1])[1:-1, 1:-1, 1:-1]
