@@ -180,10 +180,16 @@ def noise_sigma(image: sitk.Image, mask: sitk.Image) -> float:
     output has deviation sqrt(42) sigma. The median absolute value (x 1.4826) inside the mask
     makes the estimate robust to the tissue edges the Laplacian also answers to.
     """
-    lap = sitk.GetArrayFromImage(sitk.Laplacian(sitk.Cast(image, sitk.sitkFloat64), useImageSpacing=False))
     m = sitk.GetArrayViewFromImage(mask) > 0
     if not m.any():
         return 0.0
+    # on the mask's bounding box with a voxel of margin (the Laplacian's reach)
+    idx = np.nonzero(m)
+    lo = [max(int(i.min()) - 1, 0) for i in idx]
+    hi = [min(int(i.max()) + 2, n) for i, n in zip(idx, m.shape)]
+    m = m[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    sub = image[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]]      # SimpleITK slices in (x, y, z)
+    lap = sitk.GetArrayFromImage(sitk.Laplacian(sitk.Cast(sub, sitk.sitkFloat64), useImageSpacing=False))
     return float(1.4826 * np.median(np.abs(lap[m])) / np.sqrt(42.0))
 
 

@@ -148,18 +148,35 @@ def grey_white_cnr(image: sitk.Image, mask: sitk.Image) -> float:
     return float((r.means[2, 0] - r.means[1, 0]) / sigma) if sigma > 0 else float("inf")
 
 
-def sharper_tissue_contrast(corrected: sitk.Image, plain: sitk.Image, head: np.ndarray, spacing_mm,
-                            margin: float = 1.05) -> sitk.Image:
+def sharper_tissue_contrast(corrected: sitk.Image, plain, head: np.ndarray, spacing_mm,
+                            margin: float = 1.05, source: Optional[sitk.Image] = None,
+                            box_margin: int = 8) -> sitk.Image:
     """The bias-corrected image, unless correction did not sharpen the tissue classes.
 
     A B-spline field can fit a smooth tissue layout (white core, grey rim) or the blur of a
     template as if it were bias, and then flattens the grey/white contrast. The correction is
     kept unless the uncorrected (denoised) image separates grey from white better by more
     than *margin* (Fisher ratio measured 15 mm inside the head, away from the scalp).
+    *plain* is that image, or a function that makes it from *source* (the uncorrected T1,
+    or any box of it): then it is made on the core's box for the comparison and on the
+    whole grid only when it is kept.
     """
     core = erode_mm(head, 15.0, spacing_mm)
     if core.sum() < 1000:
         return corrected
+    if callable(plain):
+        # the uncorrected image is made on demand: first on the core's box only (grown by
+        # *box_margin* voxels, beyond the reach of a few curvature-flow iterations), and on
+        # the whole grid only when it wins
+        make, plain = plain, None
+        idx = np.nonzero(core)
+        lo = [max(int(i.min()) - box_margin, 0) for i in idx]
+        hi = [min(int(i.max()) + box_margin + 1, n) for i, n in zip(idx, core.shape)]
+        sub = make(source[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]])
+        sub_core = core[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+        win = grey_white_separation(sub, sub_core) > margin * grey_white_separation(
+            corrected[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]], sub_core)
+        return make(source) if win else corrected
     if grey_white_separation(plain, core) > margin * grey_white_separation(corrected, core):
         return plain
     return corrected
@@ -271,8 +288,9 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     # cavity and skull use the corrected one (a strong bias moves their thresholds more)
     t1_tissue = t1c
     if opt["check_bias_correction"] and not extracted:
-        plain = sitk.CurvatureFlow(sitk.Cast(t1, sitk.sitkFloat32), timeStep=0.0625, numberOfIterations=3)
-        t1_tissue = sharper_tissue_contrast(t1c, plain, head_arr, sp)
+        def plain(image):
+            return sitk.CurvatureFlow(sitk.Cast(image, sitk.sitkFloat32), timeStep=0.0625, numberOfIterations=3)
+        t1_tissue = sharper_tissue_contrast(t1c, plain, head_arr, sp, source=t1)
     progress(0.2, "T2 onto T1")
     t2c = None
     if t2 is not None:
@@ -346,8 +364,12 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
                 # (classes of a noisy T1 put partial-volume CSF, bright on T2, into the T2
                 # field: phantom at 9 % noise, residual T2 field 0.96-1.04 -> 0.93-1.06)
                 t2_tissue = bias_from_tissues(t2_tissue, tis.classes, tis.posteriors)
+        last = it == int(opt["tissue_bias_iterations"])
+        # the passes before the last only measure the residual field (20 mm smooth, from the
+        # confident voxels): half the EM iterations serve them
         tis = classify_tissues(t1_tissue, icv_img, t2_tissue if opt["use_t2_channel"] else None,
-                               mrf_beta=opt["mrf_beta"], pv_majority=opt["pv_majority"])
+                               mrf_beta=opt["mrf_beta"], pv_majority=opt["pv_majority"],
+                               iterations=12 if last else 6)
         if t2_tissue is not None and opt["grey_white_t2"] and not opt["use_t2_channel"]:
             joint = None
             if noisy:
