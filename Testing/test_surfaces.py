@@ -134,10 +134,10 @@ def test_each_phantom_surface_encloses_its_truth_volume_within_3_percent(phantom
         assert abs(err) <= 0.03, f"{name} surface encloses {100 * err:+.1f} % of its truth volume"
 
 
-@pytest.mark.xfail(reason="known shortfall: grey and white matter surfaces measure 0.54 and 0.62 mm "
-                          "mean distance to the voxel truth surface (outer surfaces 0.18 mm); contouring on "
-                          "the label grid reaches 0.26/0.30 mm but then the surfaces of the segmented demo "
-                          "phantom self-intersect, TetGen fails and the demo takes 13 min (reverted)", strict=True)
+@pytest.mark.xfail(reason="known shortfall: on the 1.5 mm phantom the white matter surface measures 0.58 mm "
+                          "mean distance to the voxel truth surface (grey matter 0.47, outer surfaces 0.15 mm): "
+                          "contouring at 2 mm and decimating (0.5 mm error bound) round off the thin gyral "
+                          "white matter", strict=True)
 def test_phantom_surfaces_lie_within_half_a_millimetre_of_the_truth_surface(phantom_run, phantom_truth):
     """A smoothed surface that drifts from the labelled boundary misplaces the tissue interface."""
     from BrainMeshLib.surfaces import _contour, clean_triangles, polydata_arrays

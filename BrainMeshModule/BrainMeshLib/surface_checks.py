@@ -78,7 +78,8 @@ def _face_pairs(pairs) -> Tuple[np.ndarray, np.ndarray]:
 def self_intersecting_pairs(poly: vtk.vtkPolyData) -> Tuple[np.ndarray, np.ndarray]:
     """Indices (i, j) of the pairs of triangles of a surface that cross each other.
 
-    Triangles that only touch (a shared edge or vertex) do not count. MeshLib's AABB-tree
+    Neighbours (a shared edge or vertex) do not count; other triangles that merely touch
+    (a vertex on another triangle: TetGen calls it a self-intersection) do. MeshLib's AABB-tree
     collision search on the float32 points (the stage rounds its points to float32, so the
     geometry checked is the geometry written).
     """
@@ -90,7 +91,7 @@ def self_intersecting_pairs(poly: vtk.vtkPolyData) -> Tuple[np.ndarray, np.ndarr
     if key in _SELF_CACHE:            # the same geometry was checked already
         return _SELF_CACHE[key]
     found = _face_pairs(mr.findSelfCollidingTriangles(mr.MeshPart(_mesh(pts, tris)),
-                                                      touchIsIntersection=False))
+                                                      touchIsIntersection=True))
     if len(_SELF_CACHE) > 64:
         _SELF_CACHE.clear()
     _SELF_CACHE[key] = found

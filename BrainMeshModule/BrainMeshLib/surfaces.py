@@ -351,22 +351,66 @@ def _signed_distance_to(points: np.ndarray, surface: vtk.vtkPolyData):
     normal of the surface vertex nearest to each point (good enough to push a point off).
     """
     from scipy.spatial import cKDTree
-    imp = vtk.vtkImplicitPolyDataDistance()
-    imp.SetInput(surface)
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(points) == 0:
         return np.zeros(0), np.zeros((0, 3))
+    imp = _geometry_cached(surface, "implicit", _implicit_distance)
     out = vtk.vtkDoubleArray()
     imp.FunctionValue(nps.numpy_to_vtk(np.ascontiguousarray(points), deep=True), out)
     d = nps.vtk_to_numpy(out).astype(np.float64)
+    tree, normals = _geometry_cached(surface, "normals", _vertex_normals)
+    _, nearest = tree.query(points, k=1)
+    g = normals[nearest]
+    norm = np.linalg.norm(g, axis=1, keepdims=True)
+    return d, g / np.where(norm > 0, norm, 1.0)
+
+
+def _vertex_normals(surface: vtk.vtkPolyData):
+    """(k-d tree of the vertices, their outward unit normals)."""
+    from scipy.spatial import cKDTree
     normals = surface.GetPointData().GetNormals()
     if normals is None:
         normals = with_normals(surface).GetPointData().GetNormals()
     spts, _ = polydata_arrays(surface)
-    _, nearest = cKDTree(spts).query(points, k=1)
-    g = nps.vtk_to_numpy(normals).astype(np.float64)[nearest]
-    norm = np.linalg.norm(g, axis=1, keepdims=True)
-    return d, g / np.where(norm > 0, norm, 1.0)
+    return cKDTree(spts), nps.vtk_to_numpy(normals).astype(np.float64)
+
+
+_GEOMETRY_CACHE: dict = {}
+
+
+def _geometry_cached(surface: vtk.vtkPolyData, what: str, make):
+    """``make(surface)``, kept by the surface geometry (the exact checks ask the same surfaces
+    again and again)."""
+    import hashlib
+    pts, tris = polydata_arrays(surface)
+    key = (what, hashlib.sha1(pts.tobytes() + tris.tobytes()).hexdigest())
+    if key not in _GEOMETRY_CACHE:
+        if len(_GEOMETRY_CACHE) > 48:
+            _GEOMETRY_CACHE.clear()
+        _GEOMETRY_CACHE[key] = make(surface)
+    return _GEOMETRY_CACHE[key]
+
+
+def _implicit_distance(surface: vtk.vtkPolyData) -> vtk.vtkImplicitPolyDataDistance:
+    copy = vtk.vtkPolyData()
+    copy.DeepCopy(surface)              # the cached locator must not follow later edits
+    imp = vtk.vtkImplicitPolyDataDistance()
+    imp.SetInput(copy)
+    return imp
+
+
+def _centroid_trees(surface: vtk.vtkPolyData):
+    """k-d trees of the triangle centroids (the 99 % smallest triangles, and the others),
+    with their largest centroid-to-corner radius (mm)."""
+    from scipy.spatial import cKDTree
+    spts, stris = polydata_arrays(surface)
+    corners = spts[stris]
+    cent = corners.mean(axis=1)
+    rad = np.linalg.norm(corners - cent[:, None], axis=2).max(axis=1)
+    r_cut = float(np.percentile(rad, 99))
+    small = rad <= r_cut
+    big = None if small.all() else cKDTree(cent[~small])
+    return cKDTree(cent[small]), big, r_cut, float(rad.max())
 
 
 def point_to_surface_mm(points: np.ndarray, surface: vtk.vtkPolyData) -> np.ndarray:
@@ -391,18 +435,12 @@ def near_distances(points: np.ndarray, surface: vtk.vtkPolyData, within_mm: floa
     spts, stris = polydata_arrays(surface)
     if len(points) == 0 or len(stris) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((0, 3))
-    corners = spts[stris]
-    cent = corners.mean(axis=1)
-    rad = np.linalg.norm(corners - cent[:, None], axis=2).max(axis=1)
-    r_cut = float(np.percentile(rad, 99))
-    small = rad <= r_cut
-    cand = np.zeros(len(points), dtype=bool)
-    dist, _ = cKDTree(cent[small]).query(points, k=1, distance_upper_bound=within_mm + r_cut)
-    cand |= np.isfinite(dist)
-    if (~small).any():
-        tree = cKDTree(points)
-        for c, r in zip(cent[~small], rad[~small]):
-            cand[tree.query_ball_point(c, within_mm + r)] = True
+    small_tree, big_tree, r_cut, r_big = _geometry_cached(surface, "centroids", _centroid_trees)
+    dist, _ = small_tree.query(points, k=1, distance_upper_bound=within_mm + r_cut)
+    cand = np.isfinite(dist)
+    if big_tree is not None:
+        dist, _ = big_tree.query(points, k=1, distance_upper_bound=within_mm + r_big)
+        cand |= np.isfinite(dist)
     idx = np.flatnonzero(cand)
     d, g = _signed_distance_to(points[idx], surface)
     near = np.abs(d) < within_mm
@@ -512,16 +550,17 @@ def relax_tangentially(poly: vtk.vtkPolyData, iterations: int = 10, step: float 
     edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
     edges = np.concatenate([edges, edges[:, ::-1]])
     deg = np.maximum(np.bincount(edges[:, 0], minlength=len(pts)), 1).astype(float)
+    n = len(pts)
+
+    def scatter(index, values):          # sum of rows of values per index (bincount, fast)
+        return np.stack([np.bincount(index, weights=values[:, k], minlength=n) for k in range(3)], axis=1)
+
     for _ in range(iterations):
         a, b, c = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
         fn = np.cross(b - a, c - a)
-        normals = np.zeros_like(pts)
-        for k in range(3):
-            np.add.at(normals, tris[:, k], fn)
+        normals = scatter(tris.ravel(), np.repeat(fn, 3, axis=0))
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        centroid = np.zeros_like(pts)
-        np.add.at(centroid, edges[:, 0], pts[edges[:, 1]])
-        centroid /= deg[:, None]
+        centroid = scatter(edges[:, 0], pts[edges[:, 1]]) / deg[:, None]
         d = centroid - pts
         d -= np.einsum("ij,ij->i", d, normals)[:, None] * normals
         pts += step * d
