@@ -46,12 +46,10 @@ def test_the_intracranial_volume_matches_the_seg3d_brain_mask(seg3d):
 
 
 @pytest.mark.xfail(strict=True, reason="T1 only, patient scan with electrodes: measured skull "
-                   "Dice 0.679. The outer table is what is wrong: with Seg3D's own outer surface "
-                   "and our cavity the skull would score 0.90, with our outer surface and Seg3D's "
-                   "cavity 0.66. Our outer surface stops at the bright diploe over the vertex "
-                   "(3-5 voxels short), runs ~1.3 mm past Seg3D's into the dark galea elsewhere, "
-                   "and takes dark skull-base structures Seg3D leaves out (75 mL of the 130 mL "
-                   "outside Seg3D's skull lie in the lowest 45 mm of the scan)")
+                   "Dice 0.692 (0.679 before the outer table was redrawn along the cavity's normals). "
+                   "The skull base is what is left: above the lowest 45 mm of the scan the skull "
+                   "scores 0.78, below it about 0.5, where Seg3D's mask is patchy (mastoid and "
+                   "sinus air, orbital walls) and 105 of our 188 mL outside Seg3D's skull lie")
 def test_the_skull_matches_the_seg3d_skull_mask(seg3d):
     """The skull's conductivity dominates EEG/tDCS models: skull against Seg3D Skull.nrrd,
     Dice >= 0.80, compared in physical space."""

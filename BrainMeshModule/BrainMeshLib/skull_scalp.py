@@ -14,13 +14,13 @@ Dogdas B, Shattuck DW, Leahy RM. Segmentation of skull and scalp in 3-D human MR
 mathematical morphology. Hum Brain Mapp 26(4):273, 2005. doi:10.1002/hbm.20159
 """
 
-from typing import Optional
+from typing import Optional, Tuple
 
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage as ndi
 
-from .brain import close_mm, dilate_mm, erode_mm, largest_component, open_mm
+from .brain import _crop, _margin_vox, close_mm, dilate_mm, erode_mm, largest_component, open_mm
 
 
 def _fill_holes_slicewise(mask: np.ndarray) -> np.ndarray:
@@ -130,12 +130,157 @@ def outer_skull(t1: sitk.Image, head: sitk.Image, intracranial: sitk.Image, *,
     return out
 
 
+def cavity_from_outer_table(outer: np.ndarray, brain: np.ndarray, head: np.ndarray, spacing_mm, *,
+                            skull_thickness_mm: float = 7.0, margin_mm: float = 4.0) -> np.ndarray:
+    """T1-only cranial cavity: the outer table surface less a skull thickness, never less than
+    the brain, and at least *margin_mm* (skull and scalp) inside the head.
+
+    Parameters
+    ----------
+    outer : boolean (z, y, x) outer skull mask (:func:`outer_table_from_t1`).
+    brain : boolean brain mask.
+    head : boolean head mask.
+    spacing_mm : voxel size (x, y, z) in mm, as SimpleITK reports it.
+    skull_thickness_mm : typical skull thickness taken off the outer surface (mm).
+    margin_mm : room kept for a skull and a scalp inside the head (mm); where the field of
+        view cuts the head the cavity may reach the cut.
+
+    Returns
+    -------
+    boolean (z, y, x) mask of the cavity (one component).
+    """
+    cavity = largest_component((erode_mm(outer, skull_thickness_mm, spacing_mm) | brain) & outer)
+    cavity &= erode_mm(head, margin_mm, spacing_mm, open_border=True)
+    return largest_component(cavity)
+
+
+def _signed_distance_mm(mask: np.ndarray, spacing_mm) -> np.ndarray:
+    """Signed Euclidean distance (mm) to the edge of *mask*, negative inside (Maurer 2003)."""
+    img = sitk.GetImageFromArray(mask.astype(np.uint8))
+    img.SetSpacing(tuple(float(s) for s in spacing_mm))
+    return sitk.GetArrayFromImage(sitk.SignedMaurerDistanceMap(
+        img, insideIsPositive=False, squaredDistance=False, useImageSpacing=True))
+
+
+def outer_table_along_normals(t1: np.ndarray, cavity: np.ndarray, head: np.ndarray, spacing_mm,
+                              fallback: np.ndarray, *, fat_fraction: float = 0.75,
+                              window_mm: float = 3.0, noise_sd: float = 0.0,
+                              noise_k: float = 1.0, plateau_mm: float = 3.0,
+                              min_skull_mm: float = 2.0,
+                              max_skull_mm: float = 12.0, step_mm: float = 0.25,
+                              smooth_mm: float = 2.0) -> np.ndarray:
+    """Outer skull surface from T1 profiles along the outward normals of the cranial cavity.
+
+    Over the calvarium a T1 profile leaving the cavity crosses dark CSF and the inner table,
+    often the bright marrow of the diploe, the dark outer table, and then the subcutaneous fat
+    of the scalp, the brightest tissue of the head. The outer table is the darkest point of
+    the profile within *window_mm* before the first sample brighter than *fat_fraction* of the
+    fat level (95th percentile of the head's outer 10 mm), or the outer end of a flat dark
+    bottom there (samples within *noise_k* noise deviations of the darkest: a thick,
+    signal-free table), at least *min_skull_mm* and at most *max_skull_mm* from the cavity. The diploe, less bright than fat, is thus inside the
+    skull, while a growth through dark voxels stops at it. Thicknesses are smoothed over the
+    surface (normalised Gaussian, *smooth_mm*) and drawn back on the grid through the nearest
+    cavity edge voxel (feature transform). Where no fat follows within reach (temporal
+    muscle, skull base, a fat-free phantom) *fallback* is kept.
+
+    Parameters
+    ----------
+    t1 : (z, y, x) bias-corrected T1 array.
+    cavity, head, fallback : boolean (z, y, x) masks: cranial cavity, head, and the outer
+        skull used where the profiles find no scalp fat.
+    spacing_mm : voxel size (x, y, z) in mm.
+    fat_fraction : the scalp fat starts above this fraction of the fat level.
+    window_mm : the outer table lies at most this far inside the fat (mm).
+    noise_sd, noise_k : image noise deviation (:func:`BrainMeshLib.bias.noise_sigma`); the
+        outer table's edge is the outermost sample of that window within *noise_k* deviations
+        of its darkest sample; where those samples span *plateau_mm* or more (a thick,
+        signal-free table with a sharp edge) the edge is the half-rise to the fat instead.
+    min_skull_mm, max_skull_mm : plausible skull thickness (mm).
+    step_mm : sampling step along the normals (mm).
+    smooth_mm : Gaussian radius of the thickness smoothing over the surface (mm).
+
+    Returns
+    -------
+    boolean (z, y, x) outer skull mask (the cavity included).
+    """
+    spz = np.array(tuple(spacing_mm)[::-1], float)
+    reach = max_skull_mm + 2.0
+    rim = head & ~erode_mm(head, 10.0, spacing_mm) & ~dilate_mm(cavity, 3.0, spacing_mm)
+    if np.count_nonzero(rim) < 100 or not cavity.any():
+        return fallback | cavity
+    fat = float(np.percentile(t1[rim], 95))
+    # everything on the cavity's box grown by the reach
+    box, _ = _crop(cavity, _margin_vox(reach + 2.0, spacing_mm))
+    cav, img, hd = cavity[box], t1[box], head[box]
+    normal = np.gradient(ndi.gaussian_filter(_signed_distance_mm(cav, spacing_mm), 2.0), *spz)
+    edge = cav & ~ndi.binary_erosion(cav)
+    pts = np.array(np.nonzero(edge))
+    n = np.stack([g[edge] for g in normal])
+    n /= np.linalg.norm(n, axis=0) + 1e-12
+    t = np.arange(0.0, reach + 1e-6, step_mm)
+    where = (pts[:, :, None] + n[:, :, None] * t[None, None, :] / spz[:, None, None]).reshape(3, -1)
+    prof = ndi.map_coordinates(img, where, order=1, mode="nearest").reshape(pts.shape[1], -1)
+    inside = ndi.map_coordinates(hd.astype(np.uint8), where, order=0).reshape(prof.shape) > 0
+    prof = ndi.gaussian_filter1d(prof, 0.5 / step_mm, axis=1)
+    # the first fat-bright sample beyond the thinnest skull: the scalp fat
+    is_fat = (prof > fat_fraction * fat) & (t[None] >= min_skull_mm) & inside
+    found = is_fat.any(axis=1)
+    k_fat = np.argmax(is_fat, axis=1)
+    k = np.arange(t.size)[None]
+    before = (k <= k_fat[:, None]) & (k >= k_fat[:, None] - int(round(window_mm / step_mm)))
+    # the outer table: the outermost sample of the window within *noise_k* noise deviations of
+    # its darkest sample (the darkest point of a thin table; the outer end of the flat bottom
+    # of a thick, signal-free one)
+    low = np.min(np.where(before, prof, np.inf), axis=1)
+    dark = before & (prof <= low[:, None] + noise_k * noise_sd)
+    last = prof.shape[1] - 1 - np.argmax(dark[:, ::-1], axis=1)
+    edge = t[last]
+    # a flat bottom wider than *plateau_mm* is a thick signal-free table with a sharp edge
+    # (as on the phantom): there the edge is the half-rise to the fat (partial volume 50 %)
+    span = (k <= last[:, None]) & (k >= last[:, None] - int(round(plateau_mm / step_mm)))
+    flat = ~np.any(span & (prof > low[:, None] + noise_k * noise_sd), axis=1)
+    rows = np.arange(prof.shape[0])
+    half = 0.5 * (low + prof[rows, k_fat])
+    rise = (k >= last[:, None]) & (k <= k_fat[:, None]) & (prof >= half[:, None])
+    edge = np.where(flat, t[np.argmax(rise, axis=1)] - 0.5 * step_mm, edge)
+    thick = np.clip(edge, min_skull_mm, max_skull_mm)
+    thick[~found] = np.nan
+    if not np.any(found):
+        return fallback | cavity
+    # thickness smoothed over the surface (normalised convolution of the found rays)
+    val = np.zeros(cav.shape, np.float32)
+    wgt = np.zeros(cav.shape, np.float32)
+    sel = tuple(pts[:, found])
+    val[sel] = thick[found]
+    wgt[sel] = 1.0
+    sigma = [smooth_mm / s for s in spz]
+    val = ndi.gaussian_filter(val, sigma)
+    wgt = ndi.gaussian_filter(wgt, sigma)
+    thick[found] = val[sel] / np.maximum(wgt[sel], 1e-6)
+    # every voxel takes the thickness of its nearest cavity edge voxel (feature transform)
+    index = np.full(cav.shape, -1, np.int64)
+    index[tuple(pts)] = np.arange(pts.shape[1])
+    dist, nearest = ndi.distance_transform_edt(index < 0, sampling=tuple(spz), return_indices=True)
+    ray = index[tuple(nearest)]
+    del nearest
+    th = thick[ray]
+    drawn = ~cav & ~np.isnan(th) & (dist <= reach)
+    out = fallback.copy()
+    sub = out[box]
+    sub[drawn] = dist[drawn] <= th[drawn]
+    out[box] = sub
+    out |= cavity
+    return ndi.binary_fill_holes(close_mm(out, 2.0, spacing_mm))
+
+
 def outer_table_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
                         reach_mm: float = 15.0, scalp_mm: float = 3.0,
                         closing_mm: float = 8.0, air_fraction: float = 0.2,
-                        air_thickness_mm: float = 10.0, air_reach_mm: float = 3.0) -> np.ndarray:
+                        air_thickness_mm: float = 10.0, air_reach_mm: float = 3.0,
+                        along_normals: bool = True, skull_thickness_mm: float = 7.0,
+                        margin_mm: float = 4.0) -> np.ndarray:
     """Outer skull surface of a T1-only head: the brain grown through the dark CSF/bone band
-    up to the bright scalp (or marrow-free outer table).
+    up to the bright scalp, then redrawn along the cavity's normals at the outer table.
 
     On T1, CSF and bone are both dark and differ too little to draw the inner table, but the
     scalp outside the skull is bright (fat). Voxels darker than grey matter (below
@@ -150,6 +295,12 @@ def outer_table_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
     drawn from this surface does not reach into the sinuses (Seg3D head: intracranial Dice
     0.941 -> 0.953).
 
+    The growth stops at the bright diploe where the outer table is thinner than the opening
+    and elsewhere runs into the dark galea under the fat; with *along_normals* the surface is
+    redrawn by :func:`outer_table_along_normals` from the cavity this growth gives
+    (:func:`cavity_from_outer_table`), and the growth is kept where no scalp fat is found
+    (Seg3D head: skull Dice 0.678 -> 0.712, intracranial 0.9535 -> 0.9556).
+
     Parameters
     ----------
     t1 : bias-corrected T1.
@@ -162,6 +313,9 @@ def outer_table_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
     air_thickness_mm : only air around a core thicker than this (an opening by half of it)
         is removed ...
     air_reach_mm : ... up to this far from the core (mm).
+    along_normals : redraw the surface along the cavity's normals (see above).
+    skull_thickness_mm, margin_mm : the provisional cavity of that step
+        (:func:`cavity_from_outer_table`; the same values as the cavity drawn from the result).
 
     Returns
     -------
@@ -183,4 +337,40 @@ def outer_table_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
     outer = ndi.binary_fill_holes(close_mm(grown, closing_mm, sp))
     air = (a < air_fraction * ti.grey) & h
     air &= dilate_mm(open_mm(air, 0.5 * air_thickness_mm, sp), air_reach_mm, sp)
-    return outer & ~air
+    outer &= ~air
+    if not along_normals:
+        return outer
+    cavity = cavity_from_outer_table(outer, brain, h, sp, skull_thickness_mm=skull_thickness_mm,
+                                     margin_mm=margin_mm)
+    from .bias import noise_sigma
+    return outer_table_along_normals(a, cavity, h, sp, outer, noise_sd=noise_sigma(t1, head)) & h
+
+
+def skull_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
+                  skull_thickness_mm: float = 7.0, min_skull_mm: float = 2.0,
+                  min_scalp_mm: float = 2.0) -> Tuple[np.ndarray, np.ndarray]:
+    """Cranial cavity and outer skull of a T1-only head, from one outer table surface.
+
+    Parameters
+    ----------
+    t1 : bias-corrected T1.
+    head : uint8 head mask.
+    brain : boolean (z, y, x) brain mask.
+    skull_thickness_mm : the cavity is the outer table surface eroded by this (mm).
+    min_skull_mm : the skull is at least this thick around the cavity (mm).
+    min_scalp_mm : scalp kept outside the outer skull (mm).
+
+    Returns
+    -------
+    (cavity, outer) boolean (z, y, x) masks: cavity ⊂ outer ⊂ head; the skull is
+    ``outer & ~cavity``.
+    """
+    sp = t1.GetSpacing()
+    h = sitk.GetArrayViewFromImage(head) > 0
+    surface = outer_table_from_t1(t1, head, brain, skull_thickness_mm=skull_thickness_mm,
+                                  margin_mm=min_skull_mm + min_scalp_mm)
+    cavity = cavity_from_outer_table(surface, brain, h, sp, skull_thickness_mm=skull_thickness_mm,
+                                     margin_mm=min_skull_mm + min_scalp_mm)
+    keep = dilate_mm(cavity, min_skull_mm, sp)
+    outer = (surface | keep) & (erode_mm(h, min_scalp_mm, sp, open_border=True) | keep) & h
+    return cavity, outer
