@@ -268,3 +268,69 @@ def test_tetgen_writes_nothing_into_the_current_directory(coarse_run, tmp_path, 
         _run_tetgen(points, faces, tetgen_attempts(2.0, 10.0, None)[0][1])
     left = sorted(p.name for p in tmp_path.iterdir())
     assert left == [], f"files written into the working directory by a failed TetGen run: {left}"
+
+
+# ------------------------------------------------ surfaces that are not clean are refused, not repaired
+
+def _sphere(center, radius_mm):
+    import vtk
+    src = vtk.vtkSphereSource()
+    src.SetCenter(*center)
+    src.SetRadius(radius_mm)
+    src.SetThetaResolution(32)
+    src.SetPhiResolution(32)
+    src.Update()
+    return src.GetOutput()
+
+
+def _tiny_labels():
+    image = sitk.Image([24, 24, 24], sitk.sitkUInt8)
+    image.SetSpacing((1.0, 1.0, 1.0))
+    image.SetOrigin((-11.5, -11.5, -11.5))
+    return image
+
+
+@pytest.mark.parametrize("csf_center, csf_radius_mm, expected", [
+    ((4.0, 0.0, 0.0), 8.0, "intersecting"),     # the CSF surface pokes through the skull
+    ((0.0, 0.0, 0.0), 9.9, "gap"),              # inside, but 0.1 mm from it: under the 0.2 mm gap
+], ids=["crossing", "closer_than_the_gap"])
+def test_surfaces_that_are_not_clean_are_refused_naming_the_failed_check(csf_center, csf_radius_mm, expected):
+    """The surfaces stage guarantees clean surfaces; a mesh built on crossing or touching
+    surfaces would assign tissue to the wrong side silently, so the mesher must refuse them
+    with the check that failed, and must not move a single vertex of the caller's surfaces."""
+    from BrainMeshLib.surfaces import polydata_arrays
+    from BrainMeshLib.volume_mesh import tetrahedralize
+    surfaces = {"skull": _sphere((0.0, 0.0, 0.0), 10.0), "csf": _sphere(csf_center, csf_radius_mm)}
+    before = {n: polydata_arrays(p)[0].copy() for n, p in surfaces.items()}
+    with pytest.raises(ValueError) as err:
+        tetrahedralize(surfaces, _tiny_labels())
+    message = str(err.value)
+    assert expected in message and "skull" in message and "csf" in message, \
+        f"the error does not say which check failed: {message!r}"
+    assert "\n" not in message, f"the error is not one line: {message!r}"
+    for name, pts in before.items():
+        assert np.array_equal(polydata_arrays(surfaces[name])[0], pts), f"the {name} surface was modified"
+
+
+def test_clean_nested_surfaces_are_meshed_as_they_are():
+    """A clean pair of nested surfaces must be meshed without any repair note and with every
+    surface vertex a node of the mesh (the surfaces are the anatomy the user checked)."""
+    from scipy.spatial import cKDTree
+    from BrainMeshLib.surfaces import polydata_arrays
+    from BrainMeshLib.volume_mesh import mesh_notes, tetrahedralize
+    surfaces = {"skull": _sphere((0.0, 0.0, 0.0), 10.0), "csf": _sphere((0.0, 0.0, 0.0), 7.0)}
+    labels = _tiny_labels()
+    zz, yy, xx = np.mgrid[:24, :24, :24]
+    r = np.sqrt(sum((g - 11.5) ** 2 for g in (zz, yy, xx)))        # voxel centres, mm
+    arr = np.zeros(r.shape, np.uint8)
+    arr[r < 10.0] = L.SKULL
+    arr[r < 7.0] = L.CSF
+    image = sitk.GetImageFromArray(arr)
+    image.CopyInformation(labels)
+    grid = tetrahedralize(surfaces, image)
+    nodes, elems, lab = grid_arrays(grid)
+    assert mesh_notes(grid) == [], f"the mesher reports changes: {mesh_notes(grid)}"
+    assert set(np.unique(lab)) == {L.SKULL, L.CSF}, f"labels in the mesh: {sorted(set(np.unique(lab)))}"
+    for name, poly in surfaces.items():
+        d, _ = cKDTree(nodes).query(polydata_arrays(poly)[0], k=1)
+        assert d.max() < 1e-6, f"the {name} surface is not part of the mesh ({d.max():.3f} mm off)"

@@ -15,7 +15,7 @@ doi:10.1145/2629697
 """
 
 import hashlib
-from typing import Dict, Iterable, List, Optional, Tuple
+from typing import Dict, List, Tuple
 
 import numpy as np
 import vtk
@@ -117,8 +117,8 @@ def _remember(cache: dict, key, value):
 def intersecting_pairs(a: vtk.vtkPolyData, b: vtk.vtkPolyData) -> Tuple[np.ndarray, np.ndarray]:
     """Indices (i in a, j in b) of the triangle pairs of two surfaces that cross each other.
 
-    The repair at the end of the surfaces stage, the checks and the PLC repair before TetGen
-    ask the same pairs of the same surfaces: answers are kept by geometry.
+    The surfaces stage, the checks of the written surfaces and the check before the
+    tetrahedral mesh ask the same pairs of the same surfaces: answers are kept by geometry.
     """
     pa, ta = polydata_arrays(a)
     pb, tb = polydata_arrays(b)
@@ -250,67 +250,3 @@ def check_surfaces(surfaces: Dict[str, vtk.vtkPolyData], gap_mm: float = 0.2) ->
             report["problems"].append(f"{b} is not inside {a}")
     report["ok"] = not report["problems"]
     return report
-
-
-def repair_surfaces(surfaces: Dict[str, vtk.vtkPolyData], gap_mm: float = 0.2,
-               rounds: int = 3, min_volume_mm3: float = 1.0) -> Tuple[Dict[str, vtk.vtkPolyData], List[str]]:
-    """Find and repair what TetGen rejects in the combined PLC before it runs.
-
-    A surface enclosing less than *min_volume_mm3* (collapsed onto itself: coincident
-    facets, which TetGen cannot split, e.g. ``split_subface`` on a one-voxel ventricle) is
-    left out; its tissue goes to the compartment around it. Self-intersecting triangles of a surface are unfolded by local Laplacian smoothing
-    (:func:`surfaces.untangle`); triangles of a surface that cross, or come closer than
-    *gap_mm* to, its parent or a sibling (:data:`surfaces.SURFACE_TREE`) are pushed to the
-    right side along the other surface's normal (:func:`surfaces.keep_inside`,
-    :func:`surfaces.keep_apart`, :func:`surfaces._pull_off`). Surfaces that are clean are
-    returned unchanged (same objects).
-
-    Parameters
-    ----------
-    surfaces : name -> closed compartment surface (outermost first, :data:`surfaces.SURFACE_TREE` order).
-    gap_mm : gap to keep between nested surfaces and siblings (mm).
-    rounds : passes over the pairs of surfaces.
-    min_volume_mm3 : smaller surfaces are dropped (0: keep all).
-
-    Returns
-    -------
-    (surfaces, notes): the repaired surfaces and one line per repair made.
-    """
-    from .surfaces import _pull_off, keep_apart, keep_inside, untangle
-    out = dict(surfaces)
-    notes = []
-    first = next(iter(out))
-    for name in list(out):
-        vol = signed_volume_mm3(out[name])
-        if min_volume_mm3 > 0 and name != first and vol < min_volume_mm3:
-            del out[name]
-            notes.append(f"{name}: encloses {vol:.3g} mm^3 (collapsed), left out of the tetrahedral mesh")
-    tree = surface_label_sets([L.BY_NAME[n].value for n in out])
-    pairs = [(a, b, rel) for a, b, rel in structural_pairs(tree) if a in out and b in out]
-    for name in list(out):
-        n0 = len(self_intersecting_pairs(out[name])[0])
-        if n0:
-            out[name] = untangle(out[name])
-            n1 = len(self_intersecting_pairs(out[name])[0])
-            notes.append(f"{name}: {n0} self-intersecting triangle pairs smoothed locally, {n1} left")
-    for _ in range(rounds):
-        changed = False
-        for a, b, rel in pairs:
-            cross, _ = intersecting_pairs(out[b], out[a])
-            close = min_distance_mm(out[a], out[b]) < gap_mm * (1 - 1e-6)
-            if not len(cross) and not close:
-                continue
-            changed = True
-            inside = rel == "nested"
-            poly = out[b]
-            if len(cross):
-                poly = _pull_off(poly, out[a], np.unique(cross), gap_mm, inside)
-            poly, _ = (keep_inside(poly, out[a], gap_mm) if inside else keep_apart(poly, out[a], gap_mm))
-            if len(self_intersecting_pairs(poly)[0]):
-                poly = untangle(poly)
-            out[b] = poly
-            notes.append(f"{b}: {len(cross)} triangles crossing {a}"
-                         + (f", closer than {gap_mm:g} mm" if close else "") + ", pushed apart")
-        if not changed:
-            break
-    return out, notes

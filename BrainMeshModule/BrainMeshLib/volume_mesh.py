@@ -46,6 +46,7 @@ TETGEN_MIN_DIHEDRAL_DEG = 10.0
 
 
 def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
+                   gap_mm: float = 0.2,
                    max_volume_mm3: Optional[float] = None,
                    radius_edge: float = TETGEN_RADIUS_EDGE,
                    min_dihedral_deg: float = TETGEN_MIN_DIHEDRAL_DEG,
@@ -56,8 +57,11 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
     Parameters
     ----------
     surfaces : name -> closed, disjoint surface (from :func:`surfaces.extract_surfaces`);
-        only the compartment surfaces (:data:`surfaces.SURFACE_TREE`) are used.
+        only the compartment surfaces (:data:`surfaces.SURFACE_TREE`) are used. They must
+        pass :func:`surface_checks.check_surfaces` (closed, manifold, unfolded, outward,
+        nested without crossing, *gap_mm* apart): they are meshed as they are, never repaired.
     labels : the label map, to name the regions (vessels count as the tissue around them).
+    gap_mm : smallest distance (mm) the surfaces must keep from each other.
     max_volume_mm3 : largest tetrahedron volume (mm^3); default none (sizes follow the surfaces).
     radius_edge : largest circumradius / shortest edge (dimensionless) a tetrahedron may have.
     min_dihedral_deg : smallest dihedral angle (degrees) a tetrahedron may have.
@@ -74,6 +78,14 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
     -------
     vtkUnstructuredGrid of linear tetrahedra (LPS mm) with cell data "label" (uint8,
     DESIGN.md values).
+
+    Raises
+    ------
+    ValueError
+        when there is no compartment surface, or the surfaces fail a check (the message
+        names the first failed check, e.g. ``grey_matter: 2 self-intersecting triangle pairs``).
+    RuntimeError
+        when TetGen fails on every attempt.
     """
     progress = progress or silent()
     names = [n for n, _, _ in SURFACE_TREE if n in surfaces]
@@ -81,9 +93,7 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
         raise ValueError("no compartment surface to mesh")
     notes: List[str] = []
     surfaces = {n: surfaces[n] for n in names}
-    surfaces, repair_notes = repair_plc(surfaces)
-    notes.extend(repair_notes)
-    names = [n for n in names if n in surfaces]
+    require_clean(surfaces, gap_mm)
     progress(0.05, f"TetGen on {sum(s.GetNumberOfPolys() for s in surfaces.values())} surface triangles")
     nodes = elems = attrib = None
     errors = []
@@ -127,6 +137,21 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
         progress(0.99, f"note: {note}")
     progress(1.0, "tetrahedral mesh ready")
     return grid
+
+
+def require_clean(surfaces: Dict[str, vtk.vtkPolyData], gap_mm: float = 0.2) -> None:
+    """Raise ValueError unless the surfaces pass :func:`surface_checks.check_surfaces`.
+
+    The surfaces stage makes them clean by construction; a surface that is not (a fold, a
+    crossing, a gap under *gap_mm* mm) would make TetGen fail or mesh the wrong region, so
+    it is refused with the failed checks named, not repaired here.
+    """
+    from .surface_checks import check_surfaces
+    report = check_surfaces(surfaces, gap_mm=gap_mm)
+    if not report["ok"]:
+        problems = report["problems"]
+        more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+        raise ValueError(f"surfaces not clean enough to mesh: {problems[0]}{more}")
 
 
 def tetgen_attempts(radius_edge: float, min_dihedral_deg: float,
@@ -347,13 +372,6 @@ def _mmg_worker(points, tets, refs, cut, interfaces):
             np.asarray(out_refs, dtype=np.int64))
 
 
-def repair_plc(surfaces: Dict[str, vtk.vtkPolyData], gap_mm: float = 0.2,
-               rounds: int = 3, min_volume_mm3: float = 1.0) -> Tuple[Dict[str, vtk.vtkPolyData], List[str]]:
-    """:func:`surface_checks.repair_surfaces` before TetGen (collapsed surfaces left out)."""
-    from .surface_checks import repair_surfaces
-    return repair_surfaces(surfaces, gap_mm=gap_mm, rounds=rounds, min_volume_mm3=min_volume_mm3)
-
-
 def _set_notes(grid: vtk.vtkUnstructuredGrid, notes: Sequence[str]) -> None:
     arr = vtk.vtkStringArray()
     arr.SetName("notes")
@@ -363,7 +381,7 @@ def _set_notes(grid: vtk.vtkUnstructuredGrid, notes: Sequence[str]) -> None:
 
 
 def mesh_notes(grid: vtk.vtkUnstructuredGrid) -> List[str]:
-    """What :func:`tetrahedralize` had to do (repairs, fallback TetGen runs), one line each."""
+    """What :func:`tetrahedralize` had to do (fallback TetGen runs, surfaces left out), one line each."""
     arr = grid.GetFieldData().GetAbstractArray("notes") if grid is not None else None
     return [arr.GetValue(i) for i in range(arr.GetNumberOfValues())] if arr is not None else []
 
