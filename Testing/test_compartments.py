@@ -126,21 +126,7 @@ def test_scalp_and_skull_survive_strong_noise_and_bias(noisy_phantom, name):
     assert d >= 0.90, f"{name}: Dice {d:.3f} < 0.90 at noise 9 %, bias 40 %"
 
 
-@pytest.mark.parametrize("name", [
-    pytest.param("all CSF", marks=pytest.mark.xfail(strict=True, reason="measured at noise 9 %, bias 40 %, "
-                                                    "1.5 mm (16:35 UTC): all CSF 0.894 (0.922 inside the "
-                                                    "cavity; the cavity edge misses a one-voxel rim, "
-                                                    "4.7 k CSF voxels labelled skull; the same at 17:05 "
-                                                    "after the speed work; seed 2: 0.906; a 0.7-1 voxel "
-                                                    "Gaussian before the edge passes loses more rim)")),
-    "grey matter",
-    pytest.param("white matter", marks=pytest.mark.xfail(strict=True, reason="measured at noise 9 %, "
-                                                         "bias 40 %, 1.5 mm (16:35 UTC): WM 0.8999 (GM 0.922); "
-                                                         "white under-segmented, 23 k WM voxels as GM, "
-                                                         "4.6 k GM as WM; 17:05 after the speed work: 0.8999; "
-                                                         "seed 2: 0.906; without the GM/WM proportion prior "
-                                                         "in refine_grey_white 0.904, but default-noise WM "
-                                                         "then drops 0.9526 -> 0.9505)"))])
+@pytest.mark.parametrize("name", ["all CSF", "grey matter", "white matter"])
 def test_tissues_survive_strong_noise_and_bias(noisy_phantom, name):
     """Scanners differ: at 9 % noise and 40 % bias each compartment still needs Dice >= 0.90."""
     d = _phantom_dices(*noisy_phantom)[name]

@@ -17,14 +17,14 @@ Dogdas B, Shattuck DW, Leahy RM. Hum Brain Mapp 26(4):273, 2005. doi:10.1002/hbm
 """
 
 from dataclasses import dataclass, field
-from typing import Dict, Optional
+from typing import Callable, Dict, Optional
 
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage as ndi
 
 from . import labels as L
-from .bias import bias_from_tissues, correct_bias, denoise_nonlocal, noise_sigma
+from .bias import bias_from_tissues, correct_bias, denoise_nonlocal, denoise_nonlocal_joint, noise_sigma
 from .brain import close_mm, dilate_mm, erode_mm, extract_brain, is_brain_extracted, largest_component
 from .csf import csf_from_t2, split_ventricles
 from .errors import InputError
@@ -38,13 +38,15 @@ from .tissues import CSF_CLASS, GM_CLASS, WM_CLASS, classify_tissues, refine_gre
 DEFAULTS = dict(
     mrf_beta=0.35,            # Potts weight of the tissue mixture
     check_bias_correction=True,  # keep N4 only if it sharpens grey/white (see source)
+    tissue_bias_spline_mm=100.0,  # the tissue mixture's T1: one-level N4 of this control spacing (0: the cavity's N4)
+    t2_interpolation="bspline",  # T2 onto the T1 grid: "bspline" (cubic) or "linear"
     refine_bias_in_cavity=False,  # second N4 pass in the cavity: flattens GM/WM contrast on the phantom
     denoise_iterations=3,     # curvature-flow iterations on the T1 before the mixture
     pv_majority=True,         # partial-volume voxels go to the tissue filling most of them
     use_t2_channel=False,     # T2 as a second channel of the whole tissue mixture
     grey_white_t2=True,       # with a T2: grey and white split again on T1 and T2 together
     tissue_bias_iterations=2,  # residual bias removed with the tissue classes as model, then reclassified
-    nonlocal_below_cnr=3.0,   # non-local means on the T1 when grey/white contrast / noise is below this (0: never)
+    nonlocal_below_cnr=3.5,   # non-local means (T1 with T2) when grey/white contrast / noise is below this (0: never)
     brain_erosion_mm=3.5,     # erosion that cuts the brain from the scalp (brain.py)
     max_brain_ml=1800.0,      # a larger extracted brain means scalp was included
     skull_thickness_mm=7.0,   # T1-only cavity: the outer table surface eroded by this
@@ -55,6 +57,7 @@ DEFAULTS = dict(
     seam_min_csf_posterior=0.1,  # a sulcal seam is cut only where P(CSF) reaches this
     csf_source="t1_mixture",  # CSF inside the cavity: "t1_mixture" or "t2_otsu" (the paper)
     t1_cavity_edge=True,      # with a T2: the cavity's edge redrawn at the CSF/bone midpoint of the T1
+    t1_cavity_edge_min_cnr=7.0,  # ... where the T1's CSF/bone contrast is at least this many noise deviations
 )
 
 
@@ -95,7 +98,7 @@ def same_grid(a: sitk.Image, b: sitk.Image, tol: float = 1e-4) -> bool:
 
 
 def t2_onto_t1(t1: sitk.Image, t2: sitk.Image, t2_to_t1: Optional[sitk.Transform] = None,
-               progress: Optional[Progress] = None) -> sitk.Image:
+               progress: Optional[Progress] = None, interpolation: str = "bspline") -> sitk.Image:
     """Resample *t2* onto the T1 grid.
 
     *t2_to_t1* is the rigid transform in ITK's resampling convention that maps T1 physical
@@ -103,14 +106,21 @@ def t2_onto_t1(t1: sitk.Image, t2: sitk.Image, t2_to_t1: Optional[sitk.Transform
     and what the phantom's truth/transforms.json holds for "T2"). Without it, a T2 on the T1
     grid is used as is, and a T2 on another grid is registered rigidly to the T1 first
     (:func:`BrainMeshLib.registration.register_rigid`).
+
+    *interpolation* "bspline" (cubic B-spline, the default) or "linear". A T2 is often
+    acquired on thicker slices than the T1 (the phantom: 1.5 x 1.5 x 2.25 mm against 1.5 mm);
+    linear interpolation blurs it a second time, and thin white-matter blades then look grey
+    (noise-free phantom, T2 alone at the grey/white midpoint: WM Dice 0.928 linear, 0.941 cubic).
     """
+    interp = {"bspline": sitk.sitkBSpline, "linear": sitk.sitkLinear}.get(interpolation)
+    if interp is None:
+        raise InputError(f"T2 interpolation {interpolation!r}: use 'bspline' or 'linear'")
     if t2_to_t1 is None:
         if same_grid(t1, t2):
             return sitk.Cast(t2, sitk.sitkFloat32)
         from .registration import register_rigid
         t2_to_t1 = register_rigid(t1, t2, progress=progress).transform
-    return sitk.Resample(sitk.Cast(t2, sitk.sitkFloat32), t1, t2_to_t1, sitk.sitkLinear, 0.0,
-                         sitk.sitkFloat32)
+    return sitk.Resample(sitk.Cast(t2, sitk.sitkFloat32), t1, t2_to_t1, interp, 0.0, sitk.sitkFloat32)
 
 
 def every_other_voxel(mask: np.ndarray) -> np.ndarray:
@@ -140,16 +150,18 @@ def grey_white_separation(image: sitk.Image, mask: np.ndarray) -> float:
     return float((r.means[2, 0] - r.means[1, 0]) / np.sqrt(r.stds[1, 0] ** 2 + r.stds[2, 0] ** 2 + 1e-12))
 
 
-def grey_white_cnr(image: sitk.Image, mask: sitk.Image) -> float:
+def grey_white_cnr(image: sitk.Image, mask: sitk.Image, sigma: Optional[float] = None) -> float:
     """Grey/white contrast-to-noise ratio (mu_WM - mu_GM) / sigma_noise of *image* in *mask*:
-    class means of a quick 3-class T1 mixture, noise deviation by :func:`BrainMeshLib.bias.noise_sigma`."""
-    sigma = noise_sigma(image, mask)
+    class means of a quick 3-class T1 mixture; *sigma* the noise deviation in image units
+    (default :func:`BrainMeshLib.bias.noise_sigma` in *mask*)."""
+    if sigma is None:
+        sigma = noise_sigma(image, mask)
     r = _quick_mixture(image, sitk.GetArrayViewFromImage(mask) > 0)
     return float((r.means[2, 0] - r.means[1, 0]) / sigma) if sigma > 0 else float("inf")
 
 
-def sharper_tissue_contrast(corrected: sitk.Image, plain, head: np.ndarray, spacing_mm,
-                            margin: float = 1.05, source: Optional[sitk.Image] = None,
+def sharper_tissue_contrast(corrected: sitk.Image, make_plain: Callable[[sitk.Image], sitk.Image],
+                            source: sitk.Image, head: np.ndarray, spacing_mm, margin: float = 1.05,
                             box_margin: int = 8) -> sitk.Image:
     """The bias-corrected image, unless correction did not sharpen the tissue classes.
 
@@ -157,34 +169,27 @@ def sharper_tissue_contrast(corrected: sitk.Image, plain, head: np.ndarray, spac
     template as if it were bias, and then flattens the grey/white contrast. The correction is
     kept unless the uncorrected (denoised) image separates grey from white better by more
     than *margin* (Fisher ratio measured 15 mm inside the head, away from the scalp).
-    *plain* is that image, or a function that makes it from *source* (the uncorrected T1,
-    or any box of it): then it is made on the core's box for the comparison and on the
-    whole grid only when it is kept.
+    *make_plain* makes that uncorrected image from *source* (the uncorrected T1) or any box
+    of it: it is made on the core's box (grown by *box_margin* voxels, beyond the reach of a
+    few curvature-flow iterations) for the comparison, and on the whole grid only when it wins.
     """
     core = erode_mm(head, 15.0, spacing_mm)
     if core.sum() < 1000:
         return corrected
-    if callable(plain):
-        # the uncorrected image is made on demand: first on the core's box only (grown by
-        # *box_margin* voxels, beyond the reach of a few curvature-flow iterations), and on
-        # the whole grid only when it wins
-        make, plain = plain, None
-        idx = np.nonzero(core)
-        lo = [max(int(i.min()) - box_margin, 0) for i in idx]
-        hi = [min(int(i.max()) + box_margin + 1, n) for i, n in zip(idx, core.shape)]
-        sub = make(source[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]])
-        sub_core = core[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-        win = grey_white_separation(sub, sub_core) > margin * grey_white_separation(
-            corrected[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]], sub_core)
-        return make(source) if win else corrected
-    if grey_white_separation(plain, core) > margin * grey_white_separation(corrected, core):
-        return plain
-    return corrected
+    idx = np.nonzero(core)
+    lo = [max(int(i.min()) - box_margin, 0) for i in idx]
+    hi = [min(int(i.max()) + box_margin + 1, n) for i, n in zip(idx, core.shape)]
+    sub = make_plain(source[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]])     # SimpleITK slices in (x, y, z)
+    sub_core = core[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
+    win = grey_white_separation(sub, sub_core) > margin * grey_white_separation(
+        corrected[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]], sub_core)
+    return make_plain(source) if win else corrected
 
 
 def refine_cavity_edge(icv: np.ndarray, image: sitk.Image, csf: np.ndarray, head: np.ndarray,
                        spacing_mm, reach_mm: float = 2.5, trim: bool = False,
-                       min_ratio: float = 1.0) -> np.ndarray:
+                       min_ratio: float = 1.0, noise_sd: Optional[float] = None,
+                       min_cnr: float = 0.0) -> np.ndarray:
     """Move the cavity's edge to the CSF/bone partial-volume midpoint of *image*.
 
     CSF is brighter than bone on T2 and on the phantom-like T1 gradient echo alike. The
@@ -199,7 +204,11 @@ def refine_cavity_edge(icv: np.ndarray, image: sitk.Image, csf: np.ndarray, head
     0.998, all-CSF 0.926 -> 0.96). Where CSF is not at least *min_ratio* times as bright as
     bone on *image* the edge is left alone; the T1 pass asks for 2: on an MPRAGE-like T1
     (MNI avg152: CSF 0.47, bone 0.36; phantom 406 against 36) both are dark and the midpoint
-    falls inside the grey matter (MNI GM 0.824 -> 0.807).
+    falls inside the grey matter (MNI GM 0.824 -> 0.807). Nor is it moved where the CSF/bone
+    contrast is less than *min_cnr* times the noise deviation *noise_sd* (image units): a
+    voxel three quarters CSF falls below the midpoint with probability Phi(-CNR / 4), 4 % at
+    a CNR of 7 but 16 % at 4, and the edge then frays (phantom T1 at 9 % noise: CNR 3.9-5.3,
+    all-CSF Dice 0.902 with the pass, 0.911 without; at 3 %: CNR 9.5, 0.96 with it).
     """
     a = sitk.GetArrayViewFromImage(image)
     shell = dilate_mm(icv, reach_mm, spacing_mm) & ~icv & head
@@ -212,6 +221,8 @@ def refine_cavity_edge(icv: np.ndarray, image: sitk.Image, csf: np.ndarray, head
     outside = a[shell]
     bone_level = float(np.median(outside[outside < np.median(outside)]))
     if not csf_level > min_ratio * bone_level:
+        return icv
+    if noise_sd and min_cnr > 0 and (csf_level - bone_level) / noise_sd < min_cnr:
         return icv
     half = 0.5 * (csf_level + bone_level)
     grow = shell & (a > half)
@@ -285,16 +296,24 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         head_arr = sitk.GetArrayFromImage(head) > 0
     t1c = correct_bias(t1, head).corrected
     # the tissue mixture reads the image on which grey and white separate best; brain,
-    # cavity and skull use the corrected one (a strong bias moves their thresholds more)
+    # cavity and skull use the corrected one (a strong bias moves their thresholds more).
+    # N4 with control points 60 mm apart and a second level at 30 mm fits part of the
+    # white core / grey rim layout as bias: the phantom's grey/white ratio 1.22 becomes
+    # 1.11-1.15 (at 9 % noise, 40 % bias, GM/WM contrast lost to noise); one level at 100 mm
+    # keeps 1.19-1.23 and leaves a smaller residual field, which the tissue classes remove
     t1_tissue = t1c
+    if opt["tissue_bias_spline_mm"]:
+        t1_tissue = correct_bias(t1, head, iterations=(40,),
+                                 spline_distance_mm=float(opt["tissue_bias_spline_mm"])).corrected
     if opt["check_bias_correction"] and not extracted:
         def plain(image):
             return sitk.CurvatureFlow(sitk.Cast(image, sitk.sitkFloat32), timeStep=0.0625, numberOfIterations=3)
-        t1_tissue = sharper_tissue_contrast(t1c, plain, head_arr, sp, source=t1)
+        t1_tissue = sharper_tissue_contrast(t1_tissue, plain, t1, head_arr, sp)
     progress(0.2, "T2 onto T1")
     t2c = None
     if t2 is not None:
-        t2r = t2_onto_t1(t1, t2, t2_to_t1, progress=progress.sub("T2 registration", 0.2, 0.3))
+        t2r = t2_onto_t1(t1, t2, t2_to_t1, progress=progress.sub("T2 registration", 0.2, 0.3),
+                         interpolation=opt["t2_interpolation"])
         inside = _image(head_arr & (sitk.GetArrayViewFromImage(t2r) > 0), t1)
         t2c = correct_bias(t2r, inside).corrected if np.any(sitk.GetArrayViewFromImage(inside)) else t2r
 
@@ -328,7 +347,8 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         icv = largest_component(icv)
         icv = refine_cavity_edge(icv, t2c, csf_t2, head_arr, sp)
         if opt["t1_cavity_edge"]:
-            icv = refine_cavity_edge(icv, t1c, csf_t2, head_arr, sp, trim=True, min_ratio=2.0)
+            icv = refine_cavity_edge(icv, t1c, csf_t2, head_arr, sp, trim=True, min_ratio=2.0,
+                                     noise_sd=noise_sigma(t1c, head), min_cnr=opt["t1_cavity_edge_min_cnr"])
     else:
         # T1 only: CSF and bone are both dark; the cavity is the outer table surface (brain
         # grown through the dark band to the bright scalp) less a skull thickness, and never
@@ -350,12 +370,18 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         t1_tissue = correct_bias(t1, icv_img, iterations=(50, 40, 30),
                                  denoise_iterations=opt["denoise_iterations"]).corrected
     t2_tissue = t2c
-    cnr = grey_white_cnr(t1_tissue, icv_img)
+    sigma = noise_sigma(t1_tissue, icv_img)
+    cnr = grey_white_cnr(t1_tissue, icv_img, sigma=sigma)
     noisy = cnr < opt["nonlocal_below_cnr"]
     if noisy:
         # noise as large as a third of the grey/white contrast: curvature flow is not enough
-        # (phantom at 9 % noise: CNR 2.6, GM 0.86 -> 0.90; at 3 %: CNR 3.8, left alone)
-        t1_tissue = denoise_nonlocal(t1_tissue, icv_img)
+        # (phantom at 9 % noise: CNR 2.2-3.0; at 3 %: CNR 4.7, left alone). With a T2 both
+        # are denoised together: the T2's patches tell grey from white where the T1's cannot
+        if t2_tissue is not None:
+            t1_tissue, t2_tissue = denoise_nonlocal_joint(
+                [t1_tissue, t2_tissue], icv_img, sigmas=[sigma, noise_sigma(t2_tissue, icv_img)])
+        else:
+            t1_tissue = denoise_nonlocal(t1_tissue, icv_img, sigma=sigma)
     for it in range(int(opt["tissue_bias_iterations"]) + 1):
         if it:
             # residual bias measured on the classified grey and white matter (Wells 1996)
