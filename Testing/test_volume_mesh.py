@@ -1,4 +1,5 @@
-"""Tetrahedral head mesh: quality a solver accepts, labels true to the label map, files others read.
+"""Tetrahedral head mesh: quality a solver accepts, labels true to the label map, files others read;
+surfaces that are not clean are refused, never repaired.
 
 Reuses the single surfaces-stage run of test_surfaces.py (phantom truth labels).
 """
@@ -21,11 +22,12 @@ def _rows(run):
     return {(r["mesh"], r["measure"]): r for r in run["quality_rows"]}
 
 
-@pytest.mark.xfail(reason="known shortfall: TetGen leaves the tetrahedra on the surfaces off radius-edge 2 "
-                          "or 10 degrees (1.5 mm phantom: 95.5 % meet both with the marching-tetrahedra "
-                          "surfaces of 5831e5c, 97.5 % before, when 63 % of the bad ones had all four nodes on "
-                          "surfaces); volume_mesh.improve_quality (MMG3D, surfaces frozen) reached 99.05 % on "
-                          "the earlier surfaces but costs ~380 s CPU, the rest sit on short surface edges",
+@pytest.mark.xfail(reason="known shortfall: Gmsh HXT with its optimisation on the isotropic surfaces of the "
+                          "surfaces engineer (session 4 fixtures, 1.5 mm phantom truth): 99.50 % of 1.67 M "
+                          "tetrahedra meet both bounds (radius-edge ok 99.50 %, dihedral ok 99.95 %; segmented "
+                          "phantom 99.67 %); every bad one touches a surface and 98 % of them have an edge under "
+                          "1 mm: the short edges and small angles left on the white-matter surface (0.5 % of its "
+                          "triangles under 10 deg). TetGen -pq2/10 on the same surfaces: 98.25 %",
                    strict=True)
 def test_at_least_999_per_mille_of_tetrahedra_meet_radius_edge_2_and_dihedral_10(phantom_run):
     """Slivers and needles make the stiffness matrix ill-conditioned and the solution wrong."""
@@ -39,12 +41,12 @@ def test_at_least_999_per_mille_of_tetrahedra_meet_radius_edge_2_and_dihedral_10
     assert rows[("head_mesh", "volume_mm3")]["fraction_ok"] == 1.0, "inverted or flat tetrahedra"
 
 
-def test_at_least_95_percent_of_tetrahedra_meet_both_bounds(phantom_run):
-    """Floor under the shortfall above: a regression in the surfaces or TetGen options shows here.
-    (The floor was 97 % on the surfaces before 5831e5c, which measured 97.5 % but could not be
-    meshed from segmented labels at all; the marching-tetrahedra surfaces measure 95.5 %.)"""
+def test_at_least_99_percent_of_tetrahedra_meet_both_bounds(phantom_run):
+    """Floor under the shortfall above: a regression in the surfaces or the mesher shows here.
+    (Measured 99.50 % with Gmsh on the isotropic surfaces; it was 95.5 % with TetGen on the
+    marching-tetrahedra surfaces of 5831e5c, 97.5 % before them.)"""
     both = _rows(phantom_run)[("head_mesh", "both_bounds")]
-    assert both["fraction_ok"] >= 0.95, f"only {100 * both['fraction_ok']:.2f} % of tetrahedra meet both bounds"
+    assert both["fraction_ok"] >= 0.99, f"only {100 * both['fraction_ok']:.2f} % of tetrahedra meet both bounds"
 
 
 def test_each_label_of_the_mesh_has_its_label_map_volume_within_3_percent(phantom_run, phantom_truth):

@@ -51,6 +51,7 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
                    radius_edge: float = TETGEN_RADIUS_EDGE,
                    min_dihedral_deg: float = TETGEN_MIN_DIHEDRAL_DEG,
                    improve: bool = False,
+                   mesher: str = "gmsh",
                    progress: Optional[Progress] = None) -> vtk.vtkUnstructuredGrid:
     """Tetrahedra filling the scalp surface, conforming to every compartment surface.
 
@@ -72,6 +73,9 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
         CPU (MMG3D on nearly the whole mesh, since the bad
         tetrahedra line every surface); the remaining ones sit on short surface edges that a
         frozen surface cannot lose.
+    mesher : ``"gmsh"`` (default: :func:`gmsh_tetrahedra`, surfaces kept, HXT with its
+        optimisation; TetGen when Gmsh is missing or fails, said in the notes) or
+        ``"tetgen"`` (:func:`tetgen_attempts`). *improve* and *max_volume_mm3* use TetGen.
     progress : progress reporter.
 
     Returns
@@ -94,9 +98,41 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
     notes: List[str] = []
     surfaces = {n: surfaces[n] for n in names}
     require_clean(surfaces, gap_mm)
-    progress(0.05, f"TetGen on {sum(s.GetNumberOfPolys() for s in surfaces.values())} surface triangles")
+    if mesher not in ("gmsh", "tetgen"):
+        raise ValueError(f"mesher must be 'gmsh' or 'tetgen', not {mesher!r}")
+    n_tri = sum(s.GetNumberOfPolys() for s in surfaces.values())
+    nodes = None
+    if mesher == "gmsh" and not improve and max_volume_mm3 is None:
+        progress(0.05, f"Gmsh (HXT) on {n_tri} surface triangles")
+        try:
+            nodes, elems, region = gmsh_tetrahedra([surfaces[n] for n in names])
+        except (ImportError, RuntimeError) as exc:
+            notes.append(f"Gmsh failed ({str(exc).strip().splitlines()[0]}); meshed with TetGen")
+            nodes = None
+    if nodes is None:
+        progress(0.05, f"TetGen on {n_tri} surface triangles")
+        nodes, elems, region = _tetgen_with_fallbacks(surfaces, names, notes, radius_edge,
+                                                      min_dihedral_deg, max_volume_mm3, improve)
+    if improve:
+        progress(0.6, f"{len(elems)} tetrahedra; improving the ones off the quality bounds (MMG3D)")
+        nodes, elems, region, improve_notes = improve_quality(
+            nodes, elems, region, radius_edge=radius_edge, min_dihedral_deg=min_dihedral_deg)
+        notes.extend(improve_notes)
+    progress(0.85, f"{len(elems)} tetrahedra; naming regions")
+    tet_label = region_labels(nodes, elems, region, labels)
+    grid = tet_grid(nodes, elems, tet_label)
+    _set_notes(grid, notes)
+    for note in notes:
+        progress(0.99, f"note: {note}")
+    progress(1.0, "tetrahedral mesh ready")
+    return grid
+
+
+def _tetgen_with_fallbacks(surfaces, names, notes, radius_edge, min_dihedral_deg, max_volume_mm3,
+                           surface_kept_first):
+    """TetGen through :func:`tetgen_attempts`; as a last resort without a ventricle."""
     nodes = elems = attrib = None
-    errors = []
+    errors: List[str] = []
     kept = list(names)
     # last resort: mesh without a ventricle (never without a main compartment: a mesh that
     # calls the whole head scalp is worse than none)
@@ -106,7 +142,7 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
             kept.remove(drop)
         points, faces = _plc_arrays([surfaces[n] for n in kept])
         for label, kw in tetgen_attempts(radius_edge, min_dihedral_deg, max_volume_mm3,
-                                         surface_kept_first=improve):
+                                         surface_kept_first=surface_kept_first):
             try:
                 nodes, elems, attrib = _run_tetgen(points, faces, kw)
             except RuntimeError as exc:
@@ -124,19 +160,7 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
         raise RuntimeError("TetGen failed on every strategy: " + "; ".join(errors))
     elems = np.asarray(elems, dtype=np.int64)[:, :4]
     region = np.asarray(attrib).reshape(-1).astype(np.int64) if np.size(attrib) else np.zeros(len(elems), np.int64)
-    if improve:
-        progress(0.6, f"{len(elems)} tetrahedra; improving the ones off the quality bounds (MMG3D)")
-        nodes, elems, region, improve_notes = improve_quality(
-            nodes, elems, region, radius_edge=radius_edge, min_dihedral_deg=min_dihedral_deg)
-        notes.extend(improve_notes)
-    progress(0.85, f"{len(elems)} tetrahedra; naming regions")
-    tet_label = region_labels(nodes, elems, region, labels)
-    grid = tet_grid(nodes, elems, tet_label)
-    _set_notes(grid, notes)
-    for note in notes:
-        progress(0.99, f"note: {note}")
-    progress(1.0, "tetrahedral mesh ready")
-    return grid
+    return nodes, elems, region
 
 
 def require_clean(surfaces: Dict[str, vtk.vtkPolyData], gap_mm: float = 0.2) -> None:
@@ -180,6 +204,135 @@ def tetgen_attempts(radius_edge: float, min_dihedral_deg: float,
         ("without quality refinement, surface kept (-Y)", {**base, "nobisect": True}),
     ]
     return attempts[-1:] + attempts[:-1] if surface_kept_first else attempts
+
+
+def surface_components(polys: Sequence[vtk.vtkPolyData]) -> Tuple[List[Tuple[np.ndarray, np.ndarray]], np.ndarray]:
+    """The connected pieces of the surfaces and which piece directly encloses each.
+
+    Returns
+    -------
+    (pieces, parent): pieces is a list of (points (n, 3) mm, triangles (m, 3)); parent[i] is
+    the index of the innermost piece that encloses piece i (-1 for the outermost). Enclosure
+    is decided by the generalised winding number of one vertex (exact for closed surfaces,
+    whatever their orientation), tried only where the bounding boxes nest.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    pieces = []
+    for poly in polys:
+        pts, tris = polydata_arrays(poly)
+        n = len(pts)
+        graph = coo_matrix((np.ones(2 * len(tris)), (np.concatenate([tris[:, 0], tris[:, 1]]),
+                                                     np.concatenate([tris[:, 1], tris[:, 2]]))), shape=(n, n))
+        _, comp = connected_components(graph, directed=False)
+        tri_comp = comp[tris[:, 0]]
+        for c in np.unique(tri_comp):
+            sel = tris[tri_comp == c]
+            used = np.unique(sel)
+            local = np.full(n, -1, dtype=np.int64)
+            local[used] = np.arange(len(used))
+            pieces.append((pts[used], local[sel]))
+    lo = np.array([p.min(axis=0) for p, _ in pieces])
+    hi = np.array([p.max(axis=0) for p, _ in pieces])
+    inside = np.zeros((len(pieces), len(pieces)), dtype=bool)
+    for i, (pts, _) in enumerate(pieces):
+        for j in np.nonzero(np.all(lo <= lo[i], axis=1) & np.all(hi >= hi[i], axis=1))[0]:
+            if j != i:
+                inside[i, j] = abs(winding_number(pts[0], *pieces[j])) > 0.5
+    depth = inside.sum(axis=1)
+    parent = np.full(len(pieces), -1, dtype=np.int64)
+    for i in range(len(pieces)):
+        around = np.nonzero(inside[i])[0]
+        if len(around):
+            parent[i] = around[np.argmax(depth[around])]
+    return pieces, parent
+
+
+def winding_number(point: np.ndarray, points: np.ndarray, triangles: np.ndarray) -> float:
+    """Generalised winding number of a closed triangle surface at *point* (+-1 inside, 0 outside).
+
+    Sum of the solid angles of the triangles (Van Oosterom and Strackee 1983,
+    doi:10.1109/TBME.1983.325207) over 4 pi.
+    """
+    a, b, c = (points[triangles[:, k]] - point for k in range(3))
+    la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
+    det = np.einsum("ij,ij->i", a, np.cross(b, c))
+    den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la
+           + np.einsum("ij,ij->i", c, a) * lb)
+    return float(np.arctan2(det, den).sum() / (2 * np.pi))
+
+
+def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
+                    threads: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gmsh (HXT, parallel Delaunay) tetrahedra of the regions the closed surfaces bound.
+
+    Every connected piece of a surface is a discrete Gmsh surface whose triangles are kept
+    as they are (every surface triangle is a face of the mesh); each piece bounds one volume
+    from outside, less the pieces directly inside it (:func:`surface_components`). Sizes
+    inside follow the surface triangles (no size bound inside); HXT's optimisation
+    (``Mesh.Optimize``) removes the slivers.
+
+    Returns
+    -------
+    (nodes (n, 3) mm, elems (m, 4) positively oriented, region (m,) number of the piece
+    that bounds each tetrahedron from outside).
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+    pieces, parent = surface_components(polys)
+    threads = threads or os.cpu_count() or 1
+    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context(method)) as pool:
+        try:
+            nodes, elems, region = pool.submit(_gmsh_worker, pieces, parent, optimize, threads).result()
+        except BrokenProcessPool:
+            raise RuntimeError("Gmsh crashed") from None
+    if len(elems) == 0:
+        raise RuntimeError("Gmsh made no tetrahedra")
+    flip = tet_volumes(nodes, elems) < 0
+    elems[flip] = elems[flip][:, [0, 2, 1, 3]]
+    return nodes, elems, region
+
+
+def _gmsh_worker(pieces, parent, optimize, threads):
+    import gmsh
+    gmsh.initialize(readConfigFiles=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.option.setNumber("General.NumThreads", int(threads))
+        gmsh.model.add("head")
+        node0 = elem0 = 1
+        for k, (pts, tris) in enumerate(pieces):
+            gmsh.model.addDiscreteEntity(2, k + 1)
+            gmsh.model.mesh.addNodes(2, k + 1, np.arange(node0, node0 + len(pts)), pts.ravel())
+            gmsh.model.mesh.addElementsByType(k + 1, 2, np.arange(elem0, elem0 + len(tris)),
+                                              (tris + node0).ravel())
+            node0 += len(pts)
+            elem0 += len(tris)
+        loops = [gmsh.model.geo.addSurfaceLoop([k + 1]) for k in range(len(pieces))]
+        for k in range(len(pieces)):
+            gmsh.model.geo.addVolume([loops[k]] + [loops[j] for j in np.nonzero(parent == k)[0]], k + 1)
+        gmsh.model.geo.synchronize()
+        gmsh.option.setNumber("Mesh.Algorithm3D", 10)
+        gmsh.option.setNumber("Mesh.Optimize", 1 if optimize else 0)
+        gmsh.model.mesh.generate(3)
+        tags, coords, _ = gmsh.model.mesh.getNodes()
+        index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
+        index[tags] = np.arange(len(tags))
+        elems, region = [], []
+        for _, tag in gmsh.model.getEntities(3):
+            types, _, conn = gmsh.model.mesh.getElements(3, tag)
+            for kind, c in zip(types, conn):
+                if kind == 4:       # 4-node tetrahedron
+                    e = index[np.asarray(c, dtype=np.int64).reshape(-1, 4)]
+                    elems.append(e)
+                    region.append(np.full(len(e), tag, dtype=np.int64))
+        if not elems:
+            return coords.reshape(-1, 3), np.zeros((0, 4), np.int64), np.zeros(0, np.int64)
+        return coords.reshape(-1, 3).astype(np.float64), np.concatenate(elems), np.concatenate(region)
+    finally:
+        gmsh.finalize()
 
 
 def _plc_arrays(polys: Sequence[vtk.vtkPolyData]) -> Tuple[np.ndarray, np.ndarray]:
