@@ -166,22 +166,26 @@ def outer_table_along_normals(t1: np.ndarray, cavity: np.ndarray, head: np.ndarr
                               fallback: np.ndarray, *, fat_fraction: float = 0.75,
                               window_mm: float = 3.0, noise_sd: float = 0.0,
                               noise_k: float = 1.0, plateau_mm: float = 3.0,
-                              min_skull_mm: float = 2.0,
+                              min_skull_mm: float = 2.0, dark_below: float = np.inf,
                               max_skull_mm: float = 12.0, step_mm: float = 0.25,
                               smooth_mm: float = 2.0) -> np.ndarray:
     """Outer skull surface from T1 profiles along the outward normals of the cranial cavity.
 
     Over the calvarium a T1 profile leaving the cavity crosses dark CSF and the inner table,
     often the bright marrow of the diploe, the dark outer table, and then the subcutaneous fat
-    of the scalp, the brightest tissue of the head. The outer table is the darkest point of
-    the profile within *window_mm* before the first sample brighter than *fat_fraction* of the
-    fat level (95th percentile of the head's outer 10 mm), or the outer end of a flat dark
-    bottom there (samples within *noise_k* noise deviations of the darkest: a thick,
-    signal-free table), at least *min_skull_mm* and at most *max_skull_mm* from the cavity. The diploe, less bright than fat, is thus inside the
-    skull, while a growth through dark voxels stops at it. Thicknesses are smoothed over the
-    surface (normalised Gaussian, *smooth_mm*) and drawn back on the grid through the nearest
-    cavity edge voxel (feature transform). Where no fat follows within reach (temporal
-    muscle, skull base, a fat-free phantom) *fallback* is kept.
+    of the scalp, the brightest tissue of the head (Seg3D head, 8-bit: bone 40-110, diploe
+    170-290, fat 340-470). The scalp fat is where the profile last rises from bone-dark (below
+    *dark_below* within *window_mm*) to above *fat_fraction* of the fat level (95th
+    percentile of the head's outer 10 mm) within *max_skull_mm*; a diploe as bright as fat is
+    followed by the dark outer table and so is not taken for it. The outer table is the
+    outermost sample of that window within *noise_k* noise deviations of its darkest one:
+    the darkest point of a thin table, and where the dark bottom spans *plateau_mm* or more
+    (a thick, signal-free table with a sharp edge, as on the phantom) the half-rise to the
+    fat. The diploe thus lies inside the skull, while a growth through dark voxels stops at
+    it. Thicknesses, at least *min_skull_mm*, are smoothed over the surface (normalised
+    Gaussian, *smooth_mm*) and drawn back on the grid through the nearest cavity edge voxel
+    (feature transform). Where no such rise lies within reach (temporal muscle between bone
+    and fat, the skull base) *fallback* is kept.
 
     Parameters
     ----------
@@ -191,11 +195,12 @@ def outer_table_along_normals(t1: np.ndarray, cavity: np.ndarray, head: np.ndarr
     spacing_mm : voxel size (x, y, z) in mm.
     fat_fraction : the scalp fat starts above this fraction of the fat level.
     window_mm : the outer table lies at most this far inside the fat (mm).
-    noise_sd, noise_k : image noise deviation (:func:`BrainMeshLib.bias.noise_sigma`); the
-        outer table's edge is the outermost sample of that window within *noise_k* deviations
-        of its darkest sample; where those samples span *plateau_mm* or more (a thick,
-        signal-free table with a sharp edge) the edge is the half-rise to the fat instead.
+    noise_sd, noise_k : image noise deviation (:func:`BrainMeshLib.bias.noise_sigma`) and the
+        multiple of it that still counts as the dark bottom.
+    plateau_mm : a dark bottom this wide is a signal-free table: edge at the half-rise (mm).
     min_skull_mm, max_skull_mm : plausible skull thickness (mm).
+    dark_below : bone-dark level (image units): the window before the fat must hold a
+        darker sample (not so where temporal muscle lies between bone and fat: *fallback*).
     step_mm : sampling step along the normals (mm).
     smooth_mm : Gaussian radius of the thickness smoothing over the surface (mm).
 
@@ -222,12 +227,17 @@ def outer_table_along_normals(t1: np.ndarray, cavity: np.ndarray, head: np.ndarr
     prof = ndi.map_coordinates(img, where, order=1, mode="nearest").reshape(pts.shape[1], -1)
     inside = ndi.map_coordinates(hd.astype(np.uint8), where, order=0).reshape(prof.shape) > 0
     prof = ndi.gaussian_filter1d(prof, 0.5 / step_mm, axis=1)
-    # the first fat-bright sample beyond the thinnest skull: the scalp fat
+    # the scalp fat: the last rise from bone-dark into fat-bright within reach (a diploe as
+    # bright as fat lies before the outer table, not after it)
     is_fat = (prof > fat_fraction * fat) & (t[None] >= min_skull_mm) & inside
-    found = is_fat.any(axis=1)
-    k_fat = np.argmax(is_fat, axis=1)
+    w = int(round(window_mm / step_mm))
+    start = is_fat & ~np.pad(is_fat, ((0, 0), (1, 0)))[:, :-1]
+    darkest_before = ndi.minimum_filter1d(prof, w + 1, axis=1, origin=w // 2, mode="nearest")
+    start &= darkest_before < dark_below
+    found = start.any(axis=1)
+    k_fat = prof.shape[1] - 1 - np.argmax(start[:, ::-1], axis=1)
     k = np.arange(t.size)[None]
-    before = (k <= k_fat[:, None]) & (k >= k_fat[:, None] - int(round(window_mm / step_mm)))
+    before = (k <= k_fat[:, None]) & (k >= k_fat[:, None] - w)
     # the outer table: the outermost sample of the window within *noise_k* noise deviations of
     # its darkest sample (the darkest point of a thin table; the outer end of the flat bottom
     # of a thick, signal-free one)
@@ -327,7 +337,8 @@ def outer_table_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
     h = sitk.GetArrayViewFromImage(head) > 0
     core = erode_mm(h, 15.0, sp)
     ti = estimate_intensities(a, core if core.sum() > 1000 else h)
-    dark = (a < ti.grey - 0.3 * (ti.white - ti.grey)) & erode_mm(h, scalp_mm, sp, open_border=True)
+    dark_level = ti.grey - 0.3 * (ti.white - ti.grey)
+    dark = (a < dark_level) & erode_mm(h, scalp_mm, sp, open_border=True)
     closed = ndi.binary_fill_holes(close_mm(brain, 10.0, sp))
     grown = (dark & dilate_mm(closed, reach_mm, sp)) | closed
     grown = open_mm(grown, 1.5, sp) | closed
@@ -343,7 +354,8 @@ def outer_table_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
     cavity = cavity_from_outer_table(outer, brain, h, sp, skull_thickness_mm=skull_thickness_mm,
                                      margin_mm=margin_mm)
     from .bias import noise_sigma
-    return outer_table_along_normals(a, cavity, h, sp, outer, noise_sd=noise_sigma(t1, head)) & h
+    return outer_table_along_normals(a, cavity, h, sp, outer, noise_sd=noise_sigma(t1, head),
+                                     dark_below=dark_level) & h
 
 
 def skull_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
