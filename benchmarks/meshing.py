@@ -6,7 +6,7 @@ load average before and after is printed). Target (issue 5): at most 40 s on 2 c
 (brain2mesh reports under 40 s). Input: the phantom's truth labels at 1 mm (made once into
 benchmarks/_output/phantom_1mm), or a label map given with --labels.
 
-    .venv/bin/python benchmarks/meshing.py [--labels FILE] [--spacing 1.0] [--improve]
+    .venv/bin/python benchmarks/meshing.py [--labels FILE] [--spacing 1.0] [--mesher gmsh|tetgen] [--improve]
 
 No peer runs side by side: brain2mesh/iso2mesh need MATLAB or Octave, which are not on
 these machines; its published figure is quoted instead.
@@ -36,13 +36,15 @@ def main() -> None:
     ap.add_argument("--spacing", type=float, default=1.0, help="phantom voxel size, mm (default 1)")
     ap.add_argument("--improve", action="store_true",
                     help="TetGen -pY then MMG3D on the tetrahedra off the bounds (volume_mesh.improve_quality)")
+    ap.add_argument("--mesher", default="gmsh", choices=("gmsh", "tetgen"),
+                    help="volume_mesh.tetrahedralize mesher (default gmsh)")
     args = ap.parse_args()
     import SimpleITK as sitk
     from BrainMeshLib.mesh_quality import mesh_quality
     from BrainMeshLib.progress import silent
     from BrainMeshLib.surface_checks import check_surfaces
     from BrainMeshLib.surfaces import extract_surfaces
-    from BrainMeshLib.volume_mesh import tetrahedralize
+    from BrainMeshLib.volume_mesh import mesh_notes, tetrahedralize
 
     if args.labels is None:
         from BrainMeshLib.phantom import write_phantom
@@ -57,7 +59,7 @@ def main() -> None:
     t0, c0 = time.perf_counter(), _cpu_s()
     surfaces = extract_surfaces(labels)
     t1, c1 = time.perf_counter(), _cpu_s()
-    grid = tetrahedralize(surfaces, labels, improve=args.improve)
+    grid = tetrahedralize(surfaces, labels, improve=args.improve, mesher=args.mesher)
     t2, c2 = time.perf_counter(), _cpu_s()
     checks = check_surfaces(surfaces)
     t3 = time.perf_counter()
@@ -69,9 +71,11 @@ def main() -> None:
         "labels_to_tet_mesh_s": round(t2 - t0, 2), "target_s": 40.0,
         "surfaces_cpu_s": round(c1 - c0, 2), "tetrahedra_cpu_s": round(c2 - c1, 2),
         "load_average_1min": [round(load0, 2), round(os.getloadavg()[0], 2)],
-        "improve": bool(args.improve),
+        "improve": bool(args.improve), "mesher": args.mesher,
+        "mesh_notes": mesh_notes(grid),
         "checks_s": round(t3 - t2, 2),
         "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "peak_rss_mesher_child_mib": round(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024, 1),
         "surface_triangles": int(sum(p.GetNumberOfPolys() for p in surfaces.values())),
         "tetrahedra": int(grid.GetNumberOfCells()),
         "fraction_radius_edge_ok": rows["radius_edge_ratio"]["fraction_ok"],

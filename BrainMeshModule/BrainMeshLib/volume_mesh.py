@@ -1,24 +1,32 @@
-"""Tetrahedral multi-compartment head mesh from the nested compartment surfaces (TetGen).
+"""Tetrahedral multi-compartment head mesh from the nested compartment surfaces (Gmsh, TetGen).
 
-The closed, disjoint compartment surfaces together form a piecewise linear complex (PLC);
-TetGen meshes it and every surface triangle becomes a face (or a union of faces) of
-tetrahedra, so the mesh conforms across each interface. TetGen numbers the regions the
-surfaces enclose (``-A``); each region takes the label of the compartment the label map
-holds at most of its tetrahedron centroids, which is the label of the surface that bounds
-it from outside.
+The closed, disjoint compartment surfaces together form a piecewise linear complex; the
+mesher fills it and every surface triangle becomes a face of tetrahedra, so the mesh
+conforms across each interface. The surfaces come from the surfaces stage clean by
+construction and are checked here (:func:`require_clean`): a surface that is not clean is
+refused with the failed check named, never repaired. Each region the surfaces bound takes
+the label the label map holds at most of its tetrahedron centroids.
 
-TetGen's Delaunay refinement leaves the tetrahedra that lean on the surfaces bad (slivers
-over two nearly coplanar surface triangles, needles on short surface edges: 2.5 % on the
-1.5 mm phantom with the surfaces before 5831e5c, 63 % of them with all four nodes on
-surfaces; 4.5 % with the marching-tetrahedra surfaces). On request (``improve``)
-TetGen meshes the surfaces as they are (``-pY``: every surface triangle a face of the
-mesh) and the tetrahedra that miss the bounds are improved with MMG3D (mmgpy): the bad
-tetrahedra and two rings of neighbours are cut out, remeshed with every surface and every
-cut face frozen (``-nosurf``, required triangles), and stitched back, so the mesh stays conforming and the
-surface nodes stay where they are.
+Default mesher: Gmsh's HXT (parallel Delaunay) on the surfaces as they are, with its
+sliver optimisation; sizes grow inside the compartments as the surface triangles allow.
+What limits quality is the surface: a tetrahedron on a triangle whose smallest angle is
+under 14.5 degrees has a radius-edge ratio over 2 whatever the mesher does. Measured on
+the 1.5 mm phantom truth (session 4): on the isotropic surfaces 99.50 % of 1.67 M
+tetrahedra meet both bounds (the bad ones all on the short edges of the white-matter
+surface), TetGen ``-pq2/10`` 98.25 % of 1.5 M; on the marching-tetrahedra surfaces of
+5831e5c (0.3 % of triangles under 10 degrees, edges down to 0.06 mm) TetGen 95.5 % of
+4.2 M (its subface splitting and refinement multiply the tetrahedra on short edges; TetGen
+``-O7/7`` changed nothing, ``-q1.8/12`` +0.6 % for +10 % tetrahedra and +40 % time), Gmsh
+94.2 %. TetGen remains the fallback and the start of the optional MMG3D improvement
+(``improve``): TetGen ``-pY``, then the bad tetrahedra and two rings of neighbours remeshed
+with MMG3D (mmgpy), surfaces and cut frozen (``-nosurf``), stitched back.
 
 References
 ----------
+Geuzaine C, Remacle J-F. Gmsh: a 3-D finite element mesh generator with built-in pre- and
+post-processing facilities. Int J Numer Methods Eng 2009;79(11):1309-1331. doi:10.1002/nme.2579
+Marot C, Pellerin J, Remacle J-F. One machine, one minute, three billion tetrahedra (HXT).
+Int J Numer Methods Eng 2019;117(9):967-990. doi:10.1002/nme.5987
 Si H. TetGen, a Delaunay-based quality tetrahedral mesh generator. ACM Trans Math Softw
 2015;41(2):11. doi:10.1145/2629697
 Dapogny C, Dobrzynski C, Frey P. Three-dimensional adaptive domain remeshing, implicit domain
