@@ -211,3 +211,53 @@ def test_deep_grey_between_white_matter_walls_is_not_cut():
     grey, white, _ = _touching_banks()
     seam = sulcal_seam(grey, white, (1.0, 1.0, 1.0), csf_evidence=np.zeros(grey.shape, np.float32))
     assert not seam.any(), f"{int(seam.sum())} grey voxels were cut without any CSF signal"
+
+
+# ------------------------------------------------------------------ denoising of a noisy T1
+
+@pytest.fixture(scope="module")
+def noisy_blade():
+    """A 2-voxel white-matter blade (T1 1200, T2 700) in grey matter (1000, 1000) at 1.5 mm,
+    with noise as at 9 % (T1 sigma 100: a grey/white CNR of 2; T2 sigma 60), and both images
+    denoised by non-local means: the T1 alone and T1 with T2 together."""
+    from BrainMeshLib.bias import denoise_nonlocal, denoise_nonlocal_joint
+    rng = np.random.default_rng(0)
+    shape = (24, 40, 40)
+    blade = np.zeros(shape, bool)
+    blade[11:13] = True
+
+    def image(a):
+        img = sitk.GetImageFromArray(a.astype(np.float32))
+        img.SetSpacing((1.5, 1.5, 1.5))
+        return img
+    t1 = image(np.where(blade, 1200.0, 1000.0) + rng.normal(0.0, 100.0, shape))
+    t2 = image(np.where(blade, 700.0, 1000.0) + rng.normal(0.0, 60.0, shape))
+    mask = sitk.Cast(image(np.ones(shape)), sitk.sitkUInt8)
+    alone = sitk.GetArrayFromImage(denoise_nonlocal(t1, mask))
+    joint = [sitk.GetArrayFromImage(x) for x in denoise_nonlocal_joint([t1, t2], mask)]
+    flat = np.zeros(shape, bool)
+    flat[2:8] = True
+    return dict(blade=blade, flat=flat, raw=sitk.GetArrayFromImage(t1), alone=alone, joint=joint[0])
+
+
+def test_non_local_means_removes_most_of_the_noise_of_a_t1(noisy_blade):
+    """At 9 % noise grey and white matter overlap voxel by voxel; the denoised T1 must carry at
+    most a third of the noise, alone or with a T2."""
+    b = noisy_blade
+    before = b["raw"][b["flat"]].std()
+    for name in ("alone", "joint"):
+        after = b[name][b["flat"]].std()
+        assert after <= before / 3, f"denoising ({name}) left noise {after:.0f} of {before:.0f}"
+
+
+def test_denoising_with_the_t2_keeps_a_thin_white_matter_blade(noisy_blade):
+    """Gyral white matter is often two voxels thick; the T2's patches must keep it white
+    (>= 98 % of its voxels above the grey/white midpoint) where the T1's own patches lose
+    some of it to the grey around."""
+    b = noisy_blade
+    kept = {name: float(np.mean(b[name][b["blade"]] > 1100.0)) for name in ("alone", "joint")}
+    assert kept["joint"] >= 0.98, f"only {100 * kept['joint']:.1f} % of the blade stays white with the T2"
+    assert kept["joint"] > kept["alone"], (f"the T2 did not help: {100 * kept['joint']:.1f} % of the blade "
+                                           f"kept jointly, {100 * kept['alone']:.1f} % from the T1 alone")
+    grey_as_white = float(np.mean(b["joint"][~b["blade"]] > 1100.0))
+    assert grey_as_white <= 0.01, f"{100 * grey_as_white:.1f} % of the grey matter turned white"

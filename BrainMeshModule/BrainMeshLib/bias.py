@@ -7,7 +7,9 @@ then smooth noise with a few iterations of curvature flow, which keeps tissue ed
 Strong noise (noise level comparable to the grey/white contrast) is further removed by
 non-local means (:func:`denoise_nonlocal`), which averages voxels whose neighbourhoods look
 alike rather than voxels that are near, and so keeps thin cortex and white-matter blades;
-the noise level is measured on the image itself (:func:`noise_sigma`).
+the noise level is measured on the image itself (:func:`noise_sigma`). With a T2 on the
+same grid both are denoised together (:func:`denoise_nonlocal_joint`): a voxel is averaged
+with those whose neighbourhoods look alike on both images.
 
 References
 ----------
@@ -235,7 +237,8 @@ def denoise_nonlocal_joint(images: Sequence[sitk.Image], mask: sitk.Image, *,
     other lacks (grey/white: about 1.2 on a T1 gradient echo, 1.5 on a T2 spin echo at 3 T),
     the patches of the clearer one decide which voxels are alike, and a thin white-matter blade
     of a noisy T1 is averaged with white matter rather than with the grey around it (phantom at
-    9 % noise, 40 % bias, 1.5 mm: WM 0.907 with the T1 alone, 0.916 jointly).
+    9 % noise, 40 % bias, 1.5 mm, seeds 1 and 3: WM 0.904 and 0.895 with the T1
+    alone, 0.916 and 0.910 jointly).
 
     Parameters
     ----------
@@ -263,6 +266,8 @@ def denoise_nonlocal_joint(images: Sequence[sitk.Image], mask: sitk.Image, *,
         # in units of each image's noise: sigma 1, and h a fraction of it
         den = denoise_nl_means(stack, patch_size=int(patch_size), patch_distance=int(patch_distance),
                                h=float(h_factor), sigma=1.0, fast_mode=True, channel_axis=-1)
+        if den.ndim < stack.ndim:        # one channel comes back without its axis
+            den = den[..., None]
         for k, (a, s) in enumerate(zip(arrays, sigmas)):
             a[box] = den[..., k] * s
     out = []

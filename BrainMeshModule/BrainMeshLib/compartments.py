@@ -302,13 +302,16 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     # 1.11-1.15 (at 9 % noise, 40 % bias, GM/WM contrast lost to noise); one level at 100 mm
     # keeps 1.19-1.23 and leaves a smaller residual field, which the tissue classes remove
     t1_tissue = t1c
+    plain_won = False
     if opt["tissue_bias_spline_mm"]:
         t1_tissue = correct_bias(t1, head, iterations=(40,),
                                  spline_distance_mm=float(opt["tissue_bias_spline_mm"])).corrected
     if opt["check_bias_correction"] and not extracted:
         def plain(image):
             return sitk.CurvatureFlow(sitk.Cast(image, sitk.sitkFloat32), timeStep=0.0625, numberOfIterations=3)
-        t1_tissue = sharper_tissue_contrast(t1_tissue, plain, t1, head_arr, sp)
+        corrected = t1_tissue
+        t1_tissue = sharper_tissue_contrast(corrected, plain, t1, head_arr, sp)
+        plain_won = t1_tissue is not corrected
     progress(0.2, "T2 onto T1")
     t2c = None
     if t2 is not None:
@@ -324,7 +327,7 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         brain_arr = sitk.GetArrayFromImage(
             extract_brain(t1c, head, erosion_mm=opt["brain_erosion_mm"])) > 0
         voxel_ml = float(np.prod(sp)) / 1000.0
-        if brain_arr.sum() * voxel_ml > opt["max_brain_ml"] and t1_tissue is not t1c:
+        if brain_arr.sum() * voxel_ml > opt["max_brain_ml"] and plain_won:
             # no adult brain is that large: the corrected image joined brain and scalp (a
             # flattened template); the image the tissue check preferred may cut them apart
             other = sitk.GetArrayFromImage(
