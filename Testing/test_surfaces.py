@@ -158,6 +158,32 @@ def test_phantom_surfaces_lie_within_half_a_millimetre_of_the_truth_surface(phan
     assert not far, f"mean distance to the truth surface above 0.5 mm: {far} (all: {means})"
 
 
+def _smallest_angles_deg(poly):
+    from BrainMeshLib.surfaces import polydata_arrays
+    pts, tris = polydata_arrays(poly)
+    p = pts[tris]
+    angles = []
+    for k in range(3):
+        u, v = p[:, (k + 1) % 3] - p[:, k], p[:, (k + 2) % 3] - p[:, k]
+        cos = np.einsum("ij,ij->i", u, v) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1))
+        angles.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    edges = np.linalg.norm(p - p[:, [1, 2, 0]], axis=2)
+    return np.min(angles, axis=0), edges
+
+
+def test_surface_triangles_are_near_equilateral_and_of_the_target_size(phantom_run):
+    """The tetrahedral mesher keeps every surface vertex: a needle or a tiny edge on a surface
+    becomes a sliver tetrahedron that no refinement removes (the marching-cubes surfaces had
+    7-12 % of triangles with an angle under 20 degrees)."""
+    for name, poly in phantom_run["surfaces"].items():
+        smallest, edges = _smallest_angles_deg(poly)
+        needles = float(np.mean(smallest < 20.0))
+        assert needles <= 0.02, f"{name}: {100 * needles:.1f} % of its triangles have an angle under 20 degrees"
+        if name in ("scalp", "skull", "csf"):
+            median = float(np.median(edges))
+            assert 1.5 <= median <= 2.5, f"{name}: median edge {median:.2f} mm, not about the 2 mm target"
+
+
 def test_smoothing_keeps_the_volume_within_2_percent(phantom_run):
     """Laplacian smoothing shrinks a brain by several percent; windowed sinc must not."""
     changes = {name: poly.GetFieldData().GetArray("SmoothingVolumeChange").GetValue(0)

@@ -18,8 +18,11 @@ so their surfaces are made clean by construction, not by repair:
    the whole set (self-intersections, crossings, vertex-to-surface gaps) puts back to their
    raw position the vertices around every problem, until none is left
    (:func:`settle_to_exact`: it ends, at worst on the raw surfaces, which pass);
-4. quadric decimation that keeps vertices in place runs the same way: faces near a problem
-   are not decimated in the next round (:func:`decimate_to_exact`).
+4. isotropic remeshing (MeshLib: split, collapse, flip; then tangential relaxation back onto
+   the surface) makes near-equilateral triangles of about the target edge, which TetGen
+   needs (it keeps every surface vertex and cannot refine around a short edge or a small
+   angle); where a sheet is thin, and near every problem the exact check finds, faces are
+   remeshed at half the edge, then kept as they came (:func:`remesh_to_exact`).
 
 :mod:`BrainMeshLib.surface_checks` verifies the result with the same exact checks.
 
@@ -31,8 +34,8 @@ Taubin G, Zhang T, Golub G. Optimal surface smoothing as filter design. ECCV 199
 doi:10.1007/BFb0015544
 Schroeder W, Maynard R, Geveci B. Flexible isosurfaces: simplifying and displaying scalar
 topology using the contour tree (flying edges). IEEE LDAV 2015. doi:10.1109/LDAV.2015.7348069
-Garland M, Heckbert PS. Surface simplification using quadric error metrics. SIGGRAPH 1997.
-doi:10.1145/258734.258849
+Botsch M, Kobbelt L. A remeshing approach to multiresolution modeling. Eurographics SGP 2004.
+doi:10.1145/1057432.1057457
 Doi A, Koide A. An efficient method of triangulating equi-valued surfaces by using
 tetrahedral cells. IEICE Trans Inf Syst 1991;E74-D(1):214-224.
 """
@@ -296,20 +299,6 @@ def smooth_surface(poly: vtk.vtkPolyData, iterations: int = 15, pass_band: float
     return out
 
 
-def decimate_surface(poly: vtk.vtkPolyData, target_edge_mm: float) -> vtk.vtkPolyData:
-    """Quadric decimation to about the triangle count of equilateral triangles of that edge."""
-    n = poly.GetNumberOfPolys()
-    target = max(int(surface_area_mm2(poly) / (math.sqrt(3) / 4 * target_edge_mm ** 2)), 200)
-    if target >= n:
-        return poly
-    f = vtk.vtkQuadricDecimation()
-    f.SetInputData(poly)
-    f.SetTargetReduction(1.0 - target / n)
-    f.VolumePreservationOn()
-    f.Update()
-    return clean_triangles(f.GetOutput())
-
-
 def clean_triangles(poly: vtk.vtkPolyData) -> vtk.vtkPolyData:
     """Merge coincident points, drop degenerate cells, keep triangles only."""
     c = vtk.vtkCleanPolyData()
@@ -447,82 +436,6 @@ def near_distances(points: np.ndarray, surface: vtk.vtkPolyData, within_mm: floa
     return idx[near], d[near], g[near]
 
 
-def keep_inside(child: vtk.vtkPolyData, parent: vtk.vtkPolyData, gap_mm: float,
-                iterations: int = 4) -> Tuple[vtk.vtkPolyData, int]:
-    """Push the child's vertices that are not at least gap_mm inside *parent* inward.
-
-    Each offending vertex moves along the parent's distance gradient to ``gap_mm`` (plus 10 %)
-    inside; its neighbours follow by half that step so the surface does not fold.
-    Returns (surface, number of vertices moved).
-    """
-    return _push(child, parent, gap_mm, iterations, inside=True)
-
-
-def keep_apart(a: vtk.vtkPolyData, b: vtk.vtkPolyData, gap_mm: float,
-               iterations: int = 4) -> Tuple[vtk.vtkPolyData, int]:
-    """Push the vertices of *a* that are less than gap_mm outside sibling *b* away from it."""
-    return _push(a, b, gap_mm, iterations, inside=False)
-
-
-def _push(poly, other, gap_mm, iterations, inside):
-    pts, tris = polydata_arrays(poly)
-    if len(tris) == 0 or other.GetNumberOfPolys() == 0:
-        return poly, 0
-    pts = pts.copy()
-    goal = 1.5 * gap_mm
-    moved_total = 0
-    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
-    edges = np.concatenate([edges, edges[:, ::-1]])
-    # small surfaces (ventricles) are tested whole, so a part that pokes far out is caught too
-    reach = 10.0 if len(pts) <= 20000 else 1.0 + 2 * gap_mm
-    for _ in range(iterations):
-        idx, d, g = near_distances(pts, other, reach)
-        bad = d > -1.25 * gap_mm if inside else d < 1.25 * gap_mm
-        idx, d, g = idx[bad], d[bad], g[bad]
-        if len(idx) == 0:
-            break
-        disp = np.zeros_like(pts)
-        if inside:
-            disp[idx] = -(d + goal)[:, None] * g     # against the parent's outward gradient
-        else:
-            disp[idx] = (goal - d)[:, None] * g      # along the sibling's gradient: away
-        # the one-ring follows by half the mean step, so the surface bends instead of folding
-        is_bad = np.zeros(len(pts), dtype=bool)
-        is_bad[idx] = True
-        e = edges[is_bad[edges[:, 0]] & ~is_bad[edges[:, 1]]]
-        ring_sum = np.zeros_like(pts)
-        np.add.at(ring_sum, e[:, 1], disp[e[:, 0]])
-        ring_n = np.bincount(e[:, 1], minlength=len(pts))
-        ring = ring_n > 0
-        disp[ring] = 0.5 * ring_sum[ring] / ring_n[ring][:, None]
-        pts += disp
-        moved_total += len(idx)
-    # the other surface's vertices that poke into this one (sharp tips between our vertices):
-    # move our vertices around each tip away from it
-    from scipy.spatial import cKDTree
-    opts, _ = polydata_arrays(other)
-    edge = np.linalg.norm(pts[edges[:, 0]] - pts[edges[:, 1]], axis=1).max()
-    for _ in range(iterations):
-        idx, d, g = near_distances(opts, polydata_from_arrays(pts, tris), 1.0 + 2 * gap_mm)
-        # d: signed distance of the other's vertices to us (positive outside us)
-        bad = d < 1.25 * gap_mm if inside else d < 1.25 * gap_mm
-        idx, d, g = idx[bad], d[bad], g[bad]
-        if len(idx) == 0:
-            break
-        tree = cKDTree(pts)
-        disp = np.zeros_like(pts)
-        hits = np.zeros(len(pts))
-        for q, dq, gq in zip(opts[idx], d, g):
-            near = tree.query_ball_point(q, edge)
-            disp[near] -= (goal - dq) * gq          # against our own outward gradient at the tip
-            hits[near] += 1
-        moved = hits > 0
-        pts[moved] += disp[moved] / hits[moved][:, None]
-        moved_total += int(moved.sum())
-    out = polydata_from_arrays(pts, tris)
-    return out, moved_total
-
-
 def _surface_from_field(field, spacing_zyx, offset, image, target_edge_mm, smoothing_iterations):
     raw = _contour(field, spacing_zyx, offset, image, contour_spacing_mm=target_edge_mm)
     if raw.GetNumberOfPoints() == 0:
@@ -594,53 +507,6 @@ def _cell_regions(poly: vtk.vtkPolyData, tris: np.ndarray) -> np.ndarray:
     region = nps.vtk_to_numpy(arr).astype(np.int64)
     return region if len(region) == len(tris) else region[tris[:, 0]]
 
-
-def _pull_off(poly, other, cells, gap_mm, inside):
-    """Move the vertices of the given triangles (that cross *other*) to the right side of it.
-
-    An edge of *other* can pierce a thin part between our vertices without any vertex being
-    on the wrong side; the crossing triangles move as a whole, 1.5 gaps past the surface.
-    """
-    pts, tris = polydata_arrays(poly)
-    pts = pts.copy()
-    idx = np.unique(tris[cells].ravel())
-    d, g = _signed_distance_to(pts[idx], other)
-    goal = 1.5 * gap_mm
-    if inside:
-        step = np.maximum(d + goal, goal)
-        pts[idx] -= step[:, None] * g
-    else:
-        step = np.maximum(goal - d, goal)
-        pts[idx] += step[:, None] * g
-    return polydata_from_arrays(pts, tris)
-
-
-def untangle(poly: vtk.vtkPolyData, rounds: int = 6, iterations: int = 10) -> vtk.vtkPolyData:
-    """Relax the neighbourhoods of self-intersecting triangles (local Laplacian smoothing).
-
-    Folds left by smoothing in thin places are a few triangles wide; smoothing their vertices
-    and three rings around them unfolds them without moving the rest of the surface.
-    """
-    from .surface_checks import self_intersecting_pairs
-    pts, tris = polydata_arrays(poly)
-    pts = pts.copy()
-    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
-    edges = np.concatenate([edges, edges[:, ::-1]])
-    deg = np.bincount(edges[:, 0], minlength=len(pts)).astype(float)
-    for _ in range(rounds):
-        i, j = self_intersecting_pairs(polydata_from_arrays(pts, tris))
-        if len(i) == 0:
-            break
-        active = np.zeros(len(pts), dtype=bool)
-        active[tris[np.concatenate([i, j])].ravel()] = True
-        for _ in range(3):                       # grow by three rings
-            active[edges[active[edges[:, 0]], 1]] = True
-        for _ in range(iterations):
-            mean = np.zeros_like(pts)
-            np.add.at(mean, edges[:, 0], pts[edges[:, 1]])
-            mean /= np.maximum(deg, 1)[:, None]
-            pts[active] += 0.5 * (mean[active] - pts[active])
-    return polydata_from_arrays(pts, tris)
 
 def marching_tetrahedra(field: np.ndarray, min_abs: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
     """Zero level of a sampled field as the exact zero set of its piecewise-linear interpolant.
@@ -895,72 +761,220 @@ def settle_to_exact(raw: Dict[str, vtk.vtkPolyData], smooth: Dict[str, vtk.vtkPo
     return current, reverted
 
 
-def _decimate(points: np.ndarray, tris: np.ndarray, region: np.ndarray, max_error_mm: float,
-              max_edge_mm: float) -> Tuple[np.ndarray, np.ndarray]:
-    """MeshLib quadric decimation of the faces in *region* only, vertices kept in place.
-
-    Collapses go into one of the edge's vertices (no new positions), the vertices on the
-    border of the region stay, and the estimated deviation stays under *max_error_mm*, so the
-    faces outside the region and the vertices kept are those of the input.
-    """
+def _meshlib_remesh(points: np.ndarray, tris: np.ndarray, region: np.ndarray,
+                    target_edge_mm: float) -> Tuple[np.ndarray, np.ndarray]:
+    """MeshLib isotropic remeshing (split, collapse, flip) of the faces in *region* only."""
     import meshlib.mrmeshnumpy as mn
     import meshlib.mrmeshpy as mr
     mesh = mn.meshFromFacesVerts(np.ascontiguousarray(tris, dtype=np.int32),
                                  np.ascontiguousarray(points, dtype=np.float32))
-    s = mr.DecimateSettings()
-    s.strategy = mr.DecimateStrategy.MinimizeError
-    s.maxError = float(max_error_mm)
-    s.maxEdgeLen = float(max_edge_mm)
-    s.maxTriangleAspectRatio = 8.0
-    s.maxAngleChange = 0.3            # edge flips toward Delaunay triangles (radians of fold)
-    s.optimizeVertexPos = False
-    s.touchBdVerts = False
+    s = mr.RemeshSettings()
+    s.targetEdgeLen = float(target_edge_mm)
+    s.projectOnOriginalMesh = True
+    s.maxAngleChangeAfterFlip = 0.3       # radians of fold an edge flip may cause
+    s.frozenBoundary = False              # (True hangs with a region in meshlib 3.1)
+    s.maxBdShift = 0.05 * float(target_edge_mm)
+    s.finalRelaxIters = 0
     s.packMesh = True
     if not region.all():
         s.region = mn.faceBitSetFromBools(np.ascontiguousarray(region, dtype=bool))
-    mr.decimateMesh(mesh, s)
+    mr.remesh(mesh, s)
     return (mn.getNumpyVerts(mesh).astype(np.float64),
             mn.getNumpyFaces(mesh.topology).astype(np.int64))
 
 
-def decimate_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[str, str]],
-                      gap_mm: float, target_edge_mm: float, max_error_mm: float,
-                      max_rounds: int = 8, progress: Optional[Progress] = None):
-    """Decimate clean surfaces and keep them clean: where a check fails, do not decimate there.
+def _kept_vertices(points: np.ndarray, tris: np.ndarray, kept_faces: np.ndarray,
+                   out_points: np.ndarray) -> np.ndarray:
+    """Index of the input vertex (of a kept face) each output vertex sits on, or -1."""
+    index = {tuple(v): int(i) for i, v in zip(np.unique(tris[kept_faces].ravel()),
+             np.asarray(points[np.unique(tris[kept_faces].ravel())], dtype=np.float32).tolist())}
+    return np.fromiter((index.get(tuple(v), -1) for v in out_points.astype(np.float32).tolist()),
+                       dtype=np.int64, count=len(out_points))
 
-    Each round decimates every surface outside its locked faces (:func:`_decimate`: vertices
-    stay on the clean input), then checks the set exactly (self-intersections, crossings,
-    gaps) and locks the input faces within one long edge of each problem. A changed triangle
-    always has a vertex inside the decimated region, so every problem locks new faces; the
-    surfaces that still fail after *max_rounds* are given back undecimated (clean input).
+
+def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge_mm: float,
+            relax_iterations: int = 5) -> Tuple[np.ndarray, np.ndarray]:
+    """Isotropic remeshing of a surface, face by face at the level asked, then relaxation.
+
+    *level* per input face: 0 remesh to *target_edge_mm*, 1 to half of it (where a coarse
+    triangle would cut a thin part or come near another surface), 2 keep as it is. MeshLib
+    splits edges longer than the target (new vertices projected onto the input), collapses
+    shorter ones and flips edges toward Delaunay triangles; then the free vertices move toward
+    their neighbours' centroid in the tangent plane and back onto the input surface along
+    their normal (Botsch and Kobbelt's isotropic remeshing): near-equilateral triangles
+    without moving the surface. Faces of level 2 and their vertices are those of the input.
+    """
+    pts, out_tris = _meshlib_remesh(points, tris, level == 0, target_edge_mm)
+    if (level == 1).any():
+        src = _kept_vertices(points, tris, level > 0, pts)
+        fine = {tuple(f) for f in np.sort(tris[level == 1], axis=1).tolist()}
+        mapped = src[out_tris]
+        cand = (mapped >= 0).all(axis=1)
+        region = np.zeros(len(out_tris), dtype=bool)
+        region[cand] = [tuple(f) in fine for f in np.sort(mapped[cand], axis=1).tolist()]
+        if region.any():
+            pts, out_tris = _meshlib_remesh(pts, out_tris, region, 0.5 * target_edge_mm)
+    fixed = np.zeros(len(pts), dtype=bool)
+    if (level == 2).any():
+        fixed = _kept_vertices(points, tris, level == 2, pts) >= 0
+    if relax_iterations:
+        source = polydata_from_arrays(points, tris)
+        pts = _relax_on_surface(pts, out_tris, fixed, source, relax_iterations)
+    # vertices on a curved surface put chords inside it: move the free ones out along their
+    # normals by the mean sag, so that the remeshed surface encloses the input volume
+    v_in = signed_volume_mm3(polydata_from_arrays(points, tris))
+    for _ in range(2):
+        a, b, c = pts[out_tris[:, 0]], pts[out_tris[:, 1]], pts[out_tris[:, 2]]
+        fn = np.cross(b - a, c - a)
+        free_face = ~fixed[out_tris].all(axis=1)
+        area = 0.5 * float(np.linalg.norm(fn[free_face], axis=1).sum())
+        v_out = float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+        if area <= 0:
+            break
+        normals = np.zeros_like(pts)
+        for k in range(3):
+            np.add.at(normals, out_tris[:, k], fn)
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        shift = np.clip((v_in - v_out) / area, -0.25 * target_edge_mm, 0.25 * target_edge_mm)
+        pts[~fixed] += shift * normals[~fixed]
+    return pts, out_tris
+
+
+def _relax_on_surface(pts: np.ndarray, tris: np.ndarray, fixed: np.ndarray,
+                      source: vtk.vtkPolyData, iterations: int, step: float = 0.5) -> np.ndarray:
+    """Tangential relaxation of the free vertices, each step projected back onto *source*."""
+    pts = pts.copy()
+    n = len(pts)
+    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    edges = np.concatenate([edges, edges[:, ::-1]])
+    deg = np.maximum(np.bincount(edges[:, 0], minlength=n), 1).astype(float)
+    free = ~fixed
+    spts, stris = polydata_arrays(source)
+    reference = _meshlib_mesh(spts, stris)
+
+    def scatter(index, values):
+        return np.stack([np.bincount(index, weights=values[:, k], minlength=n) for k in range(3)], axis=1)
+
+    for it in range(iterations):
+        a, b, c = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
+        normals = scatter(tris.ravel(), np.repeat(np.cross(b - a, c - a), 3, axis=0))
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        d = scatter(edges[:, 0], pts[edges[:, 1]]) / deg[:, None] - pts
+        d -= np.einsum("ij,ij->i", d, normals)[:, None] * normals
+        pts[free] += step * d[free]
+        # back onto the input surface along the normal (exact signed distance)
+        dist = _signed_distances(reference, pts, tris)
+        pts[free] -= dist[free, None] * normals[free]
+    return pts
+
+
+def _signed_distances(reference, points: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Signed distance (mm, negative inside) of each point to a MeshLib mesh *reference*.
+
+    The points are given with a triangulation (any: that of the reference, or of the surface
+    they belong to) because MeshLib's parallel projection takes a mesh; the reference keeps
+    its bounding-box tree between calls.
+    """
+    import meshlib.mrmeshnumpy as mn
+    import meshlib.mrmeshpy as mr
+    probe = mn.meshFromFacesVerts(np.ascontiguousarray(tris, dtype=np.int32),
+                                  np.ascontiguousarray(points, dtype=np.float32))
+    return np.asarray(mr.projectAllMeshVertices(reference, probe).vec, dtype=np.float64)[:len(points)]
+
+
+def _meshlib_mesh(points: np.ndarray, tris: np.ndarray):
+    import meshlib.mrmeshnumpy as mn
+    return mn.meshFromFacesVerts(np.ascontiguousarray(tris, dtype=np.int32),
+                                 np.ascontiguousarray(points, dtype=np.float32))
+
+
+def _vertex_normals_of(pts: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals of a triangle surface."""
+    n = len(pts)
+    a, b, c = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
+    fn = np.cross(b - a, c - a)
+    normals = np.stack([np.bincount(tris.ravel(), weights=np.repeat(fn[:, k], 3), minlength=n)
+                        for k in range(3)], axis=1)
+    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+
+
+def _thin_faces(poly: vtk.vtkPolyData, target_edge_mm: float) -> np.ndarray:
+    """Faces where the surface is thinner, or folds closer to itself, than about a target edge.
+
+    A vertex is thin when the point 0.75 target edge along its inward normal is outside the
+    surface (a thin sheet: a gyral blade of white matter) or the point as far along the
+    outward normal is inside it (a narrow fold: a sulcus); coarse triangles there would cut
+    through the other side. These faces start at half the edge length.
+    """
+    pts, tris = polydata_arrays(poly)
+    if len(tris) == 0:
+        return np.zeros(0, dtype=bool)
+    normals = _vertex_normals_of(pts, tris)
+    reference = _meshlib_mesh(pts, tris)
+    thin = np.zeros(len(pts), dtype=bool)
+    h = 0.75 * float(target_edge_mm)
+    for sign in (-1.0, 1.0):
+        d = _signed_distances(reference, pts + sign * h * normals, tris)
+        thin |= (d > 0) if sign < 0 else (d < 0)
+    return thin[tris].any(axis=1)
+
+
+def _pair_problems(pa: vtk.vtkPolyData, pb: vtk.vtkPolyData, gap_mm: float) -> List[np.ndarray]:
+    """Points where two surfaces cross or come closer than *gap_mm* (empty: the pair is clean)."""
+    from .surface_checks import intersecting_pairs
+    where = []
+    i, j = intersecting_pairs(pa, pb)
+    if len(i):
+        xa, ta = polydata_arrays(pa)
+        xb, tb = polydata_arrays(pb)
+        where.append(np.concatenate([xa[ta[i]].reshape(-1, 3), xb[tb[j]].reshape(-1, 3)]))
+    for x, y in ((pa, pb), (pb, pa)):
+        px, _ = polydata_arrays(x)
+        idx, _, _ = near_distances(px, y, gap_mm * (1 + 1e-6))
+        if len(idx):
+            where.append(px[idx])
+    return where
+
+
+def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[str, str]],
+                    gap_mm: float, target_edge_mm: float, max_rounds: int = 8,
+                    progress: Optional[Progress] = None):
+    """Remesh clean surfaces into near-equilateral triangles and keep them clean.
+
+    Each round remeshes every surface (:func:`_remesh`), then checks the set exactly
+    (self-intersections, crossings, vertex-to-surface gaps); the input faces within a target
+    edge of each problem go one level finer for the next round: remeshed at half the edge
+    length, then kept as they came. A changed triangle always has a vertex in a remeshed
+    face, so every problem changes some level; after *max_rounds*, the surfaces still
+    failing are given back as they came (clean input), and with them every surface that
+    then fails against one of them (the inputs are clean together).
 
     Returns
     -------
-    (surfaces, locked): name -> surface, and name -> fraction of its faces left undecimated.
+    (surfaces, kept): name -> surface, and name -> fraction of its input faces kept as they
+    came.
     """
     from scipy.spatial import cKDTree
-    from .surface_checks import intersecting_pairs, self_intersecting_pairs
+    from .surface_checks import self_intersecting_pairs
     progress = progress or silent()
     arrays = {n: polydata_arrays(p) for n, p in surfaces.items()}
     centroids = {n: cKDTree(p[t].mean(axis=1)) for n, (p, t) in arrays.items()}
-    locked = {n: np.zeros(len(t), dtype=bool) for n, (_, t) in arrays.items()}
-    reach = 2.0 * target_edge_mm + gap_mm
+    level = {n: _thin_faces(surfaces[n], target_edge_mm).astype(np.int8) for n in arrays}
     current: Dict[str, vtk.vtkPolyData] = {}
     dirty = set(arrays)
     done = set()
-    for rnd in range(max_rounds + 1):
+    for rnd in range(max_rounds):
         for n in dirty:
             p, t = arrays[n]
-            if rnd == max_rounds:
-                locked[n][:] = True
-            if locked[n].all():
+            if (level[n] == 2).all():
                 current[n] = surfaces[n]
             else:
-                current[n] = polydata_from_arrays(*_decimate(p, t, ~locked[n], max_error_mm,
-                                                             2.0 * target_edge_mm))
+                q, f = _remesh(p, t, level[n], target_edge_mm)
+                # float32-exact: the geometry checked is the one written
+                current[n] = polydata_from_arrays(q.astype(np.float32).astype(np.float64), f)
         problems: Dict[str, List[np.ndarray]] = {n: [] for n in arrays}
         for n in dirty:
-            if locked[n].all():
+            if (level[n] == 2).all():
                 continue
             i, j = self_intersecting_pairs(current[n])
             if len(i):
@@ -969,46 +983,45 @@ def decimate_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tupl
         for a, b in pairs:
             if (a, b) in done and a not in dirty and b not in dirty:
                 continue
-            found = False
-            i, j = intersecting_pairs(current[a], current[b])
-            if len(i):
-                found = True
-                pa, ta = polydata_arrays(current[a])
-                pb, tb = polydata_arrays(current[b])
-                where = np.concatenate([pa[ta[i]].reshape(-1, 3), pb[tb[j]].reshape(-1, 3)])
-                problems[a].append(where)
-                problems[b].append(where)
-            for x, y in ((a, b), (b, a)):
-                px, _ = polydata_arrays(current[x])
-                idx, _, _ = near_distances(px, current[y], gap_mm * (1 + 1e-6))
-                if len(idx):
-                    found = True
-                    problems[x].append(px[idx])
-                    problems[y].append(px[idx])
-            if not found:
+            where = _pair_problems(current[a], current[b], gap_mm)
+            problems[a].extend(where)
+            problems[b].extend(where)
+            if not where:
                 done.add((a, b))
         dirty = set()
         for n, where in problems.items():
-            if not where or locked[n].all():
+            if not where or (level[n] == 2).all():
                 continue
+            reach = (target_edge_mm + gap_mm) * (1.0 + 0.5 * rnd)    # wider when it persists
             near = centroids[n].query_ball_point(np.concatenate(where), reach)
             hit = np.unique(np.concatenate([np.asarray(v, dtype=np.int64) for v in near]))
-            if len(hit) and not locked[n][hit].all():
-                locked[n][hit] = True
-            else:                  # nothing left to lock near the problem: give it back whole
-                locked[n][:] = True
+            if len(hit) and not (level[n][hit] == 2).all():
+                level[n][hit] = np.minimum(level[n][hit] + 1, 2)   # finer, then as it came
+            else:                  # nothing left to change near the problem: give it back whole
+                level[n][:] = 2
             dirty.add(n)
         if not dirty:
             break
         done = {pr for pr in done if not (set(pr) & dirty)}
-        progress(min(rnd / max_rounds, 0.99), "decimation kept off: " + ", ".join(
-            f"{n} {100 * locked[n].mean():.1f} % of faces" for n in sorted(dirty)))
-    return current, {n: float(locked[n].mean()) for n in arrays}
+        progress(min((rnd + 1) / max_rounds, 0.99), "remeshed finer / kept: " + ", ".join(
+            f"{n} {100 * (level[n] == 1).mean():.1f} / {100 * (level[n] == 2).mean():.1f} % of faces"
+            for n in sorted(dirty)))
+    back = set(dirty)            # out of rounds: back to the clean input
+    while back:
+        for n in back:
+            current[n] = surfaces[n]
+            level[n][:] = 2
+        more = set()
+        for a, b in pairs:
+            if (a in back) != (b in back) and _pair_problems(current[a], current[b], gap_mm):
+                more.add(b if a in back else a)
+        back = more - {n for n in arrays if (level[n] == 2).all()}
+    return current, {n: float((level[n] == 2).mean()) for n in arrays}
 
 
 def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm: float = 2.0,
                      smoothing_mm: Optional[float] = None, smoothing_iterations: int = 15,
-                     smoothing_margin_mm: float = 0.3, decimation_error_mm: float = 0.5,
+                     smoothing_margin_mm: float = 0.3,
                      include_vessels: bool = False,
                      progress: Optional[Progress] = None) -> Dict[str, vtk.vtkPolyData]:
     """Closed, nested, non-touching surfaces of the compartments of a label map.
@@ -1017,14 +1030,14 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     ----------
     labels : label map (values of DESIGN.md), any grid and orientation.
     gap_mm : minimum distance kept between nested surfaces and between siblings (mm).
-    target_edge_mm : spacing of the contouring grid (mm), about the triangle edge length;
-        the label grid when it is not coarser.
+    target_edge_mm : edge length of the output triangles (mm; half of it where the surface
+        is thin or near a problem), and the spacing of the contouring grid (the label grid
+        when it is not coarser).
     smoothing_mm : Gaussian scale of the implicit fields (mm); default 0.4 voxel (largest
         spacing); the windowed sinc removes the rest of the staircase.
     smoothing_iterations : windowed-sinc iterations.
     smoothing_margin_mm : field gap beyond *gap_mm* kept for the smoothing to move vertices in
         (mm): the larger, the fewer vertices go back to their raw position.
-    decimation_error_mm : largest deviation the decimation may cause (mm).
     include_vessels : also return stand-alone "arteries" / "veins" surfaces when labelled.
     progress : progress reporter.
 
@@ -1034,7 +1047,8 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     names from :mod:`BrainMeshLib.labels`, ordered from the outside in. Each surface encloses
     its own label and every label nested in it (see :data:`SURFACE_TREE`). Field data
     ``SmoothingVolumeChange`` records the relative volume change of the smoothing and
-    ``RawVertices`` the number of vertices kept at their unsmoothed position.
+    ``RawVertices`` the number of vertices kept at their unsmoothed position, and
+    ``UnremeshedFraction`` the share of faces left as contoured (not remeshed).
     """
     from .surface_checks import structural_pairs
     progress = progress or silent()
@@ -1118,15 +1132,14 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     pairs = [(a, b) for a, b, _ in structural_pairs(present_tree)]
     settled, reverted = settle_to_exact(raw_surfaces, smooth, pairs, gap_mm,
                                         progress=progress.sub("exact checks", 0.8, 0.97))
-    settled, undecimated = decimate_to_exact(settled, pairs, gap_mm, target_edge_mm,
-                                             decimation_error_mm,
-                                             progress=progress.sub("decimation", 0.97, 0.99))
+    settled, unremeshed = remesh_to_exact(settled, pairs, gap_mm, target_edge_mm,
+                                          progress=progress.sub("remeshing", 0.97, 0.99))
     out: Dict[str, vtk.vtkPolyData] = {}
     for name in raw_surfaces:
         poly = with_normals(settled[name])
         _tag(poly, "SmoothingVolumeChange", changes[name])
         _tag(poly, "RawVertices", reverted[name])
-        _tag(poly, "UndecimatedFraction", undecimated[name])
+        _tag(poly, "UnremeshedFraction", unremeshed[name])
         out[name] = poly
     if include_vessels:
         for value, name in ((L.ARTERIES, "arteries"), (L.VEINS, "veins")):
