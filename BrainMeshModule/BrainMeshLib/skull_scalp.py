@@ -167,7 +167,7 @@ def outer_table_along_normals(t1: np.ndarray, cavity: np.ndarray, head: np.ndarr
                               window_mm: float = 3.0, noise_sd: float = 0.0,
                               noise_k: float = 1.0, plateau_mm: float = 3.0,
                               min_skull_mm: float = 2.0, dark_below: float = np.inf,
-                              max_skull_mm: float = 12.0, step_mm: float = 0.25,
+                              reach_mm: float = 20.0, step_mm: float = 0.25,
                               smooth_mm: float = 2.0) -> np.ndarray:
     """Outer skull surface from T1 profiles along the outward normals of the cranial cavity.
 
@@ -176,7 +176,7 @@ def outer_table_along_normals(t1: np.ndarray, cavity: np.ndarray, head: np.ndarr
     of the scalp, the brightest tissue of the head (Seg3D head, 8-bit: bone 40-110, diploe
     170-290, fat 340-470). The scalp fat is where the profile last rises from bone-dark (below
     *dark_below* within *window_mm*) to above *fat_fraction* of the fat level (95th
-    percentile of the head's outer 10 mm) within *max_skull_mm*; a diploe as bright as fat is
+    percentile of the head's outer 10 mm) within *reach_mm*; a diploe as bright as fat is
     followed by the dark outer table and so is not taken for it. The outer table is the
     outermost sample of that window within *noise_k* noise deviations of its darkest one:
     the darkest point of a thin table, and where the dark bottom spans *plateau_mm* or more
@@ -198,7 +198,11 @@ def outer_table_along_normals(t1: np.ndarray, cavity: np.ndarray, head: np.ndarr
     noise_sd, noise_k : image noise deviation (:func:`BrainMeshLib.bias.noise_sigma`) and the
         multiple of it that still counts as the dark bottom.
     plateau_mm : a dark bottom this wide is a signal-free table: edge at the half-rise (mm).
-    min_skull_mm, max_skull_mm : plausible skull thickness (mm).
+    min_skull_mm : thinnest skull (mm).
+    reach_mm : farthest the outer table is looked for from *cavity* (mm): more than a
+        skull is thick, since the cavity given may stop short of the inner table (under the
+        superior sagittal sinus of the Seg3D head by 6 mm; 12 mm: intracranial Dice 0.952,
+        20 mm: 0.957); the cavity drawn from the result is what sets the skull's thickness.
     dark_below : bone-dark level (image units): the window before the fat must hold a
         darker sample (not so where temporal muscle lies between bone and fat: *fallback*).
     step_mm : sampling step along the normals (mm).
@@ -209,15 +213,16 @@ def outer_table_along_normals(t1: np.ndarray, cavity: np.ndarray, head: np.ndarr
     boolean (z, y, x) outer skull mask (the cavity included).
     """
     spz = np.array(tuple(spacing_mm)[::-1], float)
-    reach = max_skull_mm + 2.0
-    rim = head & ~erode_mm(head, 10.0, spacing_mm) & ~dilate_mm(cavity, 3.0, spacing_mm)
-    if np.count_nonzero(rim) < 100 or not cavity.any():
+    reach = reach_mm
+    scalp = head & ~fallback & ~cavity
+    if np.count_nonzero(scalp) < 100 or not cavity.any():
         return fallback | cavity
-    fat = float(np.percentile(t1[rim], 95))
+    fat = float(np.percentile(t1[scalp], 95))
     # everything on the cavity's box grown by the reach
     box, _ = _crop(cavity, _margin_vox(reach + 2.0, spacing_mm))
     cav, img, hd = cavity[box], t1[box], head[box]
-    normal = np.gradient(ndi.gaussian_filter(_signed_distance_mm(cav, spacing_mm), 2.0), *spz)
+    # outward normals: down the gradient of the smoothed cavity mask
+    normal = np.gradient(-ndi.gaussian_filter(cav.astype(np.float32), 2.0), *spz)
     edge = cav & ~ndi.binary_erosion(cav)
     pts = np.array(np.nonzero(edge))
     n = np.stack([g[edge] for g in normal])
@@ -253,7 +258,7 @@ def outer_table_along_normals(t1: np.ndarray, cavity: np.ndarray, head: np.ndarr
     half = 0.5 * (low + prof[rows, k_fat])
     rise = (k >= last[:, None]) & (k <= k_fat[:, None]) & (prof >= half[:, None])
     edge = np.where(flat, t[np.argmax(rise, axis=1)] - 0.5 * step_mm, edge)
-    thick = np.clip(edge, min_skull_mm, max_skull_mm)
+    thick = np.clip(edge, min_skull_mm, reach_mm)
     thick[~found] = np.nan
     if not np.any(found):
         return fallback | cavity
@@ -271,9 +276,8 @@ def outer_table_along_normals(t1: np.ndarray, cavity: np.ndarray, head: np.ndarr
     index = np.full(cav.shape, -1, np.int64)
     index[tuple(pts)] = np.arange(pts.shape[1])
     dist, nearest = ndi.distance_transform_edt(index < 0, sampling=tuple(spz), return_indices=True)
-    ray = index[tuple(nearest)]
+    th = thick[index[tuple(nearest)]]
     del nearest
-    th = thick[ray]
     drawn = ~cav & ~np.isnan(th) & (dist <= reach)
     out = fallback.copy()
     sub = out[box]
@@ -309,7 +313,8 @@ def outer_table_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
     and elsewhere runs into the dark galea under the fat; with *along_normals* the surface is
     redrawn by :func:`outer_table_along_normals` from the cavity this growth gives
     (:func:`cavity_from_outer_table`), and the growth is kept where no scalp fat is found
-    (Seg3D head: skull Dice 0.678 -> 0.712, intracranial 0.9535 -> 0.9556).
+    (Seg3D head: skull Dice 0.678 -> 0.713, 0.80 above the skull base; intracranial
+    0.9535 -> 0.957; T1-only 1.5 mm phantom: skull 0.959 -> 0.965).
 
     Parameters
     ----------
