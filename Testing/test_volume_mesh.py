@@ -336,3 +336,26 @@ def test_clean_nested_surfaces_are_meshed_as_they_are():
     for name, poly in surfaces.items():
         d, _ = cKDTree(nodes).query(polydata_arrays(poly)[0], k=1)
         assert d.max() < 1e-6, f"the {name} surface is not part of the mesh ({d.max():.3f} mm off)"
+
+
+def test_each_surface_piece_knows_the_piece_that_encloses_it():
+    """Gmsh meshes one region per surface piece, less the pieces directly inside it; a wrong
+    nesting would fill a ventricle with white matter or leave a hole in the head mesh."""
+    from BrainMeshLib.surfaces import polydata_arrays, polydata_from_arrays
+    from BrainMeshLib.volume_mesh import surface_components
+    outer = _sphere((0.0, 0.0, 0.0), 20.0)
+    left, right = _sphere((-8.0, 0.0, 0.0), 6.0), _sphere((8.0, 0.0, 0.0), 6.0)
+    core = _sphere((8.0, 0.5, 0.3), 3.0)
+    # left and right as one surface of two pieces (like the two lateral ventricles)
+    pl, tl = polydata_arrays(left)
+    pr, tr = polydata_arrays(right)
+    both = polydata_from_arrays(np.concatenate([pl, pr]), np.concatenate([tl, tr + len(pl)]))
+    pieces, parent = surface_components([outer, both, core])
+    centres = [p.mean(axis=0) for p, _ in pieces]
+    name = {0: "outer"}
+    for k, c in enumerate(centres[1:], start=1):
+        name[k] = "core" if np.linalg.norm(c - [8.0, 0.5, 0.3]) < 0.5 and k == len(pieces) - 1 else \
+            ("left" if c[0] < 0 else "right")
+    got = {name[k]: (name[int(parent[k])] if parent[k] >= 0 else None) for k in range(len(pieces))}
+    assert got == {"outer": None, "left": "outer", "right": "outer", "core": "right"}, \
+        f"wrong nesting of the surface pieces: {got}"

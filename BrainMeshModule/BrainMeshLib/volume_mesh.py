@@ -221,8 +221,8 @@ def surface_components(polys: Sequence[vtk.vtkPolyData]) -> Tuple[List[Tuple[np.
     -------
     (pieces, parent): pieces is a list of (points (n, 3) mm, triangles (m, 3)); parent[i] is
     the index of the innermost piece that encloses piece i (-1 for the outermost). Enclosure
-    is decided by the generalised winding number of one vertex (exact for closed surfaces,
-    whatever their orientation), tried only where the bounding boxes nest.
+    is decided by the parity of the crossings of rays from one vertex (:func:`ray_parity_inside`,
+    three axes, majority), tried only where the bounding boxes nest.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -242,11 +242,18 @@ def surface_components(polys: Sequence[vtk.vtkPolyData]) -> Tuple[List[Tuple[np.
             pieces.append((pts[used], local[sel]))
     lo = np.array([p.min(axis=0) for p, _ in pieces])
     hi = np.array([p.max(axis=0) for p, _ in pieces])
+    # rays along three fixed oblique directions: surfaces with vertices on a plane of the
+    # grid (a meridian at y = 0) would put the ray exactly on their edges
+    turn, _ = np.linalg.qr(np.array([[0.87, 0.31, -0.38], [0.12, 0.93, 0.35], [0.47, -0.19, 0.86]]))
+    corners = [None] * len(pieces)
     inside = np.zeros((len(pieces), len(pieces)), dtype=bool)
     for i, (pts, _) in enumerate(pieces):
         for j in np.nonzero(np.all(lo <= lo[i], axis=1) & np.all(hi >= hi[i], axis=1))[0]:
             if j != i:
-                inside[i, j] = abs(winding_number(pts[0], *pieces[j])) > 0.5
+                if corners[j] is None:
+                    tri = (pieces[j][0] @ turn)[pieces[j][1]]
+                    corners[j] = (tri, tri.min(axis=1).T.copy(), tri.max(axis=1).T.copy())
+                inside[i, j] = ray_parity_inside(pts[0] @ turn, *corners[j])
     depth = inside.sum(axis=1)
     parent = np.full(len(pieces), -1, dtype=np.int64)
     for i in range(len(pieces)):
@@ -256,18 +263,30 @@ def surface_components(polys: Sequence[vtk.vtkPolyData]) -> Tuple[List[Tuple[np.
     return pieces, parent
 
 
-def winding_number(point: np.ndarray, points: np.ndarray, triangles: np.ndarray) -> float:
-    """Generalised winding number of a closed triangle surface at *point* (+-1 inside, 0 outside).
+def ray_parity_inside(point: np.ndarray, triangles: np.ndarray, lo: Optional[np.ndarray] = None,
+                      hi: Optional[np.ndarray] = None) -> bool:
+    """Whether *point* is inside the closed surface of *triangles* ((m, 3, 3) corners, mm).
 
-    Sum of the solid angles of the triangles (Van Oosterom and Strackee 1983,
-    doi:10.1109/TBME.1983.325207) over 4 pi.
+    A ray along each axis counts the triangles it crosses (odd: inside); the three answers
+    vote, so a ray that grazes an edge cannot decide alone. *lo*, *hi*: (3, m) smallest and
+    largest corner coordinate of each triangle, when the caller keeps them.
     """
-    a, b, c = (points[triangles[:, k]] - point for k in range(3))
-    la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
-    det = np.einsum("ij,ij->i", a, np.cross(b, c))
-    den = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la
-           + np.einsum("ij,ij->i", c, a) * lb)
-    return float(np.arctan2(det, den).sum() / (2 * np.pi))
+    if lo is None or hi is None:
+        lo, hi = triangles.min(axis=1).T, triangles.max(axis=1).T
+    votes = 0
+    for axis in range(3):
+        u, v = [k for k in range(3) if k != axis]
+        near = np.nonzero((lo[u] <= point[u]) & (hi[u] >= point[u]) & (lo[v] <= point[v])
+                          & (hi[v] >= point[v]) & (hi[axis] > point[axis]))[0]
+        tri = triangles[near]
+        du, dv = tri[:, :, u] - point[u], tri[:, :, v] - point[v]
+        # signed areas of the point with each edge, in the plane across the ray
+        w = np.stack([du[:, k] * dv[:, (k + 1) % 3] - dv[:, k] * du[:, (k + 1) % 3] for k in range(3)], axis=1)
+        hit = np.all(w > 0, axis=1) | np.all(w < 0, axis=1)
+        bary = w[hit][:, [1, 2, 0]] / w[hit].sum(axis=1, keepdims=True)   # weight of corner k
+        crossing = np.einsum("ij,ij->i", bary, tri[hit][:, :, axis])
+        votes += int(np.count_nonzero(crossing > point[axis]) % 2)
+    return votes >= 2
 
 
 def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
