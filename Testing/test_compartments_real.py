@@ -46,12 +46,12 @@ def test_the_intracranial_volume_matches_the_seg3d_brain_mask(seg3d):
 
 
 @pytest.mark.xfail(strict=True, reason="T1 only, patient scan with electrodes: measured skull "
-                   "Dice 0.713 (0.679 before the outer table was redrawn along the cavity's normals). "
-                   "The skull base is what is left: above the lowest 45 mm of the scan the skull "
-                   "scores 0.80, below it 0.54, where Seg3D's mask is patchy (mastoid and sinus air, "
-                   "orbital walls) and 89 of our 163 mL outside Seg3D's skull and 52 of the 101 mL "
-                   "of Seg3D's skull we miss lie; with Seg3D's own outer surface and our cavity the "
-                   "skull would score 0.86")
+                   "Dice 0.713 (0.679 before the outer table was redrawn along the cavity's "
+                   "normals). The skull base is what is left: above the lowest 45 mm of the scan "
+                   "the skull scores 0.80, below it 0.54, where Seg3D's mask is patchy (mastoid "
+                   "and sinus air, orbital walls) and 89 of our 163 mL outside Seg3D's skull and "
+                   "52 of the 101 mL of Seg3D's skull we miss lie; with Seg3D's own outer surface "
+                   "and our cavity the skull would score 0.86")
 def test_the_skull_matches_the_seg3d_skull_mask(seg3d):
     """The skull's conductivity dominates EEG/tDCS models: skull against Seg3D Skull.nrrd,
     Dice >= 0.80, compared in physical space."""

@@ -8,6 +8,12 @@ cavity, dilated by a minimum thickness, with those dark voxels, closed and fille
 is then forced to be a closed shell of at least *min_skull_mm* around the cavity and at
 least *min_scalp_mm* of scalp is kept outside it, so that the surfaces never touch.
 
+With a T1 alone CSF and bone are both dark, so the cavity cannot be drawn first: the outer
+table is (:func:`skull_from_t1`), by a growth of the brain through the dark band, redrawn
+along the cavity's normals at the last rise from bone-dark into the scalp fat (the bright
+diploe between the tables stays in the skull), and the cavity is that surface less a
+skull thickness.
+
 References
 ----------
 Dogdas B, Shattuck DW, Leahy RM. Segmentation of skull and scalp in 3-D human MRI using
@@ -152,14 +158,6 @@ def cavity_from_outer_table(outer: np.ndarray, brain: np.ndarray, head: np.ndarr
     cavity = largest_component((erode_mm(outer, skull_thickness_mm, spacing_mm) | brain) & outer)
     cavity &= erode_mm(head, margin_mm, spacing_mm, open_border=True)
     return largest_component(cavity)
-
-
-def _signed_distance_mm(mask: np.ndarray, spacing_mm) -> np.ndarray:
-    """Signed Euclidean distance (mm) to the edge of *mask*, negative inside (Maurer 2003)."""
-    img = sitk.GetImageFromArray(mask.astype(np.uint8))
-    img.SetSpacing(tuple(float(s) for s in spacing_mm))
-    return sitk.GetArrayFromImage(sitk.SignedMaurerDistanceMap(
-        img, insideIsPositive=False, squaredDistance=False, useImageSpacing=True))
 
 
 def outer_table_along_normals(t1: np.ndarray, cavity: np.ndarray, head: np.ndarray, spacing_mm,
