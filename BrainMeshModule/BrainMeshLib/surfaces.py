@@ -817,6 +817,9 @@ def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge
     fixed = np.zeros(len(pts), dtype=bool)
     if (level == 2).any():
         fixed = _kept_vertices(points, tris, level == 2, pts) >= 0
+    from scipy.spatial import cKDTree
+    _, nearest = cKDTree(points[tris].mean(axis=1)).query(pts, k=1)
+    movable = ~fixed & (level[nearest] == 0)      # the volume shift stays away from tight places
     if relax_iterations:
         source = polydata_from_arrays(points, tris)
         pts = _relax_on_surface(pts, out_tris, fixed, source, relax_iterations)
@@ -826,7 +829,7 @@ def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge
     for _ in range(2):
         a, b, c = pts[out_tris[:, 0]], pts[out_tris[:, 1]], pts[out_tris[:, 2]]
         fn = np.cross(b - a, c - a)
-        free_face = ~fixed[out_tris].all(axis=1)
+        free_face = movable[out_tris].any(axis=1)
         area = 0.5 * float(np.linalg.norm(fn[free_face], axis=1).sum())
         v_out = float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
         if area <= 0:
@@ -835,8 +838,8 @@ def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge
         for k in range(3):
             np.add.at(normals, out_tris[:, k], fn)
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        shift = np.clip((v_in - v_out) / area, -0.25 * target_edge_mm, 0.25 * target_edge_mm)
-        pts[~fixed] += shift * normals[~fixed]
+        shift = np.clip((v_in - v_out) / area, -0.1 * target_edge_mm, 0.1 * target_edge_mm)
+        pts[movable] += shift * normals[movable]
     return pts, out_tris
 
 
@@ -960,6 +963,15 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     arrays = {n: polydata_arrays(p) for n, p in surfaces.items()}
     centroids = {n: cKDTree(p[t].mean(axis=1)) for n, (p, t) in arrays.items()}
     level = {n: _thin_faces(surfaces[n], target_edge_mm).astype(np.int8) for n in arrays}
+    # where two surfaces are pressed together (a field gap apart) a coarse chord would cross
+    # the gap: half the edge there from the start
+    meshes = {n: _meshlib_mesh(*arrays[n]) for n in arrays}
+    for a, b in pairs:
+        for x, y in ((a, b), (b, a)):
+            p, t = arrays[x]
+            d = np.abs(_signed_distances(meshes[y], p, t))
+            close = d < gap_mm + 0.3 * target_edge_mm
+            level[x][close[t].any(axis=1)] = np.maximum(level[x][close[t].any(axis=1)], 1)
     current: Dict[str, vtk.vtkPolyData] = {}
     dirty = set(arrays)
     done = set()
