@@ -117,6 +117,33 @@ def test_overlapping_masks_are_refused_rather_than_resolved_silently():
         merge_disjoint({"grey_matter": a, "white_matter": a.copy()}, ref)
 
 
+# ------------------------------------------------------------------ phantom, T1 only
+
+@pytest.fixture(scope="module")
+def t1_only_phantom(phantom_dir):
+    t1 = sitk.ReadImage(str(phantom_dir / "T1.nii.gz"), sitk.sitkFloat32)
+    truth = sitk.GetArrayFromImage(sitk.ReadImage(str(phantom_dir / "truth" / "labels.nii.gz")))
+    return segment_compartments(t1, None, progress=silent()), truth
+
+
+@pytest.mark.parametrize("name", ["scalp", "skull"])
+def test_scalp_and_skull_from_the_t1_alone_match_the_phantom(t1_only_phantom, name):
+    """Many heads come without a T2: the outer table is then drawn from T1 profiles along the
+    cavity's normals (tuned on the real Seg3D head); on the phantom it must still give
+    Dice >= 0.95, so the rule is not fitted to one subject."""
+    d = _phantom_dices(*t1_only_phantom)[name]
+    assert d >= 0.95, f"{name} from the T1 alone: Dice {d:.3f} < 0.95"
+
+
+def test_the_cranial_cavity_from_the_t1_alone_matches_the_phantom(t1_only_phantom):
+    """The cavity (CSF and brain, labels 3-8) bounds every intracranial model: Dice >= 0.95
+    against the phantom's from the T1 alone."""
+    result, truth = t1_only_phantom
+    lab = sitk.GetArrayViewFromImage(result.labels)
+    d = dice(np.isin(lab, L.INTRACRANIAL), np.isin(truth, L.INTRACRANIAL))
+    assert d >= 0.95, f"cranial cavity from the T1 alone: Dice {d:.3f} < 0.95"
+
+
 # ------------------------------------------------------------------ phantom, noise 9 %, bias 40 %
 
 @pytest.mark.parametrize("name", ["scalp", "skull"])

@@ -31,7 +31,7 @@ from .errors import InputError
 from .imageio import validate_image
 from .progress import Progress, silent
 from .separation import sulcal_seam
-from .skull_scalp import head_mask, outer_skull, outer_table_from_t1
+from .skull_scalp import head_mask, outer_skull, skull_from_t1
 from .tissues import CSF_CLASS, GM_CLASS, WM_CLASS, classify_tissues, refine_grey_white
 
 #: default options of :func:`segment_compartments` (override by keyword)
@@ -356,8 +356,8 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         # T1 only: CSF and bone are both dark; the cavity is the outer table surface (brain
         # grown through the dark band to the bright scalp) less a skull thickness, and never
         # less than the brain
-        outer_t1 = outer_table_from_t1(t1c, head, brain_arr)
-        icv = largest_component((erode_mm(outer_t1, opt["skull_thickness_mm"], sp) | brain_arr) & outer_t1)
+        icv, outer_t1 = skull_from_t1(t1c, head, brain_arr, skull_thickness_mm=opt["skull_thickness_mm"],
+                                      min_skull_mm=opt["min_skull_mm"], min_scalp_mm=opt["min_scalp_mm"])
     if not extracted:
         # room for a skull and a scalp outside the cavity
         # (where the field of view cuts the head, the cavity may reach the cut)
@@ -434,9 +434,7 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     if not extracted:
         if outer_t1 is not None:
             # the skull is the shell between cavity and outer table (marrow included)
-            keep = dilate_mm(icv, opt["min_skull_mm"], sp)
-            outer = ((outer_t1 | keep) & (erode_mm(head_arr, opt["min_scalp_mm"], sp, open_border=True) | keep)
-                     & head_arr)
+            outer = outer_t1
         else:
             outer = sitk.GetArrayFromImage(outer_skull(t1c, head, icv_img, t2=t2c,
                                                        min_skull_mm=opt["min_skull_mm"],
