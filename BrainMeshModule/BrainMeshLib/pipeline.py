@@ -83,8 +83,8 @@ def run_surfaces(labels, out_dir: Path, progress: Optional[Progress] = None) -> 
     notes = []
     try:
         grid = tetrahedralize(surfaces, image, progress=progress.sub("tetrahedra", 0.5, 0.85))
-        notes.extend(mesh_notes(grid))  # what the mesher had to do: repairs, fallbacks
-    except RuntimeError as exc:  # TetGen refused the surfaces: keep them, say so, no tet mesh
+        notes.extend(mesh_notes(grid))  # what the mesher had to do: fallbacks
+    except (RuntimeError, ValueError) as exc:  # mesher refused the surfaces: keep them, say so, no tet mesh
         grid = None
         notes.append(f"tetrahedral mesh not built: {str(exc).strip().splitlines()[0]}")
         progress(0.85, f"warning: {notes[-1]}")
