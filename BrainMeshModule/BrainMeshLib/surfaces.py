@@ -822,7 +822,7 @@ def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge
     movable = ~fixed & (level[nearest] == 0)      # the volume shift stays away from tight places
     if relax_iterations:
         source = polydata_from_arrays(points, tris)
-        pts = _relax_on_surface(pts, out_tris, fixed, source, relax_iterations)
+        pts = _relax_on_surface(pts, out_tris, fixed, source, relax_iterations, target_edge_mm)
     # vertices on a curved surface put chords inside it: move the free ones out along their
     # normals by the mean sag, so that the remeshed surface encloses the input volume
     v_in = signed_volume_mm3(polydata_from_arrays(points, tris))
@@ -844,7 +844,8 @@ def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge
 
 
 def _relax_on_surface(pts: np.ndarray, tris: np.ndarray, fixed: np.ndarray,
-                      source: vtk.vtkPolyData, iterations: int, step: float = 0.5) -> np.ndarray:
+                      source: vtk.vtkPolyData, iterations: int, edge_mm: float,
+                      step: float = 0.5) -> np.ndarray:
     """Tangential relaxation of the free vertices, each step projected back onto *source*."""
     pts = pts.copy()
     n = len(pts)
@@ -866,23 +867,27 @@ def _relax_on_surface(pts: np.ndarray, tris: np.ndarray, fixed: np.ndarray,
         d -= np.einsum("ij,ij->i", d, normals)[:, None] * normals
         pts[free] += step * d[free]
         # back onto the input surface along the normal (exact signed distance)
-        dist = _signed_distances(reference, pts, tris)
+        dist = _signed_distances(reference, pts, tris, limit_mm=0.5 * float(edge_mm))
         pts[free] -= dist[free, None] * normals[free]
     return pts
 
 
-def _signed_distances(reference, points: np.ndarray, tris: np.ndarray) -> np.ndarray:
+def _signed_distances(reference, points: np.ndarray, tris: np.ndarray,
+                      limit_mm: float = float("inf")) -> np.ndarray:
     """Signed distance (mm, negative inside) of each point to a MeshLib mesh *reference*.
 
     The points are given with a triangulation (any: that of the reference, or of the surface
     they belong to) because MeshLib's parallel projection takes a mesh; the reference keeps
-    its bounding-box tree between calls.
+    its bounding-box tree between calls. Distances beyond *limit_mm* are not searched (their
+    value is then about the limit), which makes the search fast.
     """
     import meshlib.mrmeshnumpy as mn
     import meshlib.mrmeshpy as mr
     probe = mn.meshFromFacesVerts(np.ascontiguousarray(tris, dtype=np.int32),
                                   np.ascontiguousarray(points, dtype=np.float32))
-    return np.asarray(mr.projectAllMeshVertices(reference, probe).vec, dtype=np.float64)[:len(points)]
+    limit = float(limit_mm) ** 2 if np.isfinite(limit_mm) else 3.4e38
+    return np.asarray(mr.projectAllMeshVertices(reference, probe, upDistLimitSq=limit).vec,
+                      dtype=np.float64)[:len(points)]
 
 
 def _meshlib_mesh(points: np.ndarray, tris: np.ndarray):
@@ -917,7 +922,7 @@ def _thin_faces(poly: vtk.vtkPolyData, target_edge_mm: float) -> np.ndarray:
     thin = np.zeros(len(pts), dtype=bool)
     h = 0.75 * float(target_edge_mm)
     for sign in (-1.0, 1.0):
-        d = _signed_distances(reference, pts + sign * h * normals, tris)
+        d = _signed_distances(reference, pts + sign * h * normals, tris, limit_mm=2 * h)
         thin |= (d > 0) if sign < 0 else (d < 0)
     return thin[tris].any(axis=1)
 
@@ -969,8 +974,9 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     for a, b in pairs:
         for x, y in ((a, b), (b, a)):
             p, t = arrays[x]
-            d = np.abs(_signed_distances(meshes[y], p, t))
-            close = d < gap_mm + 0.3 * target_edge_mm
+            reach = gap_mm + 0.3 * target_edge_mm
+            d = np.abs(_signed_distances(meshes[y], p, t, limit_mm=2 * reach))
+            close = d < reach
             level[x][close[t].any(axis=1)] = np.maximum(level[x][close[t].any(axis=1)], 1)
     current: Dict[str, vtk.vtkPolyData] = {}
     dirty = set(arrays)
