@@ -797,3 +797,28 @@ def test_the_command_lines_the_buttons_run_are_ones_the_cli_accepts(module, stag
     assert [line[0] for line in lines] == [s for s in (["run"] if stages == ["all"] else
                                                        ["register"] * 3 + stages[1:] if stages[0] == "registration"
                                                        else stages)], f"the commands run in this order: {lines}"
+
+
+#: what Slicer's Python ships, or what an extension provides (VMTK through SlicerVMTK), or
+#: what the core only uses on request (mmgpy: volume_mesh.tetrahedralize(improve=True))
+SHIPPED_WITH_SLICER = {"numpy", "scipy", "SimpleITK", "vtk", "vtkmodules", "vmtk", "mmgpy"}
+
+
+def test_every_package_the_cores_import_is_offered_for_install_in_slicer():
+    """A package the core imports that Slicer neither ships nor installs on first run fails in
+    the middle of a pipeline, after minutes of work; the module must offer every one."""
+    tree = ast.parse((ROOT / "BrainMeshModule" / "BrainMeshModule.py").read_text())
+    offered = next(ast.literal_eval(node.value) for node in ast.walk(tree)
+                   if isinstance(node, ast.Assign) and any(getattr(t, "id", "") == "PIP_PACKAGES" for t in node.targets))
+    stdlib = set(sys.stdlib_module_names)
+    imported = set()
+    for core in CORES:
+        for path in core.glob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.Import):
+                    imported |= {a.name.split(".")[0] for a in node.names}
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    imported.add(node.module.split(".")[0])
+    third_party = imported - stdlib - SLICER_NAMES - SHIPPED_WITH_SLICER - {"BrainMeshLib", "VesselLib"}
+    missing = sorted(third_party - set(offered))
+    assert not missing, f"the cores import {missing} but the Slicer module never offers to install them"
