@@ -807,14 +807,14 @@ SHIPPED_WITH_SLICER = {"numpy", "scipy", "SimpleITK", "vtk", "vtkmodules", "vmtk
 def test_every_package_the_cores_import_is_offered_for_install_in_slicer():
     """A package the core imports that Slicer neither ships nor installs on first run fails in
     the middle of a pipeline, after minutes of work; the module must offer every one."""
-    tree = ast.parse((ROOT / "BrainMeshModule" / "BrainMeshModule.py").read_text())
+    tree = ast.parse((ROOT / "BrainMeshModule" / "BrainMeshModule.py").read_text(encoding="utf-8"))
     offered = next(ast.literal_eval(node.value) for node in ast.walk(tree)
                    if isinstance(node, ast.Assign) and any(getattr(t, "id", "") == "PIP_PACKAGES" for t in node.targets))
     stdlib = set(sys.stdlib_module_names)
     imported = set()
     for core in CORES:
         for path in core.glob("*.py"):
-            for node in ast.walk(ast.parse(path.read_text())):
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
                 if isinstance(node, ast.Import):
                     imported |= {a.name.split(".")[0] for a in node.names}
                 elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
