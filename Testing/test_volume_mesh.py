@@ -18,16 +18,25 @@ from BrainMeshLib.surfaces import tissue_map
 from BrainMeshLib.volume_mesh import grid_arrays, label_volumes_mm3, tet_volumes
 
 
+#: just below the share measured on the phantom truth (99.55 %, session 5)
+FLOOR_BOTH_BOUNDS = 0.994
+
+
 def _rows(run):
     return {(r["mesh"], r["measure"]): r for r in run["quality_rows"]}
 
 
-@pytest.mark.xfail(reason="known shortfall: Gmsh HXT with its optimisation on the isotropic surfaces of the "
-                          "surfaces engineer (session 4 fixtures, 1.5 mm phantom truth): 99.50 % of 1.67 M "
-                          "tetrahedra meet both bounds (radius-edge ok 99.50 %, dihedral ok 99.95 %; segmented "
-                          "phantom 99.67 %); every bad one touches a surface and 98 % of them have an edge under "
-                          "1 mm: the short edges and small angles left on the white-matter surface (0.5 % of its "
-                          "triangles under 10 deg). TetGen -pq2/10 on the same surfaces: 98.25 %",
+@pytest.mark.xfail(reason="known shortfall, set by the surfaces: Gmsh HXT (optimisation threshold 0.2) on the "
+                          "surfaces engineer's session-5 fixtures (1.5 mm phantom truth): 99.55 % of 1.98 M "
+                          "tetrahedra meet both bounds (segmented phantom 99.60 % of 1.86 M). Of the bad ones "
+                          "(mesh_quality.bad_tetrahedra_causes) 12 % sit on a surface triangle whose radius-edge "
+                          "ratio is over 2 (an angle under 14.5 deg: no mesher can help), 85 % have a surface edge "
+                          "as their shortest edge (0.36-0.77 of the local surface edge, mostly across the thin "
+                          "grey-matter layer: 3.6 k of them have all four nodes on surfaces), 3.4 % are the "
+                          "mesher's own (0.016 % of all tetrahedra). Measured and not enough: HXT threshold "
+                          "0.15-0.45, Netgen optimiser, Gmsh Relocate3D after HXT (99.60 %, +30-55 s), MMG3D "
+                          "-optim -nosurf around the bad ones (no gain), smaller interior sizes (MeshSizeMax 1.2: "
+                          "5.5 M tetrahedra, 99.46 %)",
                    strict=True)
 def test_at_least_999_per_mille_of_tetrahedra_meet_radius_edge_2_and_dihedral_10(phantom_run):
     """Slivers and needles make the stiffness matrix ill-conditioned and the solution wrong."""
@@ -41,12 +50,29 @@ def test_at_least_999_per_mille_of_tetrahedra_meet_radius_edge_2_and_dihedral_10
     assert rows[("head_mesh", "volume_mm3")]["fraction_ok"] == 1.0, "inverted or flat tetrahedra"
 
 
-def test_at_least_99_percent_of_tetrahedra_meet_both_bounds(phantom_run):
+def test_at_least_99_4_percent_of_tetrahedra_meet_both_bounds(phantom_run):
     """Floor under the shortfall above: a regression in the surfaces or the mesher shows here.
-    (Measured 99.50 % with Gmsh on the isotropic surfaces; it was 95.5 % with TetGen on the
-    marching-tetrahedra surfaces of 5831e5c, 97.5 % before them.)"""
+    (Measured 99.55 % with Gmsh on the session-5 surfaces, 99.50 % in session 4; it was 95.5 % with
+    TetGen on the marching-tetrahedra surfaces of 5831e5c, 97.5 % before them.)"""
     both = _rows(phantom_run)[("head_mesh", "both_bounds")]
-    assert both["fraction_ok"] >= 0.99, f"only {100 * both['fraction_ok']:.2f} % of tetrahedra meet both bounds"
+    assert both["fraction_ok"] >= FLOOR_BOTH_BOUNDS, \
+        f"only {100 * both['fraction_ok']:.2f} % of tetrahedra meet both bounds"
+
+
+def test_the_mesher_itself_leaves_almost_no_bad_tetrahedron(phantom_run):
+    """The surfaces set most of the bad tetrahedra (a small angle or a short edge of a surface
+    triangle); the ones the mesher could have avoided (interior node placement, slivers) must
+    stay rare, or a mesher setting has gone wrong whatever the surfaces do."""
+    from BrainMeshLib.mesh_quality import bad_tetrahedra_causes
+    nodes, elems, _ = grid_arrays(phantom_run["grid"])
+    causes = bad_tetrahedra_causes(nodes, elems, phantom_run["surfaces"])
+    share = causes["interior"].mean()
+    assert share <= 0.0005, \
+        (f"{100 * share:.3f} % of the tetrahedra are bad for the mesher's own reasons (at most 0.05 %; "
+         f"{int(causes['surface_triangle'].sum())} more on surface triangles with a small angle, "
+         f"{int(causes['surface_edge'].sum())} on short surface edges)")
+    split = causes["surface_triangle"].sum() + causes["surface_edge"].sum() + causes["interior"].sum()
+    assert split == causes["bad"].sum(), "every bad tetrahedron must get exactly one cause"
 
 
 def test_each_label_of_the_mesh_has_its_label_map_volume_within_3_percent(phantom_run, phantom_truth):
@@ -270,6 +296,29 @@ def test_tetgen_writes_nothing_into_the_current_directory(coarse_run, tmp_path, 
         _run_tetgen(points, faces, tetgen_attempts(2.0, 10.0, None)[0][1])
     left = sorted(p.name for p in tmp_path.iterdir())
     assert left == [], f"files written into the working directory by a failed TetGen run: {left}"
+
+
+def test_a_mesher_that_aborts_gives_a_one_line_error_and_prints_nothing(tmp_path, monkeypatch, capfd):
+    """TetGen corrupts its heap on crossing surfaces and the C library aborts it; the user must
+    get one clear error (and the next fallback), not a core dump or a Python crash report."""
+    import vtk
+    from BrainMeshLib.volume_mesh import _plc_arrays, _run_tetgen, tetgen_attempts
+    spheres = []
+    for x in (0.0, 5.0):
+        src = vtk.vtkSphereSource()
+        src.SetCenter(x, 0, 0)
+        src.SetRadius(4.0)
+        src.Update()
+        spheres.append(src.GetOutput())
+    points, faces = _plc_arrays(spheres)
+    monkeypatch.chdir(tmp_path)
+    capfd.readouterr()
+    with pytest.raises(RuntimeError) as err:
+        _run_tetgen(points, faces, tetgen_attempts(2.0, 10.0, None)[0][1])
+    out, errout = capfd.readouterr()
+    assert "TetGen" in str(err.value) and "\n" not in str(err.value), f"unclear error: {err.value!r}"
+    assert out == "" and errout == "", f"the failed mesher run printed: {(out + errout)[:200]!r}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [], "the failed run left files behind"
 
 
 # ------------------------------------------------ surfaces that are not clean are refused, not repaired

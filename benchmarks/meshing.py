@@ -7,6 +7,12 @@ load average before and after is printed). Target (issue 5): at most 40 s on 2 c
 benchmarks/_output/phantom_1mm), or a label map given with --labels.
 
     .venv/bin/python benchmarks/meshing.py [--labels FILE] [--spacing 1.0] [--mesher gmsh|tetgen] [--improve]
+                                           [--surfaces DIR]
+
+--surfaces DIR meshes the surfaces saved there (<name>.vtp, e.g. a surfaces engineer's fixtures)
+instead of extracting them, to time the tet step alone. The bad tetrahedra are split by cause
+(mesh_quality.bad_tetrahedra_causes): on a surface triangle over the radius-edge bound (no
+mesher can help), shortest edge a surface edge, or the mesher's own.
 
 No peer runs side by side: brain2mesh/iso2mesh need MATLAB or Octave, which are not on
 these machines; its published figure is quoted instead.
@@ -38,13 +44,15 @@ def main() -> None:
                     help="TetGen -pY then MMG3D on the tetrahedra off the bounds (volume_mesh.improve_quality)")
     ap.add_argument("--mesher", default="gmsh", choices=("gmsh", "tetgen"),
                     help="volume_mesh.tetrahedralize mesher (default gmsh)")
+    ap.add_argument("--surfaces", default=None,
+                    help="folder of <name>.vtp surfaces to mesh instead of extracting them from the labels")
     args = ap.parse_args()
     import SimpleITK as sitk
-    from BrainMeshLib.mesh_quality import mesh_quality
+    from BrainMeshLib.mesh_quality import bad_tetrahedra_causes, mesh_quality
     from BrainMeshLib.progress import silent
     from BrainMeshLib.surface_checks import check_surfaces
     from BrainMeshLib.surfaces import extract_surfaces
-    from BrainMeshLib.volume_mesh import mesh_notes, tetrahedralize
+    from BrainMeshLib.volume_mesh import grid_arrays, mesh_notes, tetrahedralize
 
     if args.labels is None:
         from BrainMeshLib.phantom import write_phantom
@@ -57,16 +65,23 @@ def main() -> None:
     labels = sitk.ReadImage(str(path), sitk.sitkUInt8)
     load0 = os.getloadavg()[0]
     t0, c0 = time.perf_counter(), _cpu_s()
-    surfaces = extract_surfaces(labels)
+    if args.surfaces:
+        from BrainMeshLib.vtkio import read_mesh
+        surfaces = {p.stem: read_mesh(p) for p in sorted(Path(args.surfaces).glob("*.vtp"))}
+    else:
+        surfaces = extract_surfaces(labels)
     t1, c1 = time.perf_counter(), _cpu_s()
     grid = tetrahedralize(surfaces, labels, improve=args.improve, mesher=args.mesher)
     t2, c2 = time.perf_counter(), _cpu_s()
     checks = check_surfaces(surfaces)
     t3 = time.perf_counter()
     rows = {r["measure"]: r for r in mesh_quality(grid, labels)}
+    nodes, elems, _ = grid_arrays(grid)
+    causes = bad_tetrahedra_causes(nodes, elems, {n: p for n, p in surfaces.items()
+                                                  if n not in ("arteries", "veins")})
     print(json.dumps({
         "benchmark": "meshing",
-        "labels": str(path), "size": list(labels.GetSize()), "spacing_mm": list(labels.GetSpacing()),
+        "labels": str(path), "surfaces_from": args.surfaces or "extracted", "size": list(labels.GetSize()), "spacing_mm": list(labels.GetSpacing()),
         "surfaces_s": round(t1 - t0, 2), "tetrahedra_s": round(t2 - t1, 2),
         "labels_to_tet_mesh_s": round(t2 - t0, 2), "target_s": 40.0,
         "surfaces_cpu_s": round(c1 - c0, 2), "tetrahedra_cpu_s": round(c2 - c1, 2),
@@ -81,6 +96,7 @@ def main() -> None:
         "fraction_radius_edge_ok": rows["radius_edge_ratio"]["fraction_ok"],
         "fraction_dihedral_ok": rows["min_dihedral_deg"]["fraction_ok"],
         "fraction_both_ok": rows["both_bounds"]["fraction_ok"],
+        "bad_tetrahedra_by_cause": {k: int(v.sum()) for k, v in causes.items()},
         "volume_errors": {k[len("volume_error_"):]: round(v["mean"], 4) for k, v in rows.items()
                           if k.startswith("volume_error_")},
         "surface_checks_ok": checks["ok"],

@@ -56,6 +56,82 @@ def min_dihedral_angles_deg(grid: vtk.vtkUnstructuredGrid) -> np.ndarray:
     return nps.vtk_to_numpy(q.GetOutput().GetCellData().GetArray("Quality")).astype(np.float64)
 
 
+def triangle_radius_edge_ratios(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Circumradius / shortest edge of each triangle (dimensionless; 1/(2 sin A) for its
+    smallest angle A, 0.577 for the equilateral triangle)."""
+    a, b, c = (points[triangles[:, k]] for k in range(3))
+    la, lb, lc = (np.linalg.norm(x, axis=1) for x in (b - c, c - a, a - b))
+    area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)        # twice the area
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = (la * lb * lc / (2 * area2)) / np.minimum(np.minimum(la, lb), lc)
+    return np.where(np.isfinite(out), out, np.inf)
+
+
+def bad_tetrahedra_causes(nodes: np.ndarray, elems: np.ndarray, surfaces,
+                          radius_edge: float = RADIUS_EDGE_MAX,
+                          min_dihedral_deg: float = MIN_DIHEDRAL_DEG) -> Dict[str, np.ndarray]:
+    """Why each tetrahedron off the quality bounds is bad: the surface or the mesher.
+
+    A tetrahedron's circumsphere contains the circumcircle of each of its faces and its
+    shortest edge is at most the shortest edge of that face, so a tetrahedron on a surface
+    triangle whose radius-edge ratio exceeds *radius_edge* (smallest angle under 14.5 deg
+    for the bound 2) misses the bound whatever the mesher does: ``surface_triangle``.
+    ``surface_edge``: the others whose shortest edge is an edge of a surface triangle (the
+    surface sets that length; the mesher would need interior nodes as close, which a thin
+    layer between two surfaces has no room for). ``interior``: the rest (node placement,
+    size transition, slivers), the mesher's own share.
+
+    Parameters
+    ----------
+    nodes : (n, 3) node coordinates (mm); elems : (m, 4) tetrahedra.
+    surfaces : name -> vtkPolyData of the surfaces the mesh conforms to (their vertices
+        are mesh nodes).
+    radius_edge, min_dihedral_deg : the bounds (dimensionless, degrees).
+
+    Returns
+    -------
+    dict of boolean masks over the tetrahedra: ``bad``, ``surface_triangle``,
+    ``surface_edge``, ``interior`` (the last three split ``bad``).
+    """
+    from scipy.spatial import cKDTree
+    from .surfaces import polydata_arrays
+    from .volume_mesh import tet_grid
+    rer = radius_edge_ratios(nodes, elems)
+    dih = min_dihedral_angles_deg(tet_grid(nodes, elems, np.zeros(len(elems), np.uint8)))
+    bad = ~((rer <= radius_edge) & (dih >= min_dihedral_deg))
+    n = len(nodes)
+    tree = cKDTree(nodes)
+    forced_faces, edges = [], []
+    for poly in surfaces.values():
+        pts, tris = polydata_arrays(poly)
+        if len(tris) == 0:
+            continue
+        dist, idx = tree.query(pts, k=1)
+        keep = np.all(dist[tris] < 1e-6, axis=1)        # triangles that are mesh faces
+        t = np.sort(idx[tris[keep]], axis=1)
+        forced_faces.append(t[triangle_radius_edge_ratios(pts, tris[keep]) > radius_edge])
+        edges.append(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [0, 2]]]))
+    forced_faces = np.concatenate(forced_faces) if forced_faces else np.zeros((0, 3), np.int64)
+    edges = np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
+    be = np.asarray(elems)[bad]
+    faces = np.sort(np.concatenate([be[:, [1, 2, 3]], be[:, [0, 2, 3]], be[:, [0, 1, 3]], be[:, [0, 1, 2]]]), axis=1)
+    fkey = (faces[:, 0] * n + faces[:, 1]) * n + faces[:, 2]
+    forced_key = (forced_faces[:, 0] * n + forced_faces[:, 1]) * n + forced_faces[:, 2]
+    on_forced = np.isin(fkey, forced_key).reshape(4, -1).any(axis=0)
+    pairs = np.array([(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)])
+    ends = np.sort(be[:, pairs], axis=2)                                   # (m, 6, 2)
+    length = np.linalg.norm(nodes[ends[:, :, 0]] - nodes[ends[:, :, 1]], axis=2)
+    short = ends[np.arange(len(be)), length.argmin(axis=1)]
+    on_edge = np.isin(short[:, 0] * n + short[:, 1], edges[:, 0] * n + edges[:, 1])
+    out = {"bad": bad}
+    for key, sel in (("surface_triangle", on_forced), ("surface_edge", ~on_forced & on_edge),
+                     ("interior", ~on_forced & ~on_edge)):
+        mask = np.zeros(len(elems), dtype=bool)
+        mask[np.nonzero(bad)[0][sel]] = True
+        out[key] = mask
+    return out
+
+
 def _row(mesh, measure, values, ok) -> dict:
     values = np.asarray(values, dtype=float)
     finite = values[np.isfinite(values)]

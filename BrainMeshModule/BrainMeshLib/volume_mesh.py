@@ -9,17 +9,26 @@ the label the label map holds at most of its tetrahedron centroids.
 
 Default mesher: Gmsh's HXT (parallel Delaunay) on the surfaces as they are, with its
 sliver optimisation; sizes grow inside the compartments as the surface triangles allow.
-What limits quality is the surface: a tetrahedron on a triangle whose smallest angle is
-under 14.5 degrees has a radius-edge ratio over 2 whatever the mesher does. Measured on
-the 1.5 mm phantom truth (session 4): on the isotropic surfaces 99.50 % of 1.67 M
-tetrahedra meet both bounds (the bad ones all on the short edges of the white-matter
-surface), TetGen ``-pq2/10`` 98.25 % of 1.5 M; on the marching-tetrahedra surfaces of
-5831e5c (0.3 % of triangles under 10 degrees, edges down to 0.06 mm) TetGen 95.5 % of
-4.2 M (its subface splitting and refinement multiply the tetrahedra on short edges; TetGen
-``-O7/7`` changed nothing, ``-q1.8/12`` +0.6 % for +10 % tetrahedra and +40 % time), Gmsh
-94.2 %. TetGen remains the fallback and the start of the optional MMG3D improvement
-(``improve``): TetGen ``-pY``, then the bad tetrahedra and two rings of neighbours remeshed
-with MMG3D (mmgpy), surfaces and cut frozen (``-nosurf``), stitched back.
+What limits quality is the surface: a tetrahedron's circumsphere holds the circumcircle of
+each face, so one on a triangle whose smallest angle is under 14.5 degrees has a
+radius-edge ratio over 2 whatever the mesher does, and a short surface edge in a layer too
+thin for interior nodes (the cortex between the white- and grey-matter surfaces) gives the
+same. :func:`mesh_quality.bad_tetrahedra_causes` splits the bad tetrahedra so. Measured on
+the 1.5 mm phantom truth (session 5 surfaces): 99.55 % of 1.98 M tetrahedra meet both
+bounds; of the bad ones 12 % lie on such a triangle, 85 % have a surface edge as their
+shortest edge, 3.4 % (0.016 % of all) are the mesher's own. Gmsh options tried on top of
+HXT (threshold 0.15-0.45, Netgen optimiser, Relocate3D, smaller interior sizes) and MMG3D
+around the bad tetrahedra changed the share by at most 0.07 %. Earlier figures (session
+4): on the isotropic surfaces TetGen ``-pq2/10`` 98.25 % of 1.5 M; on the
+marching-tetrahedra surfaces of 5831e5c (0.3 % of triangles under 10 degrees, edges down
+to 0.06 mm) TetGen 95.5 % of 4.2 M (its subface splitting and refinement multiply the
+tetrahedra on short edges; ``-O7/7`` changed nothing, ``-q1.8/12`` +0.6 % for +10 %
+tetrahedra and +40 % time), Gmsh 94.2 %.
+
+TetGen remains the fallback and the start of the optional MMG3D improvement (``improve``):
+TetGen ``-pY``, then the bad tetrahedra and two rings of neighbours remeshed with MMG3D
+(mmgpy), surfaces and cut frozen (``-nosurf``), stitched back. Every mesher runs in a child
+process (:func:`_in_child`): a crash of its C/C++ code is an error, not the end of the caller.
 
 References
 ----------
@@ -51,6 +60,11 @@ from .surfaces import SURFACE_TREE, polydata_arrays, tissue_map
 #: quality asked of TetGen: the bounds checked in mesh_quality.tsv (2.0, 10 degrees)
 TETGEN_RADIUS_EDGE = 2.0
 TETGEN_MIN_DIHEDRAL_DEG = 10.0
+#: HXT optimises the tetrahedra with an aspect ratio under this (Gmsh's default 0.3).
+#: Measured on the 1.5 mm phantom truth (session 5 surfaces, 1.94-2.0 M tetrahedra, load 6):
+#: 0.3: 99.52 % within both bounds, 22.5 s CPU; 0.25: 99.54 %, 20.5 s; 0.2: 99.55 %, 17.0 s
+#: (as many as without optimisation: 17.2 s, 98.24 %); 0.15: 99.33 %, 15.1 s (slivers left).
+GMSH_OPTIMIZE_THRESHOLD = 0.2
 
 
 def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
@@ -290,6 +304,7 @@ def ray_parity_inside(point: np.ndarray, triangles: np.ndarray, lo: Optional[np.
 
 
 def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
+                    optimize_threshold: float = GMSH_OPTIMIZE_THRESHOLD,
                     threads: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gmsh (HXT, parallel Delaunay) tetrahedra of the regions the closed surfaces bound.
 
@@ -299,22 +314,24 @@ def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
     inside follow the surface triangles (no size bound inside); HXT's optimisation
     (``Mesh.Optimize``) removes the slivers.
 
+    Parameters
+    ----------
+    polys : the closed, disjoint surfaces (LPS mm).
+    optimize : run HXT's optimisation (edge removal, flips, node relocation).
+    optimize_threshold : HXT optimises the tetrahedra whose aspect ratio (inradius over
+        longest edge, 1 for the regular tetrahedron) is under this value
+        (``Mesh.OptimizeThreshold``; Gmsh's default 0.3). See :data:`GMSH_OPTIMIZE_THRESHOLD`.
+    threads : threads of the Delaunay and optimisation passes (default: all cores).
+
     Returns
     -------
     (nodes (n, 3) mm, elems (m, 4) positively oriented, region (m,) number of the piece
     that bounds each tetrahedron from outside).
     """
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
     pieces, parent = surface_components(polys)
     threads = threads or os.cpu_count() or 1
-    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-    with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context(method)) as pool:
-        try:
-            nodes, elems, region = pool.submit(_gmsh_worker, pieces, parent, optimize, threads).result()
-        except BrokenProcessPool:
-            raise RuntimeError("Gmsh crashed") from None
+    nodes, elems, region = _in_child(_gmsh_worker, pieces, parent, optimize, float(optimize_threshold),
+                                     int(threads), crashed="Gmsh crashed")
     if len(elems) == 0:
         raise RuntimeError("Gmsh made no tetrahedra")
     flip = tet_volumes(nodes, elems) < 0
@@ -322,7 +339,7 @@ def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
     return nodes, elems, region
 
 
-def _gmsh_worker(pieces, parent, optimize, threads):
+def _gmsh_worker(pieces, parent, optimize, optimize_threshold, threads):
     import gmsh
     gmsh.initialize(readConfigFiles=False)
     try:
@@ -342,7 +359,9 @@ def _gmsh_worker(pieces, parent, optimize, threads):
             gmsh.model.geo.addVolume([loops[k]] + [loops[j] for j in np.nonzero(parent == k)[0]], k + 1)
         gmsh.model.geo.synchronize()
         gmsh.option.setNumber("Mesh.Algorithm3D", 10)
+        gmsh.option.setNumber("Mesh.MaxNumThreads3D", int(threads))
         gmsh.option.setNumber("Mesh.Optimize", 1 if optimize else 0)
+        gmsh.option.setNumber("Mesh.OptimizeThreshold", float(optimize_threshold))
         gmsh.model.mesh.generate(3)
         tags, coords, _ = gmsh.model.mesh.getNodes()
         index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
@@ -362,6 +381,55 @@ def _gmsh_worker(pieces, parent, optimize, threads):
         gmsh.finalize()
 
 
+def _in_child(worker, *args, crashed: str):
+    """``worker(*args)`` run in one child process; its result, or RuntimeError if the child dies.
+
+    The meshers are C/C++ libraries that can abort the whole process (TetGen corrupts its
+    heap on crossing surfaces and glibc aborts it; Gmsh and MMG3D may crash on bad input).
+    In a child the caller survives: a dead child is a RuntimeError saying *crashed*, with
+    the last line the child printed (e.g. ``malloc(): corrupted top size``). The child works
+    in a temporary directory (TetGen drops ``_skipped.face`` / ``.node`` where it runs) and
+    its output goes to a log there instead of the terminal, so an expected failure is quiet.
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    with tempfile.TemporaryDirectory(prefix="brainmesh_mesher_") as tmp:
+        log = os.path.join(tmp, "child.log")
+        try:
+            with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context(method),
+                                     initializer=_quiet_child, initargs=(tmp, log)) as pool:
+                return pool.submit(worker, *args).result()
+        except BrokenProcessPool:
+            last = ""
+            if os.path.exists(log):
+                with open(log, "rb") as fh:
+                    lines = [ln.strip() for ln in fh.read().decode("utf-8", "replace").splitlines() if ln.strip()]
+                # the last words before Python's own abort report
+                said = [ln for ln in lines if not ln.startswith(("Fatal Python error", "Current thread",
+                                                                  "File ", "Extension modules"))]
+                last = said[-1] if said else ""
+            raise RuntimeError(crashed + (f": {last}" if last else "")) from None
+
+
+def _quiet_child(workdir: str, log: str) -> None:
+    """Child set-up for :func:`_in_child`: work in *workdir*, print into *log*, no crash report."""
+    import faulthandler
+    import sys
+    os.chdir(workdir)
+    faulthandler.disable()
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o600)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except Exception:  # noqa: BLE001 - a closed stream has nothing to flush
+            pass
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+
+
 def _plc_arrays(polys: Sequence[vtk.vtkPolyData]) -> Tuple[np.ndarray, np.ndarray]:
     pts_all, tris_all, offset = [], [], 0
     for poly in polys:
@@ -373,30 +441,23 @@ def _plc_arrays(polys: Sequence[vtk.vtkPolyData]) -> Tuple[np.ndarray, np.ndarra
 
 
 def _run_tetgen(points: np.ndarray, faces: np.ndarray, kw: dict):
-    """One TetGen run in a child process working in a temporary directory.
+    """One TetGen run in a child process working in a temporary directory (:func:`_in_child`).
 
     TetGen writes ``_skipped.face`` / ``_skipped.node`` into the current directory when it
-    rejects the input, and on some self-intersecting inputs it corrupts the heap and aborts
-    the process; in a child process neither reaches the caller (a crash is a RuntimeError).
+    rejects the input, and on self-intersecting inputs it corrupts its heap and glibc aborts
+    the process (every attempt of :func:`tetgen_attempts` on two crossing spheres); in a
+    child neither reaches the caller: a crash is a one-line RuntimeError, printed nowhere.
+    :func:`tetrahedralize` refuses crossing surfaces before TetGen sees them.
     """
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
-    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-    with tempfile.TemporaryDirectory(prefix="brainmesh_tetgen_") as tmp:
-        with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context(method)) as pool:
-            try:
-                nodes, elems, attrib = pool.submit(_tetgen_worker, points, faces, kw, tmp).result()
-            except BrokenProcessPool:
-                raise RuntimeError("TetGen crashed (the surfaces probably intersect)") from None
+    nodes, elems, attrib = _in_child(_tetgen_worker, points, faces, kw,
+                                     crashed="TetGen crashed (the surfaces probably intersect)")
     if len(elems) == 0:
         raise RuntimeError("no tetrahedra")
     return nodes, elems, attrib
 
 
-def _tetgen_worker(points, faces, kw, workdir):
+def _tetgen_worker(points, faces, kw):
     import tetgen
-    os.chdir(workdir)
     nodes, elems, attrib, _ = tetgen.TetGen(points, faces).tetrahedralize(**kw)
     return np.asarray(nodes, dtype=np.float64), np.asarray(elems), np.asarray(attrib)
 
@@ -478,9 +539,6 @@ def _tet_faces(elems: np.ndarray) -> np.ndarray:
 
 def _run_mmg(nodes, elems, region, piece):
     """MMG3D on the tetrahedra *piece* of the mesh, in a child process; the mesh with it replaced."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
     from scipy.spatial import cKDTree
     try:
         import mmgpy  # noqa: F401
@@ -504,12 +562,7 @@ def _run_mmg(nodes, elems, region, piece):
     between = sub_region[owner[a]] != sub_region[owner[b]]
     cut = faces[once]                      # cut faces and the outer surface of the head
     interfaces = faces[a[between]]        # surfaces between compartments inside the piece
-    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-    with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context(method)) as pool:
-        try:
-            v2, t2, r2 = pool.submit(_mmg_worker, nodes[used], sub, sub_region, cut, interfaces).result()
-        except BrokenProcessPool:
-            raise RuntimeError("MMG3D crashed") from None
+    v2, t2, r2 = _in_child(_mmg_worker, nodes[used], sub, sub_region, cut, interfaces, crashed="MMG3D crashed")
     if len(t2) == 0:
         raise RuntimeError("MMG3D returned no tetrahedra")
     # MMG scales coordinates to a unit box and back: kept nodes come back within rounding
