@@ -144,6 +144,69 @@ def test_the_cranial_cavity_from_the_t1_alone_matches_the_phantom(t1_only_phanto
     assert d >= 0.95, f"cranial cavity from the T1 alone: Dice {d:.3f} < 0.95"
 
 
+# ------------------------------------------------------------------ T1 only: a sinus in the skull base
+
+@pytest.fixture(scope="module")
+def head_with_a_sinus():
+    """A synthetic T1 head at 1.5 mm (the phantom has no skull base anatomy): fat-bright
+    scalp, a 7 mm signal-free skull like the phantom's, CSF, grey and white matter, and under
+    the front of the cavity a 26 mm air sinus in a 3 mm bony wall that pushes into it and
+    opens into the soft tissue below (as the sphenoid sinus does, and the ethmoid cells
+    between the orbits, into the nasal cavity), then the T1-only cavity and outer skull drawn
+    from it."""
+    from BrainMeshLib.skull_scalp import head_mask, skull_from_t1
+    sp, n = 1.5, 120
+    ax = (np.arange(n) - n / 2 + 0.5) * sp
+    z, y, x = np.meshgrid(ax, ax, ax, indexing="ij")
+    r = np.sqrt(x ** 2 + y ** 2 + (1.15 * z) ** 2)
+    to_sinus = np.sqrt(x ** 2 + (y - 40.0) ** 2 + (z + 38.0) ** 2)
+    wall, air = to_sinus < 16.0, to_sinus < 13.0
+    img = np.zeros(r.shape, np.float32)
+    for radius, value in ((80, 400), (72, 10), (65, 100), (60, 190), (40, 260)):
+        img[r < radius] = value
+    img[wall & (r < 72)] = 10.0
+    img[air] = 0.0
+    img += np.random.default_rng(0).normal(0.0, 4.0, img.shape).astype(np.float32)
+    img[r >= 80] = np.abs(img[r >= 80])
+    t1 = sitk.GetImageFromArray(img)
+    t1.SetSpacing((sp, sp, sp))
+    head = head_mask(t1)
+    cavity, outer = skull_from_t1(t1, head, (r < 60) & ~wall)
+    truth = {"air": air, "cavity": (r < 65) & ~wall, "skull": (r < 72) & ~((r < 65) & ~wall) & ~air}
+    return cavity, outer, truth, sp, sitk.GetArrayFromImage(head) > 0
+
+
+def test_sinus_air_is_neither_cranial_cavity_nor_skull(head_with_a_sinus):
+    """On T1 the air of the paranasal sinuses and mastoid cells is as dark as bone; taken into
+    the cavity it puts brain or CSF into a sinus, taken into the skull it makes a solid block
+    of bone of an air space (the Seg3D segmentation leaves it out of both). The air
+    must lie outside both, and the cavity keep a bony wall of at least 2 mm from it."""
+    from scipy import ndimage as ndi
+    cavity, outer, truth, sp, _ = head_with_a_sinus
+    air = truth["air"]
+    skull = outer & ~cavity
+    assert not np.any(air & cavity), f"{int(np.count_nonzero(air & cavity))} of {int(air.sum())} sinus air voxels lie in the cranial cavity"
+    assert not np.any(air & skull), f"{int(np.count_nonzero(air & skull))} of {int(air.sum())} sinus air voxels were made skull"
+    gap = ndi.distance_transform_edt(~air, sampling=(sp,) * 3)[cavity].min()
+    assert gap >= 2.0, f"the cavity comes within {gap:.1f} mm of the sinus (no bony wall)"
+
+
+def test_a_signal_free_skull_is_not_taken_for_sinus_air(head_with_a_sinus):
+    """A compact skull can be as dark as air on T1 (the phantom's is): only a signal-free
+    region thicker than any skull is air, so the cavity and the skull around the sinus
+    still match the truth, Dice >= 0.95 and >= 0.93, and the soft tissue and air outside
+    the skull stay one piece (no pocket inside the skull, which the nested surfaces of the
+    head mesh cannot hold)."""
+    from scipy import ndimage as ndi
+    cavity, outer, truth, _, head = head_with_a_sinus
+    _, pieces = ndi.label(head & ~outer)
+    assert pieces == 1, f"the scalp label falls into {pieces} pieces (a pocket inside the skull)"
+    d_cavity = dice(cavity, truth["cavity"])
+    d_skull = dice(outer & ~cavity, truth["skull"])
+    assert d_cavity >= 0.95, f"cranial cavity of the head with a sinus: Dice {d_cavity:.3f} < 0.95"
+    assert d_skull >= 0.93, f"skull of the head with a sinus: Dice {d_skull:.3f} < 0.93"
+
+
 # ------------------------------------------------------------------ phantom, noise 9 %, bias 40 %
 
 @pytest.mark.parametrize("name", ["scalp", "skull"])

@@ -46,12 +46,16 @@ def test_the_intracranial_volume_matches_the_seg3d_brain_mask(seg3d):
 
 
 @pytest.mark.xfail(strict=True, reason="T1 only, patient scan with electrodes: measured skull "
-                   "Dice 0.713 (0.679 before the outer table was redrawn along the cavity's "
-                   "normals). The skull base is what is left: above the lowest 45 mm of the scan "
-                   "the skull scores 0.80, below it 0.54, where Seg3D's mask is patchy (mastoid "
-                   "and sinus air, orbital walls) and 89 of our 163 mL outside Seg3D's skull and "
-                   "52 of the 101 mL of Seg3D's skull we miss lie; with Seg3D's own outer surface "
-                   "and our cavity the skull would score 0.86")
+                   "Dice 0.710 (0.713 before sinus air was taken out of cavity and skull, which "
+                   "raised intracranial 0.957 -> 0.960; 0.7145 if the 7 mL of sphenoid sinus air "
+                   "that bone encloses on this grid were not kept as skull). Above 90 mm of the scan "
+                   "0.79, 45-90 mm 0.82, lowest 45 mm (skull base) 0.55, where 100 of our 167 mL "
+                   "outside Seg3D's skull lie, spread over petrous-mastoid 20, sphenoid 14, "
+                   "temporal squama 14, ethmoid/nasal 13, occipital 10, clivus 7, orbits 6, frontal "
+                   "sinus 5 mL. Seg3D's base skull is outlines (sinus and orbital walls) plus facial "
+                   "bones (zygoma, maxilla: 10 mL we miss): a shell of constant thickness around "
+                   "Seg3D's own Brain mask scores at most 0.54 there; its Brain and Skull overlap "
+                   "by 54 mL. 0.80 overall needs the base near 0.78")
 def test_the_skull_matches_the_seg3d_skull_mask(seg3d):
     """The skull's conductivity dominates EEG/tDCS models: skull against Seg3D Skull.nrrd,
     Dice >= 0.80, compared in physical space."""

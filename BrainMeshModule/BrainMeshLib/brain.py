@@ -58,12 +58,26 @@ def _margin_vox(radius_mm: float, spacing_mm) -> Tuple[int, int, int]:
     return tuple(int(np.ceil(radius_mm / s)) + 1 for s in tuple(spacing_mm)[::-1])
 
 
-def _crop(mask: np.ndarray, margin) -> Tuple[Tuple[slice, ...], list]:
-    """Bounding box of *mask* grown by *margin* voxels (z, y, x): the slices of the box that lie
-    on the grid and, per axis, how far the box reaches beyond the grid on either side."""
+def bounding_box(mask: np.ndarray, margin_vox) -> Tuple[Tuple[slice, ...], list]:
+    """Bounding box of a boolean (z, y, x) *mask* grown by *margin_vox* voxels.
+
+    Parameters
+    ----------
+    mask : boolean array (not empty).
+    margin_vox : int (every axis) or (z, y, x) ints: voxels added on either side
+        (:func:`_margin_vox` converts a radius in mm).
+
+    Returns
+    -------
+    (box, beyond): the numpy slices (z, y, x) of the box clipped to the grid (a SimpleITK
+    image is cut with them reversed, ``image[box[2], box[1], box[0]]``), and per axis how far
+    the box reaches beyond the grid on either side (voxels).
+    """
+    if np.isscalar(margin_vox):
+        margin_vox = (int(margin_vox),) * mask.ndim
     slices, beyond = [], []
-    for axis, m in enumerate(margin):
-        other = tuple(i for i in range(3) if i != axis)
+    for axis, m in enumerate(margin_vox):
+        other = tuple(i for i in range(mask.ndim) if i != axis)
         idx = np.flatnonzero(mask.any(axis=other))
         lo, hi = int(idx[0]) - m, int(idx[-1]) + 1 + m
         slices.append(slice(max(lo, 0), min(hi, mask.shape[axis])))
@@ -113,7 +127,7 @@ def dilate_mm(mask: np.ndarray, radius_mm: float, spacing_mm) -> np.ndarray:
     mask = np.asarray(mask, bool)
     if radius_mm <= 0 or not mask.any():
         return mask.copy()
-    box, _ = _crop(mask, _margin_vox(radius_mm, spacing_mm))
+    box, _ = bounding_box(mask, _margin_vox(radius_mm, spacing_mm))
     out = np.zeros(mask.shape, bool)
     out[box] = _grow(mask[box], radius_mm, spacing_mm)
     return out
@@ -129,7 +143,7 @@ def erode_mm(mask: np.ndarray, radius_mm: float, spacing_mm, *, open_border: boo
     mask = np.asarray(mask, bool)
     if radius_mm <= 0 or not mask.any():
         return mask.copy()
-    box, beyond = _crop(mask, (1, 1, 1))
+    box, beyond = bounding_box(mask, (1, 1, 1))
     sub = mask[box]
     pads = [(0, 0)] * 3
     if open_border:
@@ -151,7 +165,7 @@ def close_mm(mask: np.ndarray, radius_mm: float, spacing_mm) -> np.ndarray:
     if radius_mm <= 0 or not mask.any():
         return mask.copy()
     margin = _margin_vox(radius_mm, spacing_mm)
-    box, beyond = _crop(mask, margin)
+    box, beyond = bounding_box(mask, margin)
     # room beyond the grid for the dilation to grow into
     pads = [(m if b0 or s.start == 0 else 0, m if b1 or s.stop == n else 0)
             for m, (b0, b1), s, n in zip(margin, beyond, box, mask.shape)]

@@ -25,7 +25,7 @@ from scipy import ndimage as ndi
 
 from . import labels as L
 from .bias import bias_from_tissues, correct_bias, denoise_nonlocal, denoise_nonlocal_joint, noise_sigma
-from .brain import close_mm, dilate_mm, erode_mm, extract_brain, is_brain_extracted, largest_component
+from .brain import bounding_box, close_mm, dilate_mm, erode_mm, extract_brain, is_brain_extracted, largest_component
 from .csf import csf_from_t2, split_ventricles
 from .errors import InputError
 from .imageio import validate_image
@@ -176,13 +176,11 @@ def sharper_tissue_contrast(corrected: sitk.Image, make_plain: Callable[[sitk.Im
     core = erode_mm(head, 15.0, spacing_mm)
     if core.sum() < 1000:
         return corrected
-    idx = np.nonzero(core)
-    lo = [max(int(i.min()) - box_margin, 0) for i in idx]
-    hi = [min(int(i.max()) + box_margin + 1, n) for i, n in zip(idx, core.shape)]
-    sub = make_plain(source[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]])     # SimpleITK slices in (x, y, z)
-    sub_core = core[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-    win = grey_white_separation(sub, sub_core) > margin * grey_white_separation(
-        corrected[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]], sub_core)
+    box, _ = bounding_box(core, box_margin)
+    xyz = box[::-1]                                  # SimpleITK images are cut in (x, y, z)
+    sub_core = core[box]
+    win = grey_white_separation(make_plain(source[xyz]), sub_core) > margin * grey_white_separation(
+        corrected[xyz], sub_core)
     return make_plain(source) if win else corrected
 
 

@@ -12,7 +12,8 @@ With a T1 alone CSF and bone are both dark, so the cavity cannot be drawn first:
 table is (:func:`skull_from_t1`), by a growth of the brain through the dark band, redrawn
 along the cavity's normals at the last rise from bone-dark into the scalp fat (the bright
 diploe between the tables stays in the skull), and the cavity is that surface less a
-skull thickness.
+skull thickness. Air (paranasal sinuses, mastoid cells: signal-free regions thicker than a
+skull, :func:`air_in_head`) is neither cavity nor skull; the cavity keeps a bony wall from it.
 
 References
 ----------
@@ -26,7 +27,7 @@ import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage as ndi
 
-from .brain import _crop, _margin_vox, close_mm, dilate_mm, erode_mm, largest_component, open_mm
+from .brain import _margin_vox, bounding_box, close_mm, dilate_mm, erode_mm, largest_component, open_mm
 
 
 def _fill_holes_slicewise(mask: np.ndarray) -> np.ndarray:
@@ -155,7 +156,7 @@ def cavity_from_outer_table(outer: np.ndarray, brain: np.ndarray, head: np.ndarr
     -------
     boolean (z, y, x) mask of the cavity (one component).
     """
-    cavity = largest_component((erode_mm(outer, skull_thickness_mm, spacing_mm) | brain) & outer)
+    cavity = largest_component((erode_mm(outer, skull_thickness_mm, spacing_mm, open_border=True) | brain) & outer)
     cavity &= erode_mm(head, margin_mm, spacing_mm, open_border=True)
     return largest_component(cavity)
 
@@ -217,7 +218,7 @@ def outer_table_along_normals(t1: np.ndarray, cavity: np.ndarray, head: np.ndarr
         return fallback | cavity
     fat = float(np.percentile(t1[scalp], 95))
     # everything on the cavity's box grown by the reach
-    box, _ = _crop(cavity, _margin_vox(reach + 2.0, spacing_mm))
+    box, _ = bounding_box(cavity, _margin_vox(reach + 2.0, spacing_mm))
     cav, img, hd = cavity[box], t1[box], head[box]
     # outward normals: down the gradient of the smoothed cavity mask
     normal = np.gradient(-ndi.gaussian_filter(cav.astype(np.float32), 2.0), *spz)
@@ -285,12 +286,50 @@ def outer_table_along_normals(t1: np.ndarray, cavity: np.ndarray, head: np.ndarr
     return ndi.binary_fill_holes(close_mm(out, 2.0, spacing_mm))
 
 
+def _head_intensities(t1: np.ndarray, head: np.ndarray, spacing_mm):
+    """Grey/white T1 levels read 15 mm inside the head, away from the scalp's fat."""
+    from .brain import estimate_intensities
+    core = erode_mm(head, 15.0, spacing_mm)
+    return estimate_intensities(t1, core if core.sum() > 1000 else head)
+
+
+def air_in_head(t1: np.ndarray, head: np.ndarray, grey_level: float, spacing_mm, *,
+                air_fraction: float = 0.2, thickness_mm: float = 10.0,
+                reach_mm: float = 3.0) -> np.ndarray:
+    """Air inside the head on T1: the paranasal sinuses (frontal, ethmoid, sphenoid,
+    maxillary), the nasal cavity and the mastoid cells.
+
+    Air has no signal at all, while CSF and most bone keep some: voxels below *air_fraction*
+    of the grey-matter level within *reach_mm* of a signal-free core thicker than
+    *thickness_mm* (an opening by half of it). The core must be thicker than any skull
+    (5-8 mm; Hsu et al. 2015, Table 1), so that a signal-free skull, as on the phantom, stays
+    bone; the rim within *reach_mm* takes the smaller cells and the partial volume around it.
+
+    Parameters
+    ----------
+    t1 : (z, y, x) bias-corrected T1 array.
+    head : boolean (z, y, x) head mask.
+    grey_level : grey-matter T1 level (image units; :func:`BrainMeshLib.brain.estimate_intensities`).
+    spacing_mm : voxel size (x, y, z) in mm, as SimpleITK reports it.
+    air_fraction : air is darker than this fraction of *grey_level*.
+    thickness_mm : only signal-free regions thicker than this are air (mm) ...
+    reach_mm : ... with their darker-than-air rim up to this far (mm).
+
+    Returns
+    -------
+    boolean (z, y, x) mask of air voxels in the head.
+    """
+    air = (t1 < air_fraction * grey_level) & head
+    return air & dilate_mm(open_mm(air, 0.5 * thickness_mm, spacing_mm), reach_mm, spacing_mm)
+
+
 def outer_table_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
                         reach_mm: float = 15.0, scalp_mm: float = 3.0,
                         closing_mm: float = 8.0, air_fraction: float = 0.2,
                         air_thickness_mm: float = 10.0, air_reach_mm: float = 3.0,
                         along_normals: bool = True, skull_thickness_mm: float = 7.0,
-                        margin_mm: float = 4.0) -> np.ndarray:
+                        margin_mm: float = 4.0, intensities=None,
+                        air: Optional[np.ndarray] = None) -> np.ndarray:
     """Outer skull surface of a T1-only head: the brain grown through the dark CSF/bone band
     up to the bright scalp, then redrawn along the cavity's normals at the outer table.
 
@@ -329,17 +368,18 @@ def outer_table_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
     along_normals : redraw the surface along the cavity's normals (see above).
     skull_thickness_mm, margin_mm : the provisional cavity of that step
         (:func:`cavity_from_outer_table`; the same values as the cavity drawn from the result).
+    intensities : grey/white T1 levels (default :func:`BrainMeshLib.brain.estimate_intensities`
+        15 mm inside the head).
+    air : air mask (default :func:`air_in_head` with the air_* parameters above).
 
     Returns
     -------
     boolean (z, y, x) mask of the outer skull surface and everything inside it.
     """
-    from .brain import estimate_intensities
     sp = t1.GetSpacing()
     a = sitk.GetArrayViewFromImage(t1)
     h = sitk.GetArrayViewFromImage(head) > 0
-    core = erode_mm(h, 15.0, sp)
-    ti = estimate_intensities(a, core if core.sum() > 1000 else h)
+    ti = intensities if intensities is not None else _head_intensities(a, h, sp)
     dark_level = ti.grey - 0.3 * (ti.white - ti.grey)
     dark = (a < dark_level) & erode_mm(h, scalp_mm, sp, open_border=True)
     closed = ndi.binary_fill_holes(close_mm(brain, 10.0, sp))
@@ -349,8 +389,9 @@ def outer_table_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
     ids = np.unique(lab[closed])
     grown = np.isin(lab, ids[ids > 0])
     outer = ndi.binary_fill_holes(close_mm(grown, closing_mm, sp))
-    air = (a < air_fraction * ti.grey) & h
-    air &= dilate_mm(open_mm(air, 0.5 * air_thickness_mm, sp), air_reach_mm, sp)
+    if air is None:
+        air = air_in_head(a, h, ti.grey, sp, air_fraction=air_fraction,
+                          thickness_mm=air_thickness_mm, reach_mm=air_reach_mm)
     outer &= ~air
     if not along_normals:
         return outer
@@ -366,13 +407,27 @@ def skull_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
                   min_scalp_mm: float = 2.0) -> Tuple[np.ndarray, np.ndarray]:
     """Cranial cavity and outer skull of a T1-only head, from one outer table surface.
 
+    In the skull base the cranial cavity borders the paranasal sinuses and the mastoid
+    cells, whose air is as dark as bone on T1, and the growth of :func:`outer_table_from_t1`
+    and its hole filling take them in. Air (:func:`air_in_head`) is neither cavity nor
+    skull: the cavity keeps a bony wall of *min_skull_mm* from it (the thin roof of the
+    sphenoid sinus and the ethmoid, the posterior wall of the frontal sinus), and the air
+    itself falls outside the outer skull (to the scalp label, the head's other soft tissue
+    and air, as the nasal cavity filled into the head mask does), unless bone encloses it
+    on every side. This is the convention of the Seg3D segmentation too, which leaves the
+    sinus air out of both its brain and its skull (Seg3D head: intracranial Dice 0.957 ->
+    0.960, the cavity no longer dips into the sphenoid sinus and the ethmoid between the
+    orbits; skull 0.714 -> 0.710, or 0.7145 if the 7 mL of sphenoid sinus air that bone
+    encloses on this grid were left out of the skull too, as a pocket of scalp inside it).
+
     Parameters
     ----------
     t1 : bias-corrected T1.
     head : uint8 head mask.
     brain : boolean (z, y, x) brain mask.
     skull_thickness_mm : the cavity is the outer table surface eroded by this (mm).
-    min_skull_mm : the skull is at least this thick around the cavity (mm).
+    min_skull_mm : the skull is at least this thick around the cavity, and the cavity at
+        least this far from air (mm).
     min_scalp_mm : scalp kept outside the outer skull (mm).
 
     Returns
@@ -381,11 +436,19 @@ def skull_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
     ``outer & ~cavity``.
     """
     sp = t1.GetSpacing()
+    a = sitk.GetArrayViewFromImage(t1)
     h = sitk.GetArrayViewFromImage(head) > 0
+    ti = _head_intensities(a, h, sp)
+    air = air_in_head(a, h, ti.grey, sp)
     surface = outer_table_from_t1(t1, head, brain, skull_thickness_mm=skull_thickness_mm,
-                                  margin_mm=min_skull_mm + min_scalp_mm)
+                                  margin_mm=min_skull_mm + min_scalp_mm, intensities=ti, air=air)
     cavity = cavity_from_outer_table(surface, brain, h, sp, skull_thickness_mm=skull_thickness_mm,
                                      margin_mm=min_skull_mm + min_scalp_mm)
+    # no air in the cavity, and a bony wall between them
+    cavity = largest_component(cavity & ~dilate_mm(air, min_skull_mm, sp))
     keep = dilate_mm(cavity, min_skull_mm, sp)
-    outer = (surface | keep) & (erode_mm(h, min_scalp_mm, sp, open_border=True) | keep) & h
-    return cavity, outer
+    outer = ((surface & ~air) | keep) & (erode_mm(h, min_scalp_mm, sp, open_border=True) | keep) & h
+    # air enclosed by bone on every side (a sinus whose opening the grid does not resolve)
+    # stays skull: a pocket of soft tissue inside the skull would break the nesting
+    # of the compartment surfaces (scalp over skull over CSF) that the meshes rely on
+    return cavity, ndi.binary_fill_holes(outer) & h
