@@ -28,6 +28,8 @@ from typing import List, Optional, Sequence
 import numpy as np
 import SimpleITK as sitk
 
+from .brain import bounding_box
+
 
 @dataclass
 class BiasResult:
@@ -186,11 +188,9 @@ def noise_sigma(image: sitk.Image, mask: sitk.Image) -> float:
     if not m.any():
         return 0.0
     # on the mask's bounding box with a voxel of margin (the Laplacian's reach)
-    idx = np.nonzero(m)
-    lo = [max(int(i.min()) - 1, 0) for i in idx]
-    hi = [min(int(i.max()) + 2, n) for i, n in zip(idx, m.shape)]
-    m = m[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]
-    sub = image[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]]      # SimpleITK slices in (x, y, z)
+    box, _ = bounding_box(m, 1)
+    m = m[box]
+    sub = image[box[2], box[1], box[0]]      # SimpleITK slices in (x, y, z)
     lap = sitk.GetArrayFromImage(sitk.Laplacian(sitk.Cast(sub, sitk.sitkFloat64), useImageSpacing=False))
     return float(1.4826 * np.median(np.abs(lap[m])) / np.sqrt(42.0))
 
@@ -260,8 +260,7 @@ def denoise_nonlocal_joint(images: Sequence[sitk.Image], mask: sitk.Image, *,
         if sigmas is None:
             sigmas = [noise_sigma(im, mask) for im in images]
         sigmas = [max(float(s), 1e-6) for s in sigmas]
-        idx = np.nonzero(m)
-        box = tuple(slice(max(int(i.min()) - margin_voxels, 0), int(i.max()) + margin_voxels + 1) for i in idx)
+        box, _ = bounding_box(m, margin_voxels)
         stack = np.stack([a[box] / s for a, s in zip(arrays, sigmas)], axis=-1)
         # in units of each image's noise: sigma 1, and h a fraction of it
         den = denoise_nl_means(stack, patch_size=int(patch_size), patch_distance=int(patch_distance),
