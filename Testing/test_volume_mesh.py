@@ -18,28 +18,19 @@ from BrainMeshLib.surfaces import tissue_map
 from BrainMeshLib.volume_mesh import grid_arrays, label_volumes_mm3, tet_volumes
 
 
-#: just below the share measured on the phantom truth (99.55 %, session 5)
-FLOOR_BOTH_BOUNDS = 0.994
+#: just below the share measured on the phantom truth (99.90 %, session 5)
+FLOOR_BOTH_BOUNDS = 0.9985
 
 
 def _rows(run):
     return {(r["mesh"], r["measure"]): r for r in run["quality_rows"]}
 
 
-@pytest.mark.xfail(reason="known shortfall, set by the surfaces: Gmsh HXT (optimisation threshold 0.2) on the "
-                          "surfaces engineer's session-5 fixtures (1.5 mm phantom truth): 99.55 % of 1.98 M "
-                          "tetrahedra meet both bounds (segmented phantom 99.60 % of 1.86 M). Of the bad ones "
-                          "(mesh_quality.bad_tetrahedra_causes) 12 % sit on a surface triangle whose radius-edge "
-                          "ratio is over 2 (an angle under 14.5 deg: no mesher can help), 85 % have a surface edge "
-                          "as their shortest edge (0.36-0.77 of the local surface edge, mostly across the thin "
-                          "grey-matter layer: 3.6 k of them have all four nodes on surfaces), 3.4 % are the "
-                          "mesher's own (0.016 % of all tetrahedra). Measured and not enough: HXT threshold "
-                          "0.15-0.45, Netgen optimiser, Gmsh Relocate3D after HXT (99.60 %, +30-55 s), MMG3D "
-                          "-optim -nosurf around the bad ones (no gain), smaller interior sizes (MeshSizeMax 1.2: "
-                          "5.5 M tetrahedra, 99.46 %)",
-                   strict=True)
 def test_at_least_999_per_mille_of_tetrahedra_meet_radius_edge_2_and_dihedral_10(phantom_run):
-    """Slivers and needles make the stiffness matrix ill-conditioned and the solution wrong."""
+    """Slivers and needles make the stiffness matrix ill-conditioned and the solution wrong.
+    (Met in session 5 by grading the sizes from the short surface edges: 99.90 % of 2.32 M on
+    the 1.5 mm phantom truth, 99.66 % without; the bad ones left: 10 % on a surface triangle with
+    an angle under 14.5 deg, 54 % with a short surface edge, 36 % the mesher's own.)"""
     rows = _rows(phantom_run)
     rer = rows[("head_mesh", "radius_edge_ratio")]
     dih = rows[("head_mesh", "min_dihedral_deg")]
@@ -50,10 +41,12 @@ def test_at_least_999_per_mille_of_tetrahedra_meet_radius_edge_2_and_dihedral_10
     assert rows[("head_mesh", "volume_mm3")]["fraction_ok"] == 1.0, "inverted or flat tetrahedra"
 
 
-def test_at_least_99_4_percent_of_tetrahedra_meet_both_bounds(phantom_run):
-    """Floor under the shortfall above: a regression in the surfaces or the mesher shows here.
-    (Measured 99.55 % with Gmsh on the session-5 surfaces, 99.50 % in session 4; it was 95.5 % with
-    TetGen on the marching-tetrahedra surfaces of 5831e5c, 97.5 % before them.)"""
+def test_at_least_99_85_percent_of_tetrahedra_meet_both_bounds(phantom_run):
+    """Floor just under the measured share: the target above is met with a thin margin, so a
+    change of the surfaces may tip it; a real regression (the grading lost, a mesher option
+    gone wrong) drops below this floor. (Measured 99.90 % with
+    Gmsh and graded sizes on the session-5 surfaces, 99.55 % without the grading, 99.50 % in
+    session 4; it was 95.5 % with TetGen on the marching-tetrahedra surfaces of 5831e5c.)"""
     both = _rows(phantom_run)[("head_mesh", "both_bounds")]
     assert both["fraction_ok"] >= FLOOR_BOTH_BOUNDS, \
         f"only {100 * both['fraction_ok']:.2f} % of tetrahedra meet both bounds"

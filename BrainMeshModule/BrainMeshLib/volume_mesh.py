@@ -13,14 +13,16 @@ What limits quality is the surface: a tetrahedron's circumsphere holds the circu
 each face, so one on a triangle whose smallest angle is under 14.5 degrees has a
 radius-edge ratio over 2 whatever the mesher does, and a short surface edge in a layer too
 thin for interior nodes (the cortex between the white- and grey-matter surfaces) gives the
-same. :func:`mesh_quality.bad_tetrahedra_causes` splits the bad tetrahedra so. Measured on
-the 1.5 mm phantom truth (session 5 surfaces): 99.55 % of 1.98 M tetrahedra meet both
-bounds; of the bad ones 12 % lie on such a triangle, 85 % have a surface edge as their
-shortest edge, 3.4 % (0.016 % of all) are the mesher's own. Gmsh options tried on top of
-HXT (threshold 0.15-0.45, Netgen optimiser, Relocate3D, smaller interior sizes) and MMG3D
-around the bad tetrahedra changed the share by at most 0.07 %. Earlier figures (session
-4): on the isotropic surfaces TetGen ``-pq2/10`` 98.25 % of 1.5 M; on the
-marching-tetrahedra surfaces of 5831e5c (0.3 % of triangles under 10 degrees, edges down
+same; :func:`mesh_quality.bad_tetrahedra_causes` splits the bad tetrahedra so. Most of
+the latter are not forced, though: HXT sizes a surface node by the mean of its edges, so
+next to a short edge the interior tetrahedra are too large. Sizes graded from the short
+surface edges (:func:`short_edge_sizes`, Gmsh distance fields as the background size)
+lift the 1.5 mm phantom truth (session 5 surfaces) from 99.66 % of 1.98 M tetrahedra
+within both bounds to 99.90 % of 2.32 M (HXT optimisation threshold 0.2, Gmsh 35 s CPU).
+Gmsh options tried instead (HXT threshold 0.15-0.45, Netgen optimiser, Relocate3D, smaller
+sizes everywhere) and MMG3D around the bad tetrahedra changed the share by at most 0.07 %.
+Earlier figures (session 4): on the isotropic surfaces TetGen ``-pq2/10`` 98.25 % of
+1.5 M; on the marching-tetrahedra surfaces of 5831e5c (0.3 % of triangles under 10 degrees, edges down
 to 0.06 mm) TetGen 95.5 % of 4.2 M (its subface splitting and refinement multiply the
 tetrahedra on short edges; ``-O7/7`` changed nothing, ``-q1.8/12`` +0.6 % for +10 %
 tetrahedra and +40 % time), Gmsh 94.2 %.
@@ -305,19 +307,27 @@ def ray_parity_inside(point: np.ndarray, triangles: np.ndarray, lo: Optional[np.
 
 def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
                     optimize_threshold: float = GMSH_OPTIMIZE_THRESHOLD,
+                    grade_short_edges: bool = True,
                     threads: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gmsh (HXT, parallel Delaunay) tetrahedra of the regions the closed surfaces bound.
 
     Every connected piece of a surface is a discrete Gmsh surface whose triangles are kept
     as they are (every surface triangle is a face of the mesh); each piece bounds one volume
     from outside, less the pieces directly inside it (:func:`surface_components`). Sizes
-    inside follow the surface triangles (no size bound inside); HXT's optimisation
+    inside follow the surface triangles (HXT: the mean length of the edges at each surface
+    node, interpolated), except near short surface edges (:func:`short_edge_sizes`), where
+    the size starts at the short edge and grows with distance; HXT's optimisation
     (``Mesh.Optimize``) removes the slivers.
 
     Parameters
     ----------
     polys : the closed, disjoint surfaces (LPS mm).
     optimize : run HXT's optimisation (edge removal, flips, node relocation).
+    grade_short_edges : graded sizes from the short surface edges (Gmsh Distance and
+        Threshold fields, the background size). Without, a node of a 0.6 mm edge among
+        1.6 mm edges gets a 1.2 mm size and its tetrahedra a radius-edge ratio over 2:
+        on the 1.5 mm phantom truth 99.66 % of 1.98 M tetrahedra within both bounds
+        without, 99.90 % of 2.32 M with (Gmsh 17 -> 35 s CPU).
     optimize_threshold : HXT optimises the tetrahedra whose aspect ratio (inradius over
         longest edge, 1 for the regular tetrahedron) is under this value
         (``Mesh.OptimizeThreshold``; Gmsh's default 0.3). See :data:`GMSH_OPTIMIZE_THRESHOLD`.
@@ -330,16 +340,101 @@ def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
     """
     pieces, parent = surface_components(polys)
     threads = threads or os.cpu_count() or 1
+    sizes = short_edge_sizes(pieces) if grade_short_edges else []
     nodes, elems, region = _in_child(_gmsh_worker, pieces, parent, optimize, float(optimize_threshold),
-                                     int(threads), crashed="Gmsh crashed")
+                                     sizes, int(threads), crashed="Gmsh crashed")
     if len(elems) == 0:
         raise RuntimeError("Gmsh made no tetrahedra")
+    used = np.unique(elems)         # the size points are Gmsh nodes of no tetrahedron
+    if len(used) < len(nodes):
+        renum = np.full(len(nodes), -1, dtype=np.int64)
+        renum[used] = np.arange(len(used))
+        nodes, elems = nodes[used], renum[elems]
     flip = tet_volumes(nodes, elems) < 0
     elems[flip] = elems[flip][:, [0, 2, 1, 3]]
     return nodes, elems, region
 
 
-def _gmsh_worker(pieces, parent, optimize, optimize_threshold, threads):
+#: a surface node is "short" when its shortest edge is under this share of its mean edge
+SHORT_EDGE_RATIO = 0.8
+#: sizes near a short edge: grow by this many mm per mm of distance, over this reach (mm).
+#: 1.5 mm phantom truth (99.66 % within both bounds without the grading, 1.98 M tetrahedra):
+#: 0.5 / 2 mm 99.82 % (2.01 M); 0.35 / 3 mm 99.90 % (2.18 M); 0.3 / 3 mm 99.903 % (2.32 M);
+#: 0.3 / 2.5 mm 99.90 % (2.28 M); 0.2 / 4 mm 99.88 % (3.13 M: the size drop makes its own bad ones)
+SIZE_GROWTH = 0.3
+SIZE_REACH_MM = 3.0
+#: short-edge sizes are grouped in classes this wide (mm), one Gmsh distance field each
+SIZE_CLASS_MM = 0.2
+
+
+def short_edge_sizes(pieces: Sequence[Tuple[np.ndarray, np.ndarray]], *,
+                     ratio: float = SHORT_EDGE_RATIO,
+                     class_mm: float = SIZE_CLASS_MM) -> List[Tuple[float, np.ndarray]]:
+    """Mesh sizes (mm) to start from at the surface nodes with a short edge.
+
+    A node whose shortest edge is under *ratio* times its mean edge (where the surfaces
+    stage halved the edges in a thin sheet, or a remeshed edge came out short) is a size
+    point; the points are grouped by their shortest edge in classes *class_mm* wide (each
+    class sized at its lower bound, at least half a class).
+
+    Parameters
+    ----------
+    pieces : (points (n, 3) mm, triangles (m, 3)) of each surface piece.
+    ratio : shortest over mean edge under which a node counts as short.
+    class_mm : width of a size class (mm).
+
+    Returns
+    -------
+    list of (size_mm, points (k, 3) mm), one per class.
+    """
+    pts_all, shortest = [], []
+    for pts, tris in pieces:
+        if len(tris) == 0:
+            continue
+        edges = np.unique(np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [0, 2]]]),
+                                  axis=1), axis=0)
+        length = np.linalg.norm(pts[edges[:, 0]] - pts[edges[:, 1]], axis=1)
+        low = np.full(len(pts), np.inf)
+        total = np.zeros(len(pts))
+        count = np.zeros(len(pts))
+        for end in (0, 1):
+            np.minimum.at(low, edges[:, end], length)
+            np.add.at(total, edges[:, end], length)
+            np.add.at(count, edges[:, end], 1)
+        short = (count > 0) & (low < ratio * total / np.maximum(count, 1))
+        pts_all.append(pts[short])
+        shortest.append(low[short])
+    if not pts_all:
+        return []
+    pts_all, shortest = np.concatenate(pts_all), np.concatenate(shortest)
+    cls = np.floor(shortest / class_mm).astype(np.int64)
+    return [(max(float(c) * class_mm, 0.5 * class_mm), pts_all[cls == c]) for c in np.unique(cls)]
+
+
+def _size_fields(gmsh, sizes) -> None:
+    """Background size: for each class, size_mm at its points growing by SIZE_GROWTH per mm."""
+    fields = []
+    for size, pts in sizes:
+        tags = [gmsh.model.geo.addPoint(float(x), float(y), float(z)) for x, y, z in pts]
+        gmsh.model.geo.synchronize()
+        dist = gmsh.model.mesh.field.add("Distance")
+        gmsh.model.mesh.field.setNumbers(dist, "PointsList", tags)
+        ramp = gmsh.model.mesh.field.add("Threshold")
+        gmsh.model.mesh.field.setNumber(ramp, "InField", dist)
+        gmsh.model.mesh.field.setNumber(ramp, "SizeMin", size)
+        gmsh.model.mesh.field.setNumber(ramp, "SizeMax", size + SIZE_GROWTH * SIZE_REACH_MM)
+        gmsh.model.mesh.field.setNumber(ramp, "DistMin", 0.0)
+        gmsh.model.mesh.field.setNumber(ramp, "DistMax", SIZE_REACH_MM)
+        gmsh.model.mesh.field.setNumber(ramp, "StopAtDistMax", 1)   # no bound farther away
+        fields.append(ramp)
+    if fields:
+        smallest = gmsh.model.mesh.field.add("Min")
+        gmsh.model.mesh.field.setNumbers(smallest, "FieldsList", fields)
+        gmsh.model.mesh.field.setAsBackgroundMesh(smallest)
+        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+
+
+def _gmsh_worker(pieces, parent, optimize, optimize_threshold, sizes, threads):
     import gmsh
     gmsh.initialize(readConfigFiles=False)
     try:
@@ -362,6 +457,7 @@ def _gmsh_worker(pieces, parent, optimize, optimize_threshold, threads):
         gmsh.option.setNumber("Mesh.MaxNumThreads3D", int(threads))
         gmsh.option.setNumber("Mesh.Optimize", 1 if optimize else 0)
         gmsh.option.setNumber("Mesh.OptimizeThreshold", float(optimize_threshold))
+        _size_fields(gmsh, sizes)
         gmsh.model.mesh.generate(3)
         tags, coords, _ = gmsh.model.mesh.getNodes()
         index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
