@@ -176,11 +176,20 @@ def _smallest_angles_deg(poly):
 def test_surface_triangles_are_near_equilateral_and_of_the_target_size(phantom_run):
     """The tetrahedral mesher keeps every surface vertex: a needle or a tiny edge on a surface
     becomes a sliver tetrahedron that no refinement removes (the marching-cubes surfaces had
-    7-12 % of triangles with an angle under 20 degrees)."""
+    7-12 % of triangles with an angle under 20 degrees). A face angle A forces a radius-edge
+    ratio of at least 1 / (2 sin A) on the tetrahedra beside it: under 14.5 degrees, over the
+    bound of 2. (1.5 mm phantom: at most 0.06 % of a surface's triangles under 14.5 degrees,
+    0.13 % under 20, white matter; every other surface none under 14.5.)"""
     for name, poly in phantom_run["surfaces"].items():
         smallest, edges = _smallest_angles_deg(poly)
         needles = float(np.mean(smallest < 20.0))
-        assert needles <= 0.02, f"{name}: {100 * needles:.1f} % of its triangles have an angle under 20 degrees"
+        assert needles <= 0.003, f"{name}: {100 * needles:.2f} % of its triangles have an angle under 20 degrees"
+        forcing = float(np.mean(smallest < 14.5))
+        assert forcing <= 0.001, (f"{name}: {100 * forcing:.2f} % of its triangles have an angle under "
+                                  f"14.5 degrees, each forcing a tetrahedron over radius-edge 2")
+        if name not in ("grey_matter", "white_matter"):
+            assert smallest.min() >= 14.5, (f"{name}: a triangle with a {smallest.min():.1f} degree angle "
+                                            f"forces a tetrahedron over radius-edge 2")
         if name in ("scalp", "skull", "csf"):
             median = float(np.median(edges))
             assert 1.5 <= median <= 2.5, f"{name}: median edge {median:.2f} mm, not about the 2 mm target"
