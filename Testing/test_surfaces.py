@@ -134,14 +134,10 @@ def test_each_phantom_surface_encloses_its_truth_volume_within_3_percent(phantom
         assert abs(err) <= 0.03, f"{name} surface encloses {100 * err:+.1f} % of its truth volume"
 
 
-@pytest.mark.xfail(reason="known shortfall: on the 1.5 mm phantom the white matter surface measures 0.62 mm "
-                          "mean distance to the voxel truth surface, grey matter 0.51 (outer surfaces 0.16 mm): "
-                          "the truth has 770 white-matter specks under 10 voxels and 569 pockets in the brain "
-                          "that the surfaces drop or fill (5 % of the truth vertices, 0.22 mm of the white "
-                          "matter's truth-to-surface term), and the 2 mm contouring grid rounds off thin gyral "
-                          "white matter", strict=True)
 def test_phantom_surfaces_lie_within_half_a_millimetre_of_the_truth_surface(phantom_run, phantom_truth):
-    """A smoothed surface that drifts from the labelled boundary misplaces the tissue interface."""
+    """A smoothed surface that drifts from the labelled boundary misplaces the tissue interface:
+    a pial surface that bridges the sulci or a white-matter surface that rounds off the gyral
+    blades gives a simulation the wrong conductor where the current flows."""
     from BrainMeshLib.surfaces import _contour, clean_triangles, polydata_arrays
     from BrainMeshLib.surfaces import point_to_surface_mm
     arr = sitk.GetArrayFromImage(phantom_truth)

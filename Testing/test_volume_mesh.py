@@ -160,18 +160,18 @@ def test_the_4mm_phantom_gets_a_tetrahedral_mesh_that_conforms_to_its_surfaces(c
         assert d.max() < 1e-6, f"the {name} surface is not part of the mesh ({d.max():.3f} mm off)"
 
 
-@pytest.mark.xfail(strict=True, reason="known shortfall since the marching-tetrahedra surfaces (5831e5c): at "
-                   "4 mm the cortex is thinner than a voxel and the white-matter field kept the field gap "
-                   "inside the pial one encloses 2.8 % less than its voxels before smoothing, 4.4 % after; "
-                   "the grey matter between them measures +4.1 % (the 1.5 mm mesh keeps every label within 3 %)")
 def test_the_4mm_phantom_mesh_keeps_each_tissue_volume_within_3_percent(coarse_run):
-    """A mesh built by a fallback strategy must still give each tissue its volume."""
+    """A quick preview from coarse labels (4 mm, a cortex thinner than a voxel) must still give
+    each tissue its volume: grey matter is the pial volume minus the white, so a white-matter
+    surface that shrinks inside the pial one inflates the grey matter."""
     truth = coarse_run["truth"]
     tissue = tissue_map(sitk.GetArrayFromImage(truth), np.asarray(truth.GetSpacing())[::-1])
     voxel = float(np.prod(truth.GetSpacing()))
     mesh_vol = label_volumes_mm3(coarse_run["grid"])
-    for value in (L.SCALP, L.SKULL, L.CSF, L.GREY_MATTER, L.WHITE_MATTER):
+    for value in (L.SCALP, L.SKULL, L.CSF, L.GREY_MATTER, L.WHITE_MATTER, L.LATERAL_VENTRICLES,
+                  L.THIRD_VENTRICLE, L.FOURTH_VENTRICLE):
         ref = float((tissue == value).sum()) * voxel
+        assert ref > 0, f"the 4 mm phantom has no {L.BY_VALUE[value].name} voxels"
         err = mesh_vol.get(value, 0.0) / ref - 1
         assert abs(err) <= 0.03, f"{L.BY_VALUE[value].name}: mesh volume {100 * err:+.1f} % off the label map"
 

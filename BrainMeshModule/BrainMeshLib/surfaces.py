@@ -7,7 +7,10 @@ white matter with the ventricles, and each ventricle its own cavity. These union
 so their surfaces are made clean by construction, not by repair:
 
 1. every union becomes a smooth implicit field (a signed distance in mm, Gaussian-smoothed),
-   sampled on ONE contouring grid for all surfaces; on that grid each child field is raised
+   sampled on ONE contouring grid for all surfaces (the label grid when its spacing is 0.75-1
+   target edge, else that range's nearest end: finer than coarse labels, so that a cortex
+   thinner than a voxel keeps its volume; never coarser than labels of about the target
+   edge, which would round off thin sulci and gyral blades); on that grid each child field is raised
    to stay a field gap inside its parent (``phi_child >= phi_parent + gap``) and siblings'
    fields sum to at least the gap, and each level is shifted to enclose the label volume;
 2. marching tetrahedra (:func:`marching_tetrahedra`) extracts the exact zero set of each
@@ -624,16 +627,33 @@ def marching_tetrahedra(field: np.ndarray, min_abs: float = 0.0) -> Tuple[np.nda
     return points, tris
 
 
+def contour_spacing_for(spacing_zyx, target_edge_mm: float) -> float:
+    """Spacing (mm) of the contouring grid for a label grid and a target triangle edge.
+
+    The label grid's own spacing, kept between 0.75 and 1 target edge: a contouring grid
+    coarser than the labels rounds off what is thinner than its step (a gyral white-matter
+    blade, a one-voxel sulcus: on the 1.5 mm phantom a 2 mm grid put the white-matter
+    surface 0.54 mm from the voxel truth on average, the 1.5 mm label grid 0.25 mm), and a
+    coarse label grid (4 mm) is contoured finer than its voxels so that the surfaces of a
+    cortex thinner than a voxel keep their volumes through smoothing; below 0.75 edge the
+    triangles only multiply for the remeshing to merge.
+    """
+    return float(np.clip(float(np.max(spacing_zyx)), 0.75 * target_edge_mm, target_edge_mm))
+
+
 def _coarse_steps(spacing_zyx, contour_spacing_mm: float) -> np.ndarray:
-    """Fine-grid index step of one contouring-grid step per axis (1 when no coarser grid)."""
+    """Label-grid index step of one contouring-grid step per axis (1 where they agree within 5 %).
+
+    Above 1 the contouring grid is coarser than the labels, below 1 finer.
+    """
     spacing_zyx = np.asarray(spacing_zyx, dtype=float)
-    if contour_spacing_mm > 1.05 * spacing_zyx.max():
-        return contour_spacing_mm / spacing_zyx
-    return np.ones(3)
+    steps = float(contour_spacing_mm) / spacing_zyx
+    steps[np.abs(steps - 1.0) <= 0.05] = 1.0
+    return steps
 
 
 def _to_contour_grid(phi: np.ndarray, box: Tuple[slice, ...], steps: np.ndarray):
-    """A field of the fine (padded) grid box sampled (trilinear) at the contour-grid nodes in it.
+    """A field of the (padded) label grid box sampled (trilinear) at the contour-grid nodes in it.
 
     The contour grid is one grid for all surfaces (node k at fine index k * step), so that
     every nesting inequality imposed on it holds on the grid the surfaces are extracted from.
@@ -1040,6 +1060,7 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
 def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm: float = 2.0,
                      smoothing_mm: Optional[float] = None, smoothing_iterations: int = 15,
                      smoothing_margin_mm: float = 0.3,
+                     contour_spacing_mm: Optional[float] = None,
                      include_vessels: bool = False,
                      progress: Optional[Progress] = None) -> Dict[str, vtk.vtkPolyData]:
     """Closed, nested, non-touching surfaces of the compartments of a label map.
@@ -1049,11 +1070,12 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     labels : label map (values of DESIGN.md), any grid and orientation.
     gap_mm : minimum distance kept between nested surfaces and between siblings (mm).
     target_edge_mm : edge length of the output triangles (mm; half of it where the surface
-        is thin or near a problem), and the spacing of the contouring grid (the label grid
-        when it is not coarser).
+        is thin or near a problem).
     smoothing_mm : Gaussian scale of the implicit fields (mm); default 0.4 voxel (largest
         spacing); the windowed sinc removes the rest of the staircase.
     smoothing_iterations : windowed-sinc iterations.
+    contour_spacing_mm : spacing of the one contouring grid of all fields (mm); default
+        :func:`contour_spacing_for` (the label spacing within 0.75-1 target edge).
     smoothing_margin_mm : field gap beyond *gap_mm* kept for the smoothing to move vertices in
         (mm): the larger, the fewer vertices go back to their raw position.
     include_vessels : also return stand-alone "arteries" / "veins" surfaces when labelled.
@@ -1074,7 +1096,9 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     spacing_zyx = np.asarray(labels.GetSpacing(), dtype=float)[::-1]
     if smoothing_mm is None:
         smoothing_mm = 0.4 * float(spacing_zyx.max())
-    steps = _coarse_steps(spacing_zyx, target_edge_mm)
+    if contour_spacing_mm is None:
+        contour_spacing_mm = contour_spacing_for(spacing_zyx, target_edge_mm)
+    steps = _coarse_steps(spacing_zyx, contour_spacing_mm)
     pad = _PAD + int(math.ceil(3 * smoothing_mm / spacing_zyx.min())) + int(math.ceil(steps.max()))
     present = [int(v) for v in np.unique(arr) if v]
     tissue = tissue_map(arr, spacing_zyx)
