@@ -1074,10 +1074,10 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     smoothing_mm : Gaussian scale of the implicit fields (mm); default 0.4 voxel (largest
         spacing); the windowed sinc removes the rest of the staircase.
     smoothing_iterations : windowed-sinc iterations.
-    contour_spacing_mm : spacing of the one contouring grid of all fields (mm); default
-        :func:`contour_spacing_for` (the label spacing within 0.75-1 target edge).
     smoothing_margin_mm : field gap beyond *gap_mm* kept for the smoothing to move vertices in
         (mm): the larger, the fewer vertices go back to their raw position.
+    contour_spacing_mm : spacing of the one contouring grid of all fields (mm); default
+        :func:`contour_spacing_for` (the label spacing within 0.75-1 target edge).
     include_vessels : also return stand-alone "arteries" / "veins" surfaces when labelled.
     progress : progress reporter.
 
