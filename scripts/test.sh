@@ -4,4 +4,6 @@ set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$ROOT/scripts/venv.sh"
 cd "$ROOT"
-exec "$ROOT/.venv/bin/python" -m pytest -q -rs "$@"
+# one worker per core, each test file on one worker (its module fixtures are computed once);
+# most stages are single-threaded, so two workers on two cores halve the wall time
+exec "$ROOT/.venv/bin/python" -m pytest -q -rs -n auto --dist loadfile "$@"
