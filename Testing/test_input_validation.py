@@ -64,7 +64,8 @@ def test_a_missing_path_is_named_in_the_error(tmp_path, capsys):
 
 @pytest.mark.parametrize("name,content", [("notes.nii.gz", b"this is text, not a volume\n"),
                                           ("random.nrrd", bytes(range(256)) * 4),
-                                          ("broken.nii.gz", gzip.compress(b"\0" * 100))])
+                                          ("broken.nii.gz", gzip.compress(b"\0" * 100, mtime=0))],
+                         ids=["text", "garbage", "truncated-gzip"])
 def test_a_file_that_is_not_an_image_is_refused(tmp_path, capsys, name, content):
     """A wrong file (text, truncated, garbage) must be refused in one line."""
     p = tmp_path / name
