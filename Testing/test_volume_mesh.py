@@ -268,14 +268,11 @@ def test_quality_improvement_keeps_the_surfaces_and_each_region_volume(improved_
         assert abs(b / a - 1) < 1e-4, f"region {r}: volume changed by {100 * (b / a - 1):+.2e} %"
 
 
-def test_tetgen_writes_nothing_into_the_current_directory(coarse_run, tmp_path, monkeypatch):
-    """TetGen drops _skipped.face/.node where it runs when it rejects a surface; a user's folder
-    must stay clean, whether TetGen succeeds (the phantom) or refuses (two crossing spheres)."""
+def _crossing_spheres_plc():
+    """Points and faces of two crossing spheres (radius 4 mm, centres 5 mm apart): a PLC
+    TetGen cannot mesh (it aborts on it)."""
     import vtk
-    from BrainMeshLib.surfaces import polydata_arrays
-    from BrainMeshLib.volume_mesh import _plc_arrays, _run_tetgen, tetgen_attempts
-    left = sorted(p.name for p in Path(coarse_run["cwd"]).iterdir())
-    assert left == [], f"files written into the working directory: {left}"
+    from BrainMeshLib.volume_mesh import _plc_arrays
     spheres = []
     for x in (0.0, 5.0):
         src = vtk.vtkSphereSource()
@@ -283,7 +280,16 @@ def test_tetgen_writes_nothing_into_the_current_directory(coarse_run, tmp_path, 
         src.SetRadius(4.0)
         src.Update()
         spheres.append(src.GetOutput())
-    points, faces = _plc_arrays(spheres)
+    return _plc_arrays(spheres)
+
+
+def test_tetgen_writes_nothing_into_the_current_directory(coarse_run, tmp_path, monkeypatch):
+    """TetGen drops _skipped.face/.node where it runs when it rejects a surface; a user's folder
+    must stay clean, whether TetGen succeeds (the phantom) or refuses (two crossing spheres)."""
+    from BrainMeshLib.volume_mesh import _run_tetgen, tetgen_attempts
+    left = sorted(p.name for p in Path(coarse_run["cwd"]).iterdir())
+    assert left == [], f"files written into the working directory: {left}"
+    points, faces = _crossing_spheres_plc()
     monkeypatch.chdir(tmp_path)
     with pytest.raises(RuntimeError):
         _run_tetgen(points, faces, tetgen_attempts(2.0, 10.0, None)[0][1])
@@ -294,16 +300,8 @@ def test_tetgen_writes_nothing_into_the_current_directory(coarse_run, tmp_path, 
 def test_a_mesher_that_aborts_gives_a_one_line_error_and_prints_nothing(tmp_path, monkeypatch, capfd):
     """TetGen corrupts its heap on crossing surfaces and the C library aborts it; the user must
     get one clear error (and the next fallback), not a core dump or a Python crash report."""
-    import vtk
-    from BrainMeshLib.volume_mesh import _plc_arrays, _run_tetgen, tetgen_attempts
-    spheres = []
-    for x in (0.0, 5.0):
-        src = vtk.vtkSphereSource()
-        src.SetCenter(x, 0, 0)
-        src.SetRadius(4.0)
-        src.Update()
-        spheres.append(src.GetOutput())
-    points, faces = _plc_arrays(spheres)
+    from BrainMeshLib.volume_mesh import _run_tetgen, tetgen_attempts
+    points, faces = _crossing_spheres_plc()
     monkeypatch.chdir(tmp_path)
     capfd.readouterr()
     with pytest.raises(RuntimeError) as err:
