@@ -22,7 +22,8 @@ so their surfaces are made clean by construction, not by repair:
    raw position the vertices around every problem, until none is left
    (:func:`settle_to_exact`: it ends, at worst on the raw surfaces, which pass);
 4. isotropic remeshing (MeshLib: split, collapse, flip; then tangential relaxation back onto
-   the surface) makes near-equilateral triangles of about the target edge, which TetGen
+   the surface; a vertex that the relaxation moves across a thin sheet goes back) makes
+   near-equilateral triangles of about the target edge, which TetGen
    needs (it keeps every surface vertex and cannot refine around a short edge or a small
    angle); where a sheet is thin, and near every problem the exact check finds, faces are
    remeshed at half the edge, then kept as they came (:func:`remesh_to_exact`);
@@ -818,7 +819,7 @@ def _kept_vertices(points: np.ndarray, tris: np.ndarray, kept_faces: np.ndarray,
 
 
 def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge_mm: float,
-            relax_iterations: int = 5) -> Tuple[np.ndarray, np.ndarray]:
+            relax_iterations: int = 5, reference=None) -> Tuple[np.ndarray, np.ndarray]:
     """Isotropic remeshing of a surface, face by face at the level asked, then relaxation.
 
     *level* per input face: 0 remesh to *target_edge_mm*, 1 to half of it (where a coarse
@@ -828,6 +829,7 @@ def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge
     their neighbours' centroid in the tangent plane and back onto the input surface along
     their normal (Botsch and Kobbelt's isotropic remeshing): near-equilateral triangles
     without moving the surface. Faces of level 2 and their vertices are those of the input.
+    *reference*: the input as a MeshLib mesh, when the caller has it already.
     """
     pts, out_tris = _meshlib_remesh(points, tris, level == 0, target_edge_mm)
     if (level == 1).any():
@@ -846,8 +848,9 @@ def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge
     _, nearest = cKDTree(points[tris].mean(axis=1)).query(pts, k=1)
     movable = ~fixed & (level[nearest] == 0)      # the volume shift stays away from tight places
     if relax_iterations:
-        source = polydata_from_arrays(points, tris)
-        pts = _relax_on_surface(pts, out_tris, fixed, source, relax_iterations, target_edge_mm)
+        if reference is None:
+            reference = _meshlib_mesh(points, tris)
+        pts = _relax_on_surface(pts, out_tris, fixed, reference, relax_iterations, target_edge_mm)
     # vertices on a curved surface put chords inside it: move the free ones out along their
     # normals by the mean sag, so that the remeshed surface encloses the input volume
     v_in = signed_volume_mm3(polydata_from_arrays(points, tris))
@@ -869,21 +872,21 @@ def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge
 
 
 def _relax_on_surface(pts: np.ndarray, tris: np.ndarray, fixed: np.ndarray,
-                      source: vtk.vtkPolyData, iterations: int, edge_mm: float,
+                      reference, iterations: int, edge_mm: float,
                       step: float = 0.5) -> np.ndarray:
-    """Tangential relaxation of the free vertices, each step projected back onto *source*."""
+    """Tangential relaxation of the free vertices, each step projected back onto *reference*
+    (a MeshLib mesh of the surface they came from); the crossings it makes are undone."""
     pts = pts.copy()
     n = len(pts)
     edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
     edges = np.concatenate([edges, edges[:, ::-1]])
     deg = np.maximum(np.bincount(edges[:, 0], minlength=n), 1).astype(float)
     free = ~fixed
-    spts, stris = polydata_arrays(source)
-    reference = _meshlib_mesh(spts, stris)
 
     def scatter(index, values):
         return np.stack([np.bincount(index, weights=values[:, k], minlength=n) for k in range(3)], axis=1)
 
+    start = pts.copy()
     for it in range(iterations):
         a, b, c = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
         normals = scatter(tris.ravel(), np.repeat(np.cross(b - a, c - a), 3, axis=0))
@@ -894,6 +897,30 @@ def _relax_on_surface(pts: np.ndarray, tris: np.ndarray, fixed: np.ndarray,
         # back onto the input surface along the normal (exact signed distance)
         dist = _signed_distances(reference, pts, tris, limit_mm=0.5 * float(edge_mm))
         pts[free] -= dist[free, None] * normals[free]
+    return _untangled(start, pts, tris)
+
+
+def _untangled(before: np.ndarray, after: np.ndarray, tris: np.ndarray, rounds: int = 4) -> np.ndarray:
+    """*after* with the vertices of its new self-intersections (and one ring) put back to *before*.
+
+    A tangential move projected back onto a thin sheet can land on its other side; the
+    triangles that then cross are found exactly and their vertices go back, round by round,
+    while that removes crossings (those already in *before* stay for the caller to handle).
+    """
+    from .surface_checks import self_intersecting_pairs
+    pts = after.copy()
+    back = np.zeros(len(pts), dtype=bool)
+    for _ in range(rounds):
+        i, j = self_intersecting_pairs(polydata_from_arrays(pts.astype(np.float32).astype(np.float64), tris))
+        if len(i) == 0:
+            break
+        hit = np.zeros(len(pts), dtype=bool)
+        hit[tris[np.concatenate([i, j])].ravel()] = True
+        grown = _rings(tris, hit, 1) | back
+        if grown.sum() == back.sum():
+            break
+        back = grown
+        pts[back] = before[back]
     return pts
 
 
@@ -1012,7 +1039,7 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
             if (level[n] == 2).all():
                 current[n] = surfaces[n]
             else:
-                q, f = _remesh(p, t, level[n], target_edge_mm)
+                q, f = _remesh(p, t, level[n], target_edge_mm, reference=meshes[n])
                 # float32-exact: the geometry checked is the one written
                 current[n] = polydata_from_arrays(q.astype(np.float32).astype(np.float64), f)
         problems: Dict[str, List[np.ndarray]] = {n: [] for n in arrays}
