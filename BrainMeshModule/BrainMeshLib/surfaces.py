@@ -958,25 +958,47 @@ def _vertex_normals_of(pts: np.ndarray, tris: np.ndarray) -> np.ndarray:
     return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
 
 
-def _thin_faces(poly: vtk.vtkPolyData, target_edge_mm: float) -> np.ndarray:
+def _thin_faces(poly: vtk.vtkPolyData, target_edge_mm: float, inside=None) -> np.ndarray:
     """Faces where the surface is thinner, or folds closer to itself, than about a target edge.
 
     A vertex is thin when the point 0.75 target edge along its inward normal is outside the
     surface (a thin sheet: a gyral blade of white matter) or the point as far along the
     outward normal is inside it (a narrow fold: a sulcus); coarse triangles there would cut
-    through the other side. These faces start at half the edge length.
+    through the other side. These faces start at half the edge length. *inside* maps points
+    (n, 3) mm to booleans (the surface's implicit field, :func:`_field_inside`); without it the
+    exact signed distance to the surface decides.
     """
     pts, tris = polydata_arrays(poly)
     if len(tris) == 0:
         return np.zeros(0, dtype=bool)
     normals = _vertex_normals_of(pts, tris)
+    h = 0.75 * float(target_edge_mm)
+    if inside is not None:
+        thin = ~inside(pts - h * normals) | inside(pts + h * normals)
+        return thin[tris].any(axis=1)
     reference = _meshlib_mesh(pts, tris)
     thin = np.zeros(len(pts), dtype=bool)
-    h = 0.75 * float(target_edge_mm)
     for sign in (-1.0, 1.0):
         d = _signed_distances(reference, pts + sign * h * normals, tris, limit_mm=2 * h)
         thin |= (d > 0) if sign < 0 else (d < 0)
     return thin[tris].any(axis=1)
+
+
+def _field_inside(field: np.ndarray, cbox, steps, spacing_zyx, pad: int, image: sitk.Image):
+    """Points (n, 3) LPS mm -> inside (field < 0, trilinear) for a contour-grid field: the
+    inverse of the index-to-physical map of :func:`_tetra_surface`; outside the box is outside."""
+    origin = np.asarray(image.GetOrigin(), dtype=float)
+    direction = np.asarray(image.GetDirection(), dtype=float).reshape(3, 3)
+    spacing_xyz = np.asarray(spacing_zyx, dtype=float)[::-1]
+    start = np.array([b.start for b in cbox], dtype=float)
+    steps = np.asarray(steps, dtype=float)
+
+    def inside(points: np.ndarray) -> np.ndarray:
+        fine = (((np.asarray(points, dtype=float) - origin) @ direction) / spacing_xyz)[:, ::-1]
+        grid = (fine + pad) / steps - start
+        return ndi.map_coordinates(field, grid.T, order=1, mode="constant", cval=1.0) < 0
+
+    return inside
 
 
 def _pair_problems(pa: vtk.vtkPolyData, pb: vtk.vtkPolyData, gap_mm: float) -> List[np.ndarray]:
@@ -998,6 +1020,7 @@ def _pair_problems(pa: vtk.vtkPolyData, pb: vtk.vtkPolyData, gap_mm: float) -> L
 
 def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[str, str]],
                     gap_mm: float, target_edge_mm: float, max_rounds: int = 8,
+                    inside: Optional[Dict[str, object]] = None,
                     progress: Optional[Progress] = None):
     """Remesh clean surfaces into near-equilateral triangles and keep them clean.
 
@@ -1007,7 +1030,9 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     length, then kept as they came. A changed triangle always has a vertex in a remeshed
     face, so every problem changes some level; after *max_rounds*, the surfaces still
     failing are given back as they came (clean input), and with them every surface that
-    then fails against one of them (the inputs are clean together).
+    then fails against one of them (the inputs are clean together). *inside*: name -> the
+    surface's implicit field as a points -> inside function (:func:`_field_inside`), to find
+    the thin parts faster (default: exact distances to the surface).
 
     Returns
     -------
@@ -1019,7 +1044,8 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     progress = progress or silent()
     arrays = {n: polydata_arrays(p) for n, p in surfaces.items()}
     centroids = {n: cKDTree(p[t].mean(axis=1)) for n, (p, t) in arrays.items()}
-    level = {n: _thin_faces(surfaces[n], target_edge_mm).astype(np.int8) for n in arrays}
+    inside = inside or {}
+    level = {n: _thin_faces(surfaces[n], target_edge_mm, inside.get(n)).astype(np.int8) for n in arrays}
     # where two surfaces are pressed together (a field gap apart) a coarse chord would cross
     # the gap: half the edge there from the start
     meshes = {n: _meshlib_mesh(*arrays[n]) for n in arrays}
@@ -1545,7 +1571,8 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     pairs = [(a, b) for a, b, _ in structural_pairs(present_tree)]
     settled, reverted = settle_to_exact(raw_surfaces, smooth, pairs, gap_mm,
                                         progress=progress.sub("exact checks", 0.8, 0.97))
-    settled, unremeshed = remesh_to_exact(settled, pairs, gap_mm, target_edge_mm,
+    inside = {n: _field_inside(*fields[n], steps, spacing_zyx, pad, labels) for n in settled}
+    settled, unremeshed = remesh_to_exact(settled, pairs, gap_mm, target_edge_mm, inside=inside,
                                           progress=progress.sub("remeshing", 0.97, 0.985))
     # short edges and small angles first; then small angles again, with no collapse of short
     # edges, where the first pass was given back
