@@ -445,6 +445,24 @@ def near_distances(points: np.ndarray, surface: vtk.vtkPolyData, within_mm: floa
     return idx[near], d[near], g[near]
 
 
+def near_vertices(x: vtk.vtkPolyData, y: vtk.vtkPolyData, within_mm: float) -> np.ndarray:
+    """Indices of the vertices of surface *x* closer than *within_mm* (mm) to surface *y*.
+
+    MeshLib's parallel projection onto *y*'s triangles (exact point-to-triangle distance on
+    the float32 points, the search cut at twice *within_mm*); both MeshLib meshes are kept by
+    geometry, since the exact checks ask the same surfaces again and again.
+    """
+    import meshlib.mrmeshpy as mr
+    px, _ = polydata_arrays(x)
+    if len(px) == 0 or y.GetNumberOfPolys() == 0:
+        return np.zeros(0, dtype=np.int64)
+    probe = _geometry_cached(x, "meshlib", lambda s: _meshlib_mesh(*polydata_arrays(s)))
+    reference = _geometry_cached(y, "meshlib", lambda s: _meshlib_mesh(*polydata_arrays(s)))
+    d = np.asarray(mr.projectAllMeshVertices(reference, probe, upDistLimitSq=(2.0 * within_mm) ** 2).vec,
+                   dtype=np.float64)[:len(px)]
+    return np.flatnonzero(np.abs(d) < within_mm)
+
+
 def _surface_from_field(field, spacing_zyx, offset, image, target_edge_mm, smoothing_iterations):
     raw = _contour(field, spacing_zyx, offset, image, contour_spacing_mm=target_edge_mm)
     if raw.GetNumberOfPoints() == 0:
@@ -759,7 +777,7 @@ def settle_to_exact(raw: Dict[str, vtk.vtkPolyData], smooth: Dict[str, vtk.vtkPo
             found = len(i) > 0
             for x, y in ((a, b), (b, a)):
                 px = at(x)
-                idx, _, _ = near_distances(px, current[y], gap_mm * (1 + 1e-6))
+                idx = near_vertices(current[x], current[y], gap_mm * (1 + 1e-3))   # float32 search: a margin
                 if len(idx):
                     found = True
                     bad[x][idx] = True
@@ -1012,7 +1030,7 @@ def _pair_problems(pa: vtk.vtkPolyData, pb: vtk.vtkPolyData, gap_mm: float) -> L
         where.append(np.concatenate([xa[ta[i]].reshape(-1, 3), xb[tb[j]].reshape(-1, 3)]))
     for x, y in ((pa, pb), (pb, pa)):
         px, _ = polydata_arrays(x)
-        idx, _, _ = near_distances(px, y, gap_mm * (1 + 1e-6))
+        idx = near_vertices(x, y, gap_mm * (1 + 1e-3))   # float32 search: a margin
         if len(idx):
             where.append(px[idx])
     return where
