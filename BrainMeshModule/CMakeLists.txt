@@ -37,6 +37,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/stitching.py
   BrainMeshLib/surface_checks.py
   BrainMeshLib/surface_metrics.py
+  BrainMeshLib/surface_polish.py
   BrainMeshLib/surfaces.py
   BrainMeshLib/tables.py
   BrainMeshLib/tissues.py

@@ -28,9 +28,10 @@ so their surfaces are made clean by construction, not by repair:
    remeshed at half the edge, then kept as they came (:func:`remesh_to_exact`);
 5. the triangles still holding an angle under 20 degrees or an edge under half the target
    are mended in place (edge flips, short-edge collapses, tangential vertex moves), patch
-   by patch, each patch kept only where the exact checks pass (:func:`polish_to_exact`): a
-   face angle under 14.5 degrees forces a tetrahedron of radius-edge ratio over 2 on each
-   side of the face, and a short surface edge beside long ones makes such tetrahedra too.
+   by patch, each patch kept only where the exact checks pass
+   (:func:`BrainMeshLib.surface_polish.polish_to_exact`): a face angle under 14.5 degrees
+   forces a tetrahedron of radius-edge ratio over 2 on each side of the face, and a short
+   surface edge beside long ones makes such tetrahedra too.
 
 :mod:`BrainMeshLib.surface_checks` verifies the result with the same exact checks.
 
@@ -1062,343 +1063,6 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     return current, {n: float((level[n] == 2).mean()) for n in arrays}
 
 
-def triangle_angles_deg(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
-    """The three corner angles (degrees) of each triangle, shape (n, 3)."""
-    p = points[tris]
-    out = []
-    for k in range(3):
-        u, v = p[:, (k + 1) % 3] - p[:, k], p[:, (k + 2) % 3] - p[:, k]
-        den = np.maximum(np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1), 1e-300)
-        out.append(np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", u, v) / den, -1.0, 1.0))))
-    return np.stack(out, axis=1)
-
-
-def _min_angle(p: np.ndarray) -> float:
-    """Smallest corner angle (degrees) of a few triangles (k, 3, 3): from the largest corner
-    cosine, in few numpy calls (the local moves ask it hundreds of thousands of times)."""
-    e = p[:, [1, 2, 0]] - p                       # edge k runs from corner k to corner k + 1
-    l2 = np.einsum("ijk,ijk->ij", e, e)
-    dots = -np.einsum("ijk,ijk->ij", e, e[:, [2, 0, 1]])   # corner k: edges k and k - 1
-    cos = dots / np.sqrt(np.maximum(l2 * l2[:, [2, 0, 1]], 1e-300))
-    return math.degrees(math.acos(min(max(float(cos.max()), -1.0), 1.0)))
-
-
-def _shortest_edges(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
-    p = points[tris]
-    return np.linalg.norm(p - p[:, [1, 2, 0]], axis=2).min(axis=1)
-
-
-def _unit_normals(p: np.ndarray) -> np.ndarray:
-    u, v = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
-    n = u[:, [1, 2, 0]] * v[:, [2, 0, 1]] - u[:, [2, 0, 1]] * v[:, [1, 2, 0]]
-    return n / np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n))[:, None], 1e-300)
-
-
-def _improve_patches(points: np.ndarray, tris: np.ndarray, seeds: np.ndarray, *,
-                     rings: int = 2, min_angle_deg: float = 20.0, max_shift_mm: float = 0.5,
-                     max_turn_deg: float = 45.0, sweeps: int = 6, short_mm: float = 0.0):
-    """Edge flips, short-edge collapses and tangential vertex moves around the *seeds* faces.
-
-    The vertices within ``rings - 1`` rings of the seed triangles may move (their whole fan
-    is in the patch); the faces around them form patches (connected through vertices) whose
-    border never changes, so each patch can later be kept or given back on its own. Each
-    move is made only when it raises the smallest angle of the triangles it touches and
-    turns none of them by more than *max_turn_deg*; no vertex goes farther than
-    *max_shift_mm* from where it was (a collapse puts the kept vertex at the edge midpoint).
-    An edge shorter than *short_mm* is collapsed too when no triangle it touches ends under
-    *min_angle_deg* or under its smallest angle before (a short surface edge next to long
-    ones makes a tetrahedron of large radius-edge ratio).
-
-    Returns
-    -------
-    (points, tris, alive, face_patch, vertex_patch, n_patches): the edited arrays (same
-    vertex indices; dead faces flagged in *alive*), the patch of every input face and of
-    every vertex (-1 outside every patch).
-    """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    n = len(points)
-    inner = np.zeros(n, dtype=bool)
-    inner[tris[seeds].ravel()] = True
-    inner = _rings(tris, inner, rings - 1)
-    # patches as small as they can be, so that a problem gives back little: faces connect
-    # only through movable vertices
-    pf = np.flatnonzero(inner[tris].any(axis=1))
-    k = len(pf)
-    rows = np.repeat(np.arange(k), 3)
-    cols = tris[pf].ravel()
-    on = inner[cols]
-    incidence = coo_matrix((np.ones(int(on.sum())), (rows[on], cols[on])), shape=(k, n)).tocsr()
-    n_patches, lab = connected_components(incidence @ incidence.T, directed=False)
-    face_patch = np.full(len(tris), -1, dtype=np.int64)
-    face_patch[pf] = lab
-    vertex_patch = np.full(n, -1, dtype=np.int64)
-    vertex_patch[tris[pf].ravel()] = np.repeat(lab, 3)
-    movable = inner.copy()
-    pts, faces = points.copy(), tris.copy()
-    alive = np.ones(len(faces), dtype=bool)
-    vf: Dict[int, set] = {}
-    for f in pf:
-        for v in faces[f]:
-            vf.setdefault(int(v), set()).add(int(f))
-    cos_turn = math.cos(math.radians(max_turn_deg))
-
-    def turned_ok(new_p, old_p):
-        return float(np.einsum("ij,ij->i", _unit_normals(new_p), _unit_normals(old_p)).min()) > cos_turn
-
-    def try_flip(f, tri, angles):
-        kmax = int(np.argmax(angles))
-        if angles[kmax] <= 100.0:
-            return False
-        c, a, b = int(tri[kmax]), int(tri[(kmax + 1) % 3]), int(tri[(kmax + 2) % 3])
-        other = [g for g in vf[a] & vf[b] if g != f]
-        if len(other) != 1:
-            return False
-        g = other[0]
-        d = [int(x) for x in faces[g] if x != a and x != b][0]
-        if not (movable[c] or movable[d]) or vf[c] & vf[d]:   # c-d is an edge already
-            return False                  # (vf holds every face of a movable vertex)
-        old = pts[[[a, b, c], [b, a, d]]]
-        new = pts[[[a, d, c], [d, b, c]]]
-        mean = _unit_normals(old).sum(axis=0)
-        mean /= max(np.linalg.norm(mean), 1e-300)
-        if _min_angle(new) <= _min_angle(old) or float((_unit_normals(new) @ mean).min()) <= cos_turn:
-            return False
-        faces[f], faces[g] = (a, d, c), (d, b, c)
-        vf[a].discard(g)
-        vf[b].discard(f)
-        vf[d].add(f)
-        vf[c].add(g)
-        return True
-
-    def try_collapse(tri):
-        e = np.linalg.norm(pts[tri[[1, 2, 0]]] - pts[tri], axis=1)
-        ks = int(np.argmin(e))
-        u, v = int(tri[ks]), int(tri[(ks + 1) % 3])
-        short = e[ks] < short_mm
-        if not (movable[u] and movable[v]) or (e[ks] >= 0.6 * np.sort(e)[1] and not short):
-            return False
-        shared = vf[u] & vf[v]
-        opp = set(faces[list(shared)].ravel().tolist()) - {u, v}
-        ring_u = set(faces[list(vf[u])].ravel().tolist()) - {u}
-        ring_v = set(faces[list(vf[v])].ravel().tolist()) - {v}
-        if len(shared) != 2 or (ring_u & ring_v) != opp or any(len(vf[w]) <= 3 for w in opp):
-            return False
-        mid = 0.5 * (pts[u] + pts[v])
-        if np.linalg.norm(mid - points[u]) > max_shift_mm:
-            return False
-        fan = list((vf[u] | vf[v]) - shared)
-        new_faces = faces[fan].copy()
-        new_faces[new_faces == v] = u
-        moved = pts[new_faces]
-        moved[new_faces == u] = mid
-        before = _min_angle(pts[faces[list(vf[u] | vf[v])]])
-        after = _min_angle(moved)
-        if (after <= before and not (short and after >= min(before, min_angle_deg))) or \
-                not turned_ok(moved, pts[faces[fan]]):
-            return False
-        for g in shared:
-            alive[g] = False
-            for w in faces[g]:
-                vf[int(w)].discard(g)
-        for g in fan:
-            faces[g][faces[g] == v] = u
-            vf[u].add(g)
-        vf[v] = set()
-        movable[v] = False
-        pts[u] = mid
-        return True
-
-    def try_move(w):
-        fan = list(vf[w])
-        ring = np.unique(faces[fan].ravel())
-        ring = ring[ring != w]
-        old = pts[faces[fan]]
-        normal = _unit_normals(old).sum(axis=0)
-        normal /= max(np.linalg.norm(normal), 1e-300)
-        step = pts[ring].mean(axis=0) - pts[w]
-        step -= (step @ normal) * normal                  # tangent plane only
-        target = pts[w] + step
-        if np.linalg.norm(target - points[w]) > max_shift_mm:
-            return False
-        moved = old.copy()
-        moved[faces[fan] == w] = target
-        if _min_angle(moved) <= _min_angle(old) or not turned_ok(moved, old):
-            return False
-        pts[w] = target
-        return True
-
-    for _ in range(sweeps):
-        tried: set = set()                 # vertices moved or tried this sweep
-        cand = pf[alive[pf]]
-        smallest = triangle_angles_deg(pts, faces[cand]).min(axis=1)
-        tiny = _shortest_edges(pts, faces[cand]) < short_mm
-        changed = False
-        for o in np.argsort(np.where(tiny, 0.0, smallest)):
-            if smallest[o] >= min_angle_deg and not tiny[o]:
-                break
-            f = int(cand[o])
-            if not alive[f]:
-                continue
-            tri = faces[f].copy()
-            angles = triangle_angles_deg(pts, tri[None])[0]
-            if angles.min() >= min_angle_deg and _shortest_edges(pts, tri[None])[0] >= short_mm:
-                continue
-            if try_flip(f, tri, angles) or try_collapse(tri):
-                changed = True
-                continue
-            for w in tri:
-                w = int(w)
-                if movable[w] and w not in tried and vf.get(w):
-                    tried.add(w)
-                    if try_move(w):
-                        changed = True
-        if not changed:
-            break
-    # collapses to edge midpoints cut chords into a curved surface: move each patch's free
-    # vertices along their normals by its volume change over its area (at most 0.1 mm)
-    def det(p):
-        return np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])) / 6.0
-
-    live = pf[alive[pf]]
-    dv = (np.bincount(face_patch[live], weights=det(pts[faces[live]]), minlength=n_patches)
-          - np.bincount(face_patch[pf], weights=det(points[tris[pf]]), minlength=n_patches))
-    fn = np.cross(pts[faces[live, 1]] - pts[faces[live, 0]], pts[faces[live, 2]] - pts[faces[live, 0]])
-    area = np.bincount(face_patch[live], weights=0.5 * np.linalg.norm(fn, axis=1), minlength=n_patches)
-    shift = np.clip(-dv / np.maximum(area, 1e-12), -0.1, 0.1)
-    normals = np.zeros_like(pts)
-    for k in range(3):
-        np.add.at(normals, faces[live, k], fn)
-    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
-    free = np.flatnonzero(movable)
-    pts[free] += shift[vertex_patch[free], None] * normals[free]
-    return pts, faces, alive, face_patch, vertex_patch, n_patches
-
-
-def _patched(points, tris, edit, accepted: np.ndarray):
-    """The surface with the *accepted* patches of *edit* (from :func:`_improve_patches`) in
-    place and the others as they were: (points, tris, patch of each output vertex)."""
-    pts, faces, alive, face_patch, vertex_patch, _ = edit
-    take = np.concatenate([accepted, [False]])        # index -1 (outside every patch): False
-    new_face = alive & take[face_patch]
-    out_faces = np.concatenate([tris[~take[face_patch]], faces[new_face]])
-    use_new = take[vertex_patch]
-    pos = np.where(use_new[:, None], pts, points)
-    used = np.unique(out_faces.ravel())
-    remap = np.full(len(points), -1, dtype=np.int64)
-    remap[used] = np.arange(len(used))
-    patch = np.where(use_new, vertex_patch, -1)[used]
-    return pos[used], remap[out_faces], patch
-
-
-def _edges_manifold(tris: np.ndarray) -> bool:
-    """Every directed edge once and its reverse once: closed, manifold, consistently oriented."""
-    directed = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
-    key = directed[:, 0].astype(np.int64) * (int(tris.max()) + 1) + directed[:, 1]
-    rkey = directed[:, 1].astype(np.int64) * (int(tris.max()) + 1) + directed[:, 0]
-    uniq = np.unique(key)
-    return len(uniq) == len(key) and bool(np.isin(rkey, uniq, assume_unique=False).all())
-
-
-def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[str, str]],
-                    gap_mm: float, target_edge_mm: float, min_angle_deg: float = 20.0,
-                    short_edge: float = 0.5, max_rounds: int = 8,
-                    progress: Optional[Progress] = None):
-    """Mend the triangles with an angle under *min_angle_deg* locally; keep the set clean.
-
-    A tetrahedron on a face whose smallest angle is A has a radius-edge ratio of at least
-    1 / (2 sin A): every surface triangle under 14.5 degrees forces a tetrahedron over the
-    bound of 2 on each side of it, whatever the mesher does. Around such triangles
-    :func:`_improve_patches` flips edges, collapses short edges and slides vertices in the
-    tangent plane (each move only when it raises the smallest angle), patch by patch with
-    the patch borders fixed; edges shorter than *short_edge* target edges are collapsed as
-    well (a short surface edge beside long ones makes tetrahedra of large radius-edge ratio:
-    on the 1.5 mm phantom 99.5 % of the tetrahedra over the bounds had a surface edge as
-    their shortest, 0.6 mm long in the median). The set is then checked exactly (closed and
-    manifold, self-intersections, crossings, vertex-to-surface gaps); the patches near a
-    problem are given back as they were, until no problem is left (at worst every patch is
-    given back: the clean input).
-
-    Parameters
-    ----------
-    surfaces : name -> clean surface (closed, manifold, disjoint, *gap_mm* apart).
-    pairs : (outer, inner) and sibling name pairs to check.
-    gap_mm : smallest distance (mm) kept between the surfaces of a pair.
-    target_edge_mm : the surfaces' edge length (mm); moves stay within a quarter of it.
-    min_angle_deg : triangles with a smaller angle (degrees) are mended.
-    short_edge : edges shorter than this fraction of *target_edge_mm* are collapsed.
-
-    Returns
-    -------
-    (surfaces, mended): name -> surface, and name -> number of patches kept.
-    """
-    from scipy.spatial import cKDTree
-    from .surface_checks import self_intersecting_pairs
-    progress = progress or silent()
-    arrays = {n: polydata_arrays(p) for n, p in surfaces.items()}
-    edits, accepted = {}, {}
-    for n, (p, t) in arrays.items():
-        short = short_edge * target_edge_mm
-        seeds = np.flatnonzero((triangle_angles_deg(p, t).min(axis=1) < min_angle_deg)
-                               | (_shortest_edges(p, t) < short)) if len(t) else []
-        if len(seeds):
-            edits[n] = _improve_patches(p, t, seeds, min_angle_deg=min_angle_deg,
-                                        max_shift_mm=0.25 * target_edge_mm, short_mm=short,
-                                        rings=1)
-            accepted[n] = np.ones(edits[n][5], dtype=bool)
-    current = dict(surfaces)
-    patch_of: Dict[str, np.ndarray] = {}
-    dirty = set(edits)
-    for rnd in range(max_rounds):
-        for n in dirty:
-            q, f, patch = _patched(*arrays[n], edits[n], accepted[n])
-            if not _edges_manifold(f):          # never seen; give the surface back whole
-                accepted[n][:] = False
-                q, f, patch = _patched(*arrays[n], edits[n], accepted[n])
-            current[n] = polydata_from_arrays(q.astype(np.float32).astype(np.float64), f)
-            patch_of[n] = patch
-        problems: Dict[str, List[np.ndarray]] = {n: [] for n in arrays}
-        for n in dirty:
-            i, j = self_intersecting_pairs(current[n])
-            if len(i):
-                p, t = polydata_arrays(current[n])
-                problems[n].append(p[t[np.concatenate([i, j])].ravel()])
-        for a, b in pairs:
-            if a in dirty or b in dirty:
-                where = _pair_problems(current[a], current[b], gap_mm)
-                problems[a].extend(where)
-                problems[b].extend(where)
-        reach = target_edge_mm + gap_mm
-        given_back = set()
-        for n, where in problems.items():
-            if not where or n not in edits:
-                continue
-            p, _ = polydata_arrays(current[n])
-            mine = np.flatnonzero(patch_of[n] >= 0)
-            if len(mine):
-                near = cKDTree(p[mine]).query_ball_point(np.concatenate(where), reach)
-                hit = np.unique(patch_of[n][mine[np.concatenate([np.asarray(v, dtype=np.int64) for v in near])]])
-                if len(hit):
-                    accepted[n][hit] = False
-                    given_back.add(n)
-        unresolved = [n for n, w in problems.items() if w] 
-        if unresolved and not given_back:      # a problem no patch is near: give back all
-            for n in unresolved:
-                if n in edits and accepted[n].any():
-                    accepted[n][:] = False
-                    given_back.add(n)
-        dirty = given_back
-        if not dirty:
-            break
-        progress(min((rnd + 1) / max_rounds, 0.99), "mended patches given back: " + ", ".join(
-            f"{n} {int((~accepted[n]).sum())}" for n in sorted(dirty)))
-    if dirty:                                   # out of rounds: the clean input
-        for n in edits:
-            current[n] = surfaces[n]
-            accepted[n][:] = False
-    return current, {n: int(accepted[n].sum()) if n in accepted else 0 for n in arrays}
-
-
 def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm: float = 2.0,
                      smoothing_mm: Optional[float] = None, smoothing_iterations: int = 15,
                      smoothing_margin_mm: float = 0.3,
@@ -1432,7 +1096,7 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     ``RawVertices`` the number of vertices kept at their unsmoothed position, and
     ``UnremeshedFraction`` the share of faces left as contoured (not remeshed), and
     ``MendedPatches`` the number of patches around small-angle triangles mended
-    (:func:`polish_to_exact`).
+    (:func:`BrainMeshLib.surface_polish.polish_to_exact`).
     """
     from .surface_checks import structural_pairs
     progress = progress or silent()
@@ -1522,6 +1186,7 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
                                           progress=progress.sub("remeshing", 0.97, 0.985))
     # short edges and small angles first; then small angles again, with no collapse of short
     # edges, where the first pass was given back
+    from .surface_polish import polish_to_exact
     settled, mended = polish_to_exact(settled, pairs, gap_mm, target_edge_mm,
                                       progress=progress.sub("short edges", 0.985, 0.988))
     settled, again = polish_to_exact(settled, pairs, gap_mm, target_edge_mm, short_edge=0.0,
@@ -1590,6 +1255,15 @@ def _crop(field: np.ndarray, box: Tuple[slice, ...], target: Tuple[slice, ...], 
         dst.append(slice(lo - t.start, hi - t.start))
     out[tuple(dst)] = field[tuple(src)]
     return out
+
+
+def __getattr__(name):
+    """The polish lives in :mod:`BrainMeshLib.surface_polish` (which imports this module);
+    its public names stay reachable from here."""
+    if name in ("polish_to_exact", "triangle_angles_deg"):
+        from . import surface_polish
+        return getattr(surface_polish, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _tag(poly: vtk.vtkPolyData, name: str, value: float) -> None:

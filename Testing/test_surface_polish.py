@@ -1,0 +1,152 @@
+"""Surface polish: the compiled flips, collapses and tangential moves mend bad triangles safely.
+
+The polish runs on every surface of the head right before TetGen, which keeps each surface
+triangle: a triangle under 14.5 degrees forces tetrahedra over the radius-edge bound. Here it
+runs on a small closed surface with many bad triangles (a ball of 8 mm radius contoured by
+marching tetrahedra on a 1 mm grid, vertices jittered by 0.01 mm), once per module, and the
+tests check that it mends them without breaking what the meshes must keep.
+"""
+
+import numpy as np
+import pytest
+import vtk
+
+from BrainMeshLib import surface_polish as SP
+from BrainMeshLib.surface_checks import self_intersecting_pairs
+from BrainMeshLib.surfaces import marching_tetrahedra, polydata_from_arrays, signed_volume_mm3
+
+MIN_ANGLE_DEG = 20.0
+MAX_SHIFT_MM = 0.25
+SHORT_MM = 0.3
+#: the volume-keeping shift along the normals after the sweeps (documented bound, mm)
+VOLUME_SHIFT_MM = 0.1
+
+
+@pytest.fixture(scope="module")
+def ball():
+    """(points, triangles) of the jittered ball: closed, manifold, outward, self-intersection free."""
+    z, y, x = np.mgrid[:24, :24, :24].astype(float)
+    field = np.sqrt((z - 11.5) ** 2 + (y - 11.7) ** 2 + (x - 11.3) ** 2) - 8.0
+    points, tris = marching_tetrahedra(field, min_abs=0.1)
+    points = points + np.random.default_rng(1).normal(0.0, 0.01, points.shape)
+    assert len(self_intersecting_pairs(polydata_from_arrays(points, tris))[0]) == 0, \
+        "the test surface itself must be clean"
+    return points, tris
+
+
+@pytest.fixture(scope="module")
+def seeds(ball):
+    points, tris = ball
+    bad = (SP.triangle_angles_deg(points, tris).min(axis=1) < MIN_ANGLE_DEG) \
+        | (SP._shortest_edges(points, tris) < SHORT_MM)
+    return np.flatnonzero(bad)
+
+
+@pytest.fixture(scope="module")
+def swept(ball, seeds):
+    """The compiled sweeps alone, every vertex of a bad triangle movable."""
+    points, tris = ball
+    movable = np.zeros(len(points), dtype=bool)
+    movable[tris[seeds].ravel()] = True
+    in_play = np.flatnonzero(movable[tris].any(axis=1))
+    out = SP.polish_sweeps(points, tris, in_play, movable, min_angle_deg=MIN_ANGLE_DEG,
+                           max_shift_mm=MAX_SHIFT_MM, short_mm=SHORT_MM)
+    return out, movable
+
+
+@pytest.fixture(scope="module")
+def polished(ball, seeds):
+    """The whole patch polish (sweeps, volume-keeping shift), every patch kept."""
+    points, tris = ball
+    edit = SP._improve_patches(points, tris, seeds, min_angle_deg=MIN_ANGLE_DEG,
+                               max_shift_mm=MAX_SHIFT_MM, short_mm=SHORT_MM, rings=1)
+    q, f, _ = SP._patched(points, tris, edit, np.ones(edit[5], dtype=bool))
+    return q, f
+
+
+def _angles(points, tris):
+    return SP.triangle_angles_deg(points, tris).min(axis=1)
+
+
+def test_the_polish_raises_the_smallest_angle_and_mends_most_bad_triangles(ball, polished):
+    """Every triangle under 14.5 degrees forces a tetrahedron over the radius-edge bound of 2:
+    the polish must raise the worst angle and leave few of them."""
+    before, after = _angles(*ball), _angles(*polished)
+    assert after.min() > before.min(), \
+        f"smallest angle {before.min():.2f} -> {after.min():.2f} degrees: it did not rise"
+    n0, n1 = int((before < 14.5).sum()), int((after < 14.5).sum())
+    assert n1 <= 0.1 * n0, f"triangles under 14.5 degrees {n0} -> {n1}: fewer than 90 % mended"
+    m0, m1 = int((before < MIN_ANGLE_DEG).sum()), int((after < MIN_ANGLE_DEG).sum())
+    assert m1 <= 0.1 * m0, f"triangles under 20 degrees {m0} -> {m1}: fewer than 90 % mended"
+    s0 = int((SP._shortest_edges(*ball) < SHORT_MM).sum())
+    s1 = int((SP._shortest_edges(*polished) < SHORT_MM).sum())
+    assert s1 <= 0.25 * s0, f"triangles with an edge under {SHORT_MM} mm {s0} -> {s1}"
+
+
+def test_the_polished_surface_stays_closed_manifold_and_consistently_oriented(polished):
+    """TetGen needs a watertight, manifold boundary with every face oriented alike."""
+    q, f = polished
+    assert SP._edges_manifold(f), "a directed edge is missing its reverse or appears twice"
+    fe = vtk.vtkFeatureEdges()
+    fe.SetInputData(polydata_from_arrays(q, f))
+    fe.BoundaryEdgesOn()
+    fe.NonManifoldEdgesOn()
+    fe.FeatureEdgesOff()
+    fe.ManifoldEdgesOff()
+    fe.Update()
+    assert fe.GetOutput().GetNumberOfCells() == 0, \
+        f"{fe.GetOutput().GetNumberOfCells()} boundary or non-manifold edges (VTK)"
+    assert signed_volume_mm3(polydata_from_arrays(q, f)) > 0, "the normals no longer face outward"
+
+
+def test_the_polished_surface_is_free_of_self_intersections(polished):
+    """A self-intersecting surface makes TetGen abort."""
+    i, _ = self_intersecting_pairs(polydata_from_arrays(*polished))
+    assert len(i) == 0, f"{len(i)} pairs of triangles cross after the polish"
+
+
+def test_the_sweeps_move_no_vertex_farther_than_max_shift_and_never_a_fixed_one(ball, swept):
+    """The surfaces are a gap apart; the moves stay within a bound so that they keep near
+    the labels, and patch borders stay put so that a patch can be given back alone."""
+    points, tris = ball
+    (pts, faces, alive, _, counts), movable = swept
+    assert counts["collapses"] > 0 and counts["moves"] > 0, f"the sweeps did nothing: {counts}"
+    live = np.unique(faces[alive].ravel())
+    shift = np.linalg.norm(pts[live] - points[live], axis=1)
+    assert shift.max() <= MAX_SHIFT_MM + 1e-9, \
+        f"a vertex moved {shift.max():.3f} mm, over the {MAX_SHIFT_MM} mm bound"
+    fixed = ~movable
+    assert np.array_equal(pts[fixed], points[fixed]), "a vertex that may not move moved"
+    kept = np.flatnonzero(~movable[tris].any(axis=1))
+    assert np.array_equal(faces[kept], tris[kept]) and alive[kept].all(), \
+        "a face without a movable vertex changed"
+
+
+def test_the_whole_polish_keeps_every_vertex_near_its_input(ball, polished):
+    """Sweeps plus the volume-keeping normal shift stay within max_shift + 0.1 mm."""
+    from scipy.spatial import cKDTree
+    q, _ = polished
+    points, _ = ball
+    # vertices keep their order in _patched (the dead ones dropped): match each to its input
+    d, _ = cKDTree(points).query(q)
+    assert d.max() <= MAX_SHIFT_MM + VOLUME_SHIFT_MM + 1e-9, \
+        f"a vertex ended {d.max():.3f} mm from every input vertex"
+
+
+def test_the_polish_keeps_the_enclosed_volume_within_half_a_percent(ball, polished):
+    """The surfaces enclose the label volumes (issue target 3 %): the polish may spend little."""
+    v0 = signed_volume_mm3(polydata_from_arrays(*ball))
+    v1 = signed_volume_mm3(polydata_from_arrays(*polished))
+    assert abs(v1 - v0) <= 0.005 * v0, f"volume {v0:.1f} -> {v1:.1f} mm3 ({(v1 - v0) / v0:+.2%})"
+
+
+def test_the_manifold_check_catches_a_flipped_or_missing_triangle(ball):
+    """polish_to_exact gives a surface back whole when this check fails: it must see a face
+    turned the wrong way and a hole."""
+    _, tris = ball
+    assert SP._edges_manifold(tris), "the clean ball fails the check"
+    flipped = tris.copy()
+    flipped[7] = flipped[7, ::-1]
+    assert not SP._edges_manifold(flipped), "a face turned inside out passed"
+    assert not SP._edges_manifold(np.delete(tris, 7, axis=0)), "a surface with a hole passed"
+    assert not SP._edges_manifold(np.concatenate([tris, tris[:1]])), "a doubled face passed"
