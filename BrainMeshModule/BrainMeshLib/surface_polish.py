@@ -44,6 +44,20 @@ except ImportError:                                         # pragma: no cover -
             return args[0]
         return lambda f: f
 
+
+
+def _kernel(func):
+    """Compile *func* with numba, its machine code cached on disk (next to this file, in
+    NUMBA_CACHE_DIR when set, or the user's cache directory); where no cache directory is
+    writable, compile it anew in each process (about 15 s once)."""
+    try:
+        return njit(cache=True)(func)
+    except RuntimeError:                                  # numba found no writable cache
+        warnings.warn("no writable numba cache directory: the surface polish kernels compile "
+                      "in each process (set NUMBA_CACHE_DIR to a writable folder)")
+        return njit(func)
+
+
 #: most faces one vertex may hold during the polish (a move that would exceed it is not made)
 VALENCE_CAP = 40
 
@@ -85,7 +99,7 @@ def _unit_normals(p: np.ndarray) -> np.ndarray:
 # compiled kernels: flat arrays, vertex -> face table of fixed width (VALENCE_CAP) per slot
 # ---------------------------------------------------------------------------------------------
 
-@njit(cache=True)
+@_kernel
 def _tri_min_deg(a, b, c):
     """Smallest corner angle (degrees) of the triangle a, b, c (points of shape (3,))."""
     best = -1.0
@@ -105,7 +119,7 @@ def _tri_min_deg(a, b, c):
     return math.degrees(math.acos(min(max(best, -1.0), 1.0)))
 
 
-@njit(cache=True)
+@_kernel
 def _tri_normal(a, b, c):
     """Unit normal (x, y, z) of the triangle a, b, c."""
     ux, uy, uz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
@@ -115,7 +129,7 @@ def _tri_normal(a, b, c):
     return nx / s, ny / s, nz / s
 
 
-@njit(cache=True)
+@_kernel
 def _at(pts, x, w, target):
     """Position of vertex *x*, with vertex *w* at *target*."""
     if x == w:
@@ -123,7 +137,7 @@ def _at(pts, x, w, target):
     return pts[x]
 
 
-@njit(cache=True)
+@_kernel
 def _has(vf, cnt, s, f):
     for i in range(cnt[s]):
         if vf[s, i] == f:
@@ -131,14 +145,14 @@ def _has(vf, cnt, s, f):
     return False
 
 
-@njit(cache=True)
+@_kernel
 def _add(vf, cnt, s, f):
     if not _has(vf, cnt, s, f):
         vf[s, cnt[s]] = f
         cnt[s] += 1
 
 
-@njit(cache=True)
+@_kernel
 def _remove(vf, cnt, s, f):
     for i in range(cnt[s]):
         if vf[s, i] == f:
@@ -147,7 +161,7 @@ def _remove(vf, cnt, s, f):
             return
 
 
-@njit(cache=True)
+@_kernel
 def _in(buf, k, x):
     for i in range(k):
         if buf[i] == x:
@@ -155,7 +169,7 @@ def _in(buf, k, x):
     return False
 
 
-@njit(cache=True)
+@_kernel
 def _try_flip(f, tri, angles, pts, faces, movable, slot, vf, cnt, cos_turn):
     """Flip the edge opposite the obtuse corner (over 100 degrees) of face *f* when it raises
     the smallest angle of the two faces and turns neither from their mean normal by more than
@@ -214,7 +228,7 @@ def _try_flip(f, tri, angles, pts, faces, movable, slot, vf, cnt, cos_turn):
     return True
 
 
-@njit(cache=True)
+@_kernel
 def _try_collapse(tri, pts, orig, faces, alive, movable, slot, vf, cnt,
                   min_angle_deg, max_shift_mm, cos_turn, short_mm):
     """Collapse the shortest edge of *tri* to its midpoint when it is short (under 0.6 times
@@ -333,7 +347,7 @@ def _try_collapse(tri, pts, orig, faces, alive, movable, slot, vf, cnt,
     return True
 
 
-@njit(cache=True)
+@_kernel
 def _try_move(w, pts, orig, faces, slot, vf, cnt, max_shift_mm, cos_turn):
     """Move vertex *w* towards the mean of its neighbours in its tangent plane when that raises
     the smallest angle of its fan, turns no face more than the bound and keeps it within
@@ -384,7 +398,7 @@ def _try_move(w, pts, orig, faces, slot, vf, cnt, max_shift_mm, cos_turn):
     return True
 
 
-@njit(cache=True)
+@_kernel
 def _sweep_patches(pts, orig, faces, alive, movable, pf, slot, n_slots, cap,
                    min_angle_deg, max_shift_mm, cos_turn, sweeps, short_mm):
     """The sweeps of flips, collapses and tangential moves over the faces *pf* (in place);
@@ -438,7 +452,7 @@ def _sweep_patches(pts, orig, faces, alive, movable, pf, slot, n_slots, cap,
             key[j] = 0.0 if tiny[j] else smallest[j]
             j += 1
         changed = False
-        for o in np.argsort(key):
+        for o in np.argsort(key, kind="mergesort"):   # stable: ties in face order
             if smallest[o] >= min_angle_deg and not tiny[o]:
                 break
             f = cand[o]
