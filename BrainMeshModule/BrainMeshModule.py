@@ -51,7 +51,8 @@ PAPER = ("Hsu et al., Medical Image Processing for Fully Integrated Subject Spec
 
 #: pip name of each module the core imports that Slicer does not ship (installed on demand)
 PIP_PACKAGES = {"skimage": "scikit-image", "slicerio": "slicerio", "meshio": "meshio",
-                "tetgen": "tetgen", "nibabel": "nibabel", "meshlib": "meshlib", "gmsh": "gmsh"}
+                "tetgen": "tetgen", "nibabel": "nibabel", "meshlib": "meshlib", "gmsh": "gmsh",
+                "numba": "numba"}
 
 
 #
