@@ -27,6 +27,7 @@ from typing import Tuple
 import numpy as np
 import SimpleITK as sitk
 
+from .brain import bounding_box
 from .labels import (ARTERIES, CSF, VEINS, FOURTH_VENTRICLE, GREY_MATTER, LATERAL_VENTRICLES, SCALP, SKULL,
                      THIRD_VENTRICLE, WHITE_MATTER)
 
@@ -465,7 +466,7 @@ def label_map(an: Anatomy, grid: Grid, vessels=(), sheath_mm: float = 0.5,
     core &= domain
     say(0.6, "cortex")
     # grey matter: every domain voxel within the cortical thickness of the white core
-    box = _bbox(domain)
+    box = bounding_box(domain, 0)[0]
     core_img = sitk.GetImageFromArray(core[box].astype(np.uint8))
     core_img.SetSpacing(tuple(float(s) for s in grid.spacing))
     dmap = sitk.GetArrayFromImage(sitk.SignedMaurerDistanceMap(
@@ -486,11 +487,6 @@ def label_map(an: Anatomy, grid: Grid, vessels=(), sheath_mm: float = 0.5,
             labels[depth > 0] = value
     say(1.0, "labels")
     return labels
-
-
-def _bbox(mask: np.ndarray):
-    idx = [np.nonzero(mask.any(axis=tuple(j for j in range(3) if j != i)))[0] for i in range(3)]
-    return tuple(slice(int(i[0]), int(i[-1]) + 1) for i in idx)
 
 
 def enforce_nesting(labels: np.ndarray, iterations: int = 3) -> np.ndarray:

@@ -61,6 +61,7 @@ from scipy import ndimage as ndi
 from vtk.util import numpy_support as nps
 
 from . import labels as L
+from .brain import bounding_box
 from .progress import Progress, silent
 
 #: (surface name, label value, parent surface name): the nesting of the compartments.
@@ -169,12 +170,6 @@ def clean_mask(mask: np.ndarray, spacing_zyx: Sequence[float], *, min_part_mm3: 
         small[0] = False
         mask = mask | small[bg]
     return mask
-
-
-def _bbox(mask: np.ndarray, pad: int) -> Tuple[slice, ...]:
-    idx = [np.flatnonzero(mask.any(axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)]
-    return tuple(slice(max(int(i[0]) - pad, 0), min(int(i[-1]) + pad + 1, mask.shape[ax]))
-                 for ax, i in enumerate(idx))
 
 
 def implicit_field(mask: np.ndarray, spacing_zyx: Sequence[float], sigma_mm: float) -> np.ndarray:
@@ -906,6 +901,7 @@ def _relax_on_surface(pts: np.ndarray, tris: np.ndarray, fixed: np.ndarray,
         return np.stack([np.bincount(index, weights=values[:, k], minlength=n) for k in range(3)], axis=1)
 
     start = pts.copy()
+    probe = _meshlib_mesh(pts, tris)
     for it in range(iterations):
         a, b, c = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
         normals = scatter(tris.ravel(), np.repeat(np.cross(b - a, c - a), 3, axis=0))
@@ -914,7 +910,7 @@ def _relax_on_surface(pts: np.ndarray, tris: np.ndarray, fixed: np.ndarray,
         d -= np.einsum("ij,ij->i", d, normals)[:, None] * normals
         pts[free] += step * d[free]
         # back onto the input surface along the normal (exact signed distance)
-        dist = _signed_distances(reference, pts, tris, limit_mm=0.5 * float(edge_mm))
+        dist = _signed_distances(reference, pts, tris, limit_mm=0.5 * float(edge_mm), probe=probe)
         pts[free] -= dist[free, None] * normals[free]
     return _untangled(start, pts, tris)
 
@@ -944,18 +940,22 @@ def _untangled(before: np.ndarray, after: np.ndarray, tris: np.ndarray, rounds: 
 
 
 def _signed_distances(reference, points: np.ndarray, tris: np.ndarray,
-                      limit_mm: float = float("inf")) -> np.ndarray:
+                      limit_mm: float = float("inf"), probe=None) -> np.ndarray:
     """Signed distance (mm, negative inside) of each point to a MeshLib mesh *reference*.
 
     The points are given with a triangulation (any: that of the reference, or of the surface
     they belong to) because MeshLib's parallel projection takes a mesh; the reference keeps
     its bounding-box tree between calls. Distances beyond *limit_mm* are not searched (their
-    value is then about the limit), which makes the search fast.
+    value is then about the limit), which makes the search fast. *probe*: a MeshLib mesh of
+    *tris* to take the points (a loop moving the same vertices builds it once).
     """
     import meshlib.mrmeshnumpy as mn
     import meshlib.mrmeshpy as mr
-    probe = mn.meshFromFacesVerts(np.ascontiguousarray(tris, dtype=np.int32),
-                                  np.ascontiguousarray(points, dtype=np.float32))
+    if probe is None:
+        probe = _meshlib_mesh(points, tris)
+    else:
+        probe.points.vec = mn.fromNumpyArray(np.ascontiguousarray(points, dtype=np.float32))
+        probe.invalidateCaches()
     limit = float(limit_mm) ** 2 if np.isfinite(limit_mm) else 3.4e38
     return np.asarray(mr.projectAllMeshVertices(reference, probe, upDistLimitSq=limit).vec,
                       dtype=np.float64)[:len(points)]
@@ -1195,7 +1195,7 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
         mask = clean_mask(union, spacing_zyx)
         if not mask.any():
             continue
-        box = _bbox(mask, pad - 1)
+        box = bounding_box(mask, pad - 1)[0]
         raw_fields[name] = _to_contour_grid(implicit_field(mask[box], spacing_zyx, smoothing_mm),
                                             box, steps)
         # the label volume (before specks are dropped) is what the surface must enclose
@@ -1276,7 +1276,7 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
         for value, name in ((L.ARTERIES, "arteries"), (L.VEINS, "veins")):
             if value in present:
                 mask = clean_mask(np.pad(arr == value, pad), spacing_zyx, min_part_mm3=1.0)
-                box = _bbox(mask, pad)
+                box = bounding_box(mask, pad)[0]
                 phi = implicit_field(mask[box], spacing_zyx, smoothing_mm)
                 offset = np.array([b.start for b in box]) - pad
                 poly, dv = _surface_from_field(phi, spacing_zyx, offset, labels,

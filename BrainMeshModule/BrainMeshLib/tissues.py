@@ -27,6 +27,8 @@ import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage as ndi
 
+from .brain import bounding_box
+
 #: class indices of :class:`TissueResult.classes`
 BACKGROUND, CSF_CLASS, GM_CLASS, WM_CLASS = 0, 1, 2, 3
 
@@ -41,11 +43,6 @@ class TissueResult:
     means: np.ndarray
     stds: np.ndarray
     iterations: int
-
-
-def _bbox(mask: np.ndarray, margin: int = 1):
-    idx = np.nonzero(mask)
-    return tuple(slice(max(int(i.min()) - margin, 0), int(i.max()) + margin + 1) for i in idx)
 
 
 def _init_kmeans(x: np.ndarray, k: int = 3, iterations: int = 20, max_samples: int = 200_000) -> np.ndarray:
@@ -121,7 +118,7 @@ def classify_tissues(t1: sitk.Image, mask: sitk.Image, t2: Optional[sitk.Image] 
     m_full = sitk.GetArrayViewFromImage(mask) > 0
     if not m_full.any():
         raise ValueError("the tissue mask is empty")
-    box = _bbox(m_full)
+    box = bounding_box(m_full, 1)[0]
     m = m_full[box]
     chans = [sitk.GetArrayViewFromImage(t1)[box].astype(np.float32)]
     if t2 is not None:
@@ -226,7 +223,7 @@ def refine_grey_white(result: TissueResult, t1: sitk.Image, t2: sitk.Image, *,
     region = cls >= GM_CLASS
     if not region.any():
         return result
-    box = _bbox(region)
+    box = bounding_box(region, 1)[0]
     m = region[box]
     c = cls[box][m]
     post_in = result.posteriors[:, box[0], box[1], box[2]]
