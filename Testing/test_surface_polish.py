@@ -150,3 +150,26 @@ def test_the_manifold_check_catches_a_flipped_or_missing_triangle(ball):
     assert not SP._edges_manifold(flipped), "a face turned inside out passed"
     assert not SP._edges_manifold(np.delete(tris, 7, axis=0)), "a surface with a hole passed"
     assert not SP._edges_manifold(np.concatenate([tris, tris[:1]])), "a doubled face passed"
+
+
+def test_each_mended_patch_can_be_kept_or_given_back_on_its_own(ball, seeds):
+    """The stage gives back, one by one, the patches near a problem the exact checks find; if
+    two patches shared an edited face (an edge flip between them), keeping one without the
+    other would tear the surface, and the whole surface's mending would be lost."""
+    points, tris = ball
+    edit = SP._improve_patches(points, tris, seeds[::7], min_angle_deg=MIN_ANGLE_DEG,
+                               max_shift_mm=MAX_SHIFT_MM, short_mm=SHORT_MM, rings=1)
+    n_patches = edit[5]
+    assert n_patches >= 20, f"the test needs many separate patches, got {n_patches}"
+    rng = np.random.default_rng(3)
+    torn = 0
+    for trial in range(40):
+        accepted = rng.random(n_patches) < 0.5
+        _, f, _ = SP._patched(points, tris, edit, accepted)
+        torn += not SP._edges_manifold(f)
+    for k in range(n_patches):
+        accepted = np.zeros(n_patches, dtype=bool)
+        accepted[k] = True
+        _, f, _ = SP._patched(points, tris, edit, accepted)
+        torn += not SP._edges_manifold(f)
+    assert torn == 0, f"{torn} of {40 + n_patches} partial acceptances tore the surface open"

@@ -270,6 +270,43 @@ def test_labels_that_touch_get_surfaces_a_gap_apart():
     assert report["ok"], "touching labels gave bad surfaces: " + "; ".join(report["problems"])
 
 
+def test_the_implicit_field_says_inside_where_the_surface_encloses_on_an_oblique_grid():
+    """The remeshing finds thin parts from each surface's field (_field_inside): the field must
+    be read at the same physical place the surface was contoured from, on any grid orientation,
+    origin and anisotropic spacing, or thin sheets would be missed and coarse chords cut them."""
+    from BrainMeshLib.brain import bounding_box
+    from BrainMeshLib.surfaces import (_coarse_steps, _field_inside, _tetra_surface,
+                                       _to_contour_grid, _vertex_normals_of, implicit_field,
+                                       polydata_arrays)
+    shape, spacing_xyz = (36, 30, 40), (0.9, 1.2, 1.0)         # (z, y, x) and (x, y, z)
+    image = sitk.Image(shape[2], shape[1], shape[0], sitk.sitkUInt8)
+    image.SetSpacing(spacing_xyz)
+    image.SetOrigin((12.0, -30.0, 7.5))
+    image.SetDirection((0.0, 0.0, -1.0, 1.0, 0.0, 0.0, 0.0, -1.0, 0.0))   # permuted, flipped
+    z, y, x = np.mgrid[:shape[0], :shape[1], :shape[2]]
+    index = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1).astype(float)
+    phys = np.asarray(image.GetOrigin()) + (index * spacing_xyz) @ np.asarray(image.GetDirection()).reshape(3, 3).T
+    centre = phys.mean(axis=0)
+    mask = (np.linalg.norm(phys - centre, axis=1) < 11.0).reshape(shape)
+    pad = 6
+    spacing_zyx = np.asarray(spacing_xyz)[::-1]
+    steps = _coarse_steps(spacing_zyx, 1.5)
+    padded = np.pad(mask, pad)
+    box = bounding_box(padded, pad - 1)[0]
+    field, cbox = _to_contour_grid(implicit_field(padded[box], spacing_zyx, 0.4), box, steps)
+    surface = _tetra_surface(field, cbox, steps, spacing_zyx, pad, image)
+    pts, tris = polydata_arrays(surface)
+    radius = np.linalg.norm(pts - centre, axis=1)
+    assert abs(radius.mean() - 11.0) < 0.6, f"the test sphere came out {radius.mean():.2f} mm, not 11"
+    inside = _field_inside(field, cbox, steps, spacing_zyx, pad, image)
+    normals = _vertex_normals_of(pts, tris)
+    inward, outward = inside(pts - 0.6 * normals), inside(pts + 0.6 * normals)
+    assert inward.mean() > 0.99 and outward.mean() < 0.01, (
+        f"0.6 mm inside the surface the field says inside for {100 * inward.mean():.1f} % of the "
+        f"points, 0.6 mm outside for {100 * outward.mean():.1f} %: field and surface disagree")
+    assert inside(centre[None])[0] and not inside((centre + 30.0)[None])[0]
+
+
 def test_a_label_map_with_foreign_values_is_refused_and_nothing_is_written(tmp_path):
     """A probability map or a FreeSurfer aseg given by mistake must fail clearly, not mesh."""
     arr = np.zeros((20, 20, 20), np.uint8)

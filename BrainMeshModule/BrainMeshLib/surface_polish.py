@@ -26,13 +26,13 @@ doi:10.1145/2833157.2833162
 
 import math
 import warnings
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import vtk
 
 from .progress import Progress, silent
-from .surfaces import _pair_problems, _rings, polydata_arrays, polydata_from_arrays
+from .surfaces import _rings, exact_problems, polydata_arrays, polydata_from_arrays
 
 try:
     from numba import njit
@@ -170,10 +170,11 @@ def _in(buf, k, x):
 
 
 @_kernel
-def _try_flip(f, tri, angles, pts, faces, movable, slot, vf, cnt, cos_turn):
+def _try_flip(f, tri, angles, pts, faces, movable, group, slot, vf, cnt, cos_turn):
     """Flip the edge opposite the obtuse corner (over 100 degrees) of face *f* when it raises
     the smallest angle of the two faces and turns neither from their mean normal by more than
-    the bound."""
+    the bound; never between two faces of different *group* (patches kept or given back
+    one by one must not share an edited face)."""
     kmax = 0
     for k in range(1, 3):
         if angles[k] > angles[kmax]:
@@ -197,7 +198,7 @@ def _try_flip(f, tri, angles, pts, faces, movable, slot, vf, cnt, cos_turn):
         if x != a and x != b:
             d = x
             break
-    if d < 0 or not (movable[c] or movable[d]):
+    if d < 0 or not (movable[c] or movable[d]) or group[f] != group[g]:
         return False
     sd = slot[d]
     for i in range(cnt[sc]):                    # c-d is an edge already
@@ -399,7 +400,7 @@ def _try_move(w, pts, orig, faces, slot, vf, cnt, max_shift_mm, cos_turn):
 
 
 @_kernel
-def _sweep_patches(pts, orig, faces, alive, movable, pf, slot, n_slots, cap,
+def _sweep_patches(pts, orig, faces, alive, movable, group, pf, slot, n_slots, cap,
                    min_angle_deg, max_shift_mm, cos_turn, sweeps, short_mm):
     """The sweeps of flips, collapses and tangential moves over the faces *pf* (in place);
     returns the counts of (flips, collapses, moves, table overflows, sweeps run)."""
@@ -472,7 +473,7 @@ def _sweep_patches(pts, orig, faces, alive, movable, pf, slot, n_slots, cap,
                 shortest = min(shortest, lu)
             if angles.min() >= min_angle_deg and shortest >= short_mm:
                 continue
-            if _try_flip(f, tri, angles, pts, faces, movable, slot, vf, cnt, cos_turn):
+            if _try_flip(f, tri, angles, pts, faces, movable, group, slot, vf, cnt, cos_turn):
                 counts[0] += 1
                 changed = True
                 continue
@@ -495,7 +496,8 @@ def _sweep_patches(pts, orig, faces, alive, movable, pf, slot, n_slots, cap,
 
 def polish_sweeps(points: np.ndarray, tris: np.ndarray, faces_in_play: np.ndarray,
                   movable: np.ndarray, *, min_angle_deg: float = 20.0, max_shift_mm: float = 0.5,
-                  max_turn_deg: float = 45.0, sweeps: int = 6, short_mm: float = 0.0):
+                  max_turn_deg: float = 45.0, sweeps: int = 6, short_mm: float = 0.0,
+                  face_group: Optional[np.ndarray] = None):
     """The compiled sweeps of flips, collapses and tangential moves, on copies of the arrays.
 
     Parameters
@@ -510,6 +512,8 @@ def polish_sweeps(points: np.ndarray, tris: np.ndarray, faces_in_play: np.ndarra
     max_turn_deg : no face normal turns by more than this (degrees) in one move.
     sweeps : passes over the faces in play (stops early when a pass changes nothing).
     short_mm : edges shorter than this (mm) are collapsed too.
+    face_group : (m,) int, the patch of each face: no edge flip joins two patches (default:
+        one patch).
 
     Returns
     -------
@@ -526,7 +530,9 @@ def polish_sweeps(points: np.ndarray, tris: np.ndarray, faces_in_play: np.ndarra
     used = np.unique(faces[pf].ravel())
     slot = np.full(len(pts), -1, dtype=np.int64)
     slot[used] = np.arange(len(used))
-    c = _sweep_patches(pts, orig, faces, alive, mov, pf, slot, len(used), VALENCE_CAP,
+    group = (np.zeros(len(faces), dtype=np.int64) if face_group is None
+             else np.ascontiguousarray(face_group, dtype=np.int64))
+    c = _sweep_patches(pts, orig, faces, alive, mov, group, pf, slot, len(used), VALENCE_CAP,
                        float(min_angle_deg), float(max_shift_mm),
                        math.cos(math.radians(max_turn_deg)), int(sweeps), float(short_mm))
     counts = dict(zip(("flips", "collapses", "moves", "overflows", "sweeps"), (int(x) for x in c)))
@@ -576,7 +582,7 @@ def _improve_patches(points: np.ndarray, tris: np.ndarray, seeds: np.ndarray, *,
     vertex_patch[tris[pf].ravel()] = np.repeat(lab, 3)
     pts, faces, alive, movable, _ = polish_sweeps(
         points, tris, pf, inner, min_angle_deg=min_angle_deg, max_shift_mm=max_shift_mm,
-        max_turn_deg=max_turn_deg, sweeps=sweeps, short_mm=short_mm)
+        max_turn_deg=max_turn_deg, sweeps=sweeps, short_mm=short_mm, face_group=face_patch)
     # collapses to edge midpoints cut chords into a curved surface: move each patch's free
     # vertices along their normals by its volume change over its area (at most 0.1 mm)
     def det(p):
@@ -659,7 +665,6 @@ def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     (surfaces, mended): name -> surface, and name -> number of patches kept.
     """
     from scipy.spatial import cKDTree
-    from .surface_checks import self_intersecting_pairs
     progress = progress or silent()
     arrays = {n: polydata_arrays(p) for n, p in surfaces.items()}
     edits, accepted = {}, {}
@@ -683,17 +688,7 @@ def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
                 q, f, patch = _patched(*arrays[n], edits[n], accepted[n])
             current[n] = polydata_from_arrays(q.astype(np.float32).astype(np.float64), f)
             patch_of[n] = patch
-        problems: Dict[str, List[np.ndarray]] = {n: [] for n in arrays}
-        for n in dirty:
-            i, j = self_intersecting_pairs(current[n])
-            if len(i):
-                p, t = polydata_arrays(current[n])
-                problems[n].append(p[t[np.concatenate([i, j])].ravel()])
-        for a, b in pairs:
-            if a in dirty or b in dirty:
-                where = _pair_problems(current[a], current[b], gap_mm)
-                problems[a].extend(where)
-                problems[b].extend(where)
+        problems = exact_problems(current, pairs, gap_mm, dirty)
         reach = target_edge_mm + gap_mm
         given_back = set()
         for n, where in problems.items():

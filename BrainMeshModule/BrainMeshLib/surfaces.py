@@ -51,7 +51,6 @@ tetrahedral cells. IEICE Trans Inf Syst 1991;E74-D(1):214-224.
 """
 
 import math
-import os
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -344,7 +343,6 @@ def _signed_distance_to(points: np.ndarray, surface: vtk.vtkPolyData):
     vtkImplicitPolyDataDistance evaluates the whole array in C++; the direction is the point
     normal of the surface vertex nearest to each point (good enough to push a point off).
     """
-    from scipy.spatial import cKDTree
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(points) == 0:
         return np.zeros(0), np.zeros((0, 3))
@@ -425,7 +423,6 @@ def near_distances(points: np.ndarray, surface: vtk.vtkPolyData, within_mm: floa
     -------
     (indices of the near points, their signed distances, unit outward gradients there)
     """
-    from scipy.spatial import cKDTree
     spts, stris = polydata_arrays(surface)
     if len(points) == 0 or len(stris) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros((0, 3))
@@ -585,7 +582,7 @@ def marching_tetrahedra(field: np.ndarray, min_abs: float = 0.0) -> Tuple[np.nda
     base = (cz.astype(np.int64) * ny + cy) * nx + cx
     step = np.array([ny * nx, nx, 1], dtype=np.int64)          # node id step along z, y, x
     flat = f.ravel()
-    keys, tri_keys, ref_nodes = [], [], []
+    tri_keys, ref_nodes = [], []
     import itertools
     for perm in itertools.permutations(range(3)):
         # Kuhn tetrahedron: corner 0 -> + e_a -> + e_b -> + e_c (the far corner)
@@ -920,7 +917,8 @@ def _untangled(before: np.ndarray, after: np.ndarray, tris: np.ndarray, rounds: 
 
     A tangential move projected back onto a thin sheet can land on its other side; the
     triangles that then cross are found exactly and their vertices go back, round by round,
-    while that removes crossings (those already in *before* stay for the caller to handle).
+    until no crossing is left or no more vertices go back (crossings already in *before*
+    stay for the caller to handle).
     """
     from .surface_checks import self_intersecting_pairs
     pts = after.copy()
@@ -947,11 +945,11 @@ def _signed_distances(reference, points: np.ndarray, tris: np.ndarray,
     they belong to) because MeshLib's parallel projection takes a mesh; the reference keeps
     its bounding-box tree between calls. Distances beyond *limit_mm* are not searched (their
     value is then about the limit), which makes the search fast. *probe*: a MeshLib mesh of
-    *tris* to take the points (a loop moving the same vertices builds it once).
+    *tris*, given the points in place (a loop moving the same vertices builds it once).
     """
     import meshlib.mrmeshnumpy as mn
     import meshlib.mrmeshpy as mr
-    if probe is None:
+    if probe is None or probe.points.size() != len(points):
         probe = _meshlib_mesh(points, tris)
     else:
         probe.points.vec = mn.fromNumpyArray(np.ascontiguousarray(points, dtype=np.float32))
@@ -1037,6 +1035,28 @@ def _pair_problems(pa: vtk.vtkPolyData, pb: vtk.vtkPolyData, gap_mm: float) -> L
     return where
 
 
+def exact_problems(current: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[str, str]],
+                   gap_mm: float, changed, self_check=None) -> Dict[str, List[np.ndarray]]:
+    """Points (mm) of every problem the exact checks find, per surface: the triangles that
+    cross in each *changed* surface (or each of *self_check*, when given), and, for every pair
+    with a changed member, the triangles that cross the other surface and the vertices closer
+    to it than *gap_mm* (a pair's points go to both). Surfaces not changed since they passed
+    are not checked again, nor pairs of two of them."""
+    from .surface_checks import self_intersecting_pairs
+    problems: Dict[str, List[np.ndarray]] = {n: [] for n in current}
+    for n in (changed if self_check is None else self_check):
+        i, j = self_intersecting_pairs(current[n])
+        if len(i):
+            p, t = polydata_arrays(current[n])
+            problems[n].append(p[t[np.concatenate([i, j])].ravel()])
+    for a, b in pairs:
+        if a in changed or b in changed:
+            where = _pair_problems(current[a], current[b], gap_mm)
+            problems[a].extend(where)
+            problems[b].extend(where)
+    return problems
+
+
 def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[str, str]],
                     gap_mm: float, target_edge_mm: float, max_rounds: int = 8,
                     inside: Optional[Dict[str, object]] = None,
@@ -1059,7 +1079,6 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     came.
     """
     from scipy.spatial import cKDTree
-    from .surface_checks import self_intersecting_pairs
     progress = progress or silent()
     arrays = {n: polydata_arrays(p) for n, p in surfaces.items()}
     centroids = {n: cKDTree(p[t].mean(axis=1)) for n, (p, t) in arrays.items()}
@@ -1077,7 +1096,6 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
             level[x][close[t].any(axis=1)] = np.maximum(level[x][close[t].any(axis=1)], 1)
     current: Dict[str, vtk.vtkPolyData] = {}
     dirty = set(arrays)
-    done = set()
     for rnd in range(max_rounds):
         for n in dirty:
             p, t = arrays[n]
@@ -1087,22 +1105,9 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
                 q, f = _remesh(p, t, level[n], target_edge_mm, reference=meshes[n])
                 # float32-exact: the geometry checked is the one written
                 current[n] = polydata_from_arrays(q.astype(np.float32).astype(np.float64), f)
-        problems: Dict[str, List[np.ndarray]] = {n: [] for n in arrays}
-        for n in dirty:
-            if (level[n] == 2).all():
-                continue
-            i, j = self_intersecting_pairs(current[n])
-            if len(i):
-                p, t = polydata_arrays(current[n])
-                problems[n].append(p[t[np.concatenate([i, j])].ravel()])
-        for a, b in pairs:
-            if (a, b) in done and a not in dirty and b not in dirty:
-                continue
-            where = _pair_problems(current[a], current[b], gap_mm)
-            problems[a].extend(where)
-            problems[b].extend(where)
-            if not where:
-                done.add((a, b))
+        # a surface given back whole is its clean input: no self-check, its pairs again
+        problems = exact_problems(current, pairs, gap_mm, dirty,
+                                  self_check={n for n in dirty if not (level[n] == 2).all()})
         dirty = set()
         for n, where in problems.items():
             if not where or (level[n] == 2).all():
@@ -1117,7 +1122,6 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
             dirty.add(n)
         if not dirty:
             break
-        done = {pr for pr in done if not (set(pr) & dirty)}
         progress(min((rnd + 1) / max_rounds, 0.99), "remeshed finer / kept: " + ", ".join(
             f"{n} {100 * (level[n] == 1).mean():.1f} / {100 * (level[n] == 2).mean():.1f} % of faces"
             for n in sorted(dirty)))
@@ -1286,6 +1290,7 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
                     poly = with_normals(poly)
                     _tag(poly, "SmoothingVolumeChange", dv)
                     out[name] = poly
+    _GEOMETRY_CACHE.clear()           # locators and MeshLib meshes of the intermediate surfaces
     progress(1.0, f"{len(out)} surfaces")
     return out
 
@@ -1327,15 +1332,6 @@ def _crop(field: np.ndarray, box: Tuple[slice, ...], target: Tuple[slice, ...], 
         dst.append(slice(lo - t.start, hi - t.start))
     out[tuple(dst)] = field[tuple(src)]
     return out
-
-
-def __getattr__(name):
-    """The polish lives in :mod:`BrainMeshLib.surface_polish` (which imports this module);
-    its public names stay reachable from here."""
-    if name in ("polish_to_exact", "triangle_angles_deg"):
-        from . import surface_polish
-        return getattr(surface_polish, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _tag(poly: vtk.vtkPolyData, name: str, value: float) -> None:
