@@ -331,3 +331,29 @@ def test_the_cli_exits_2_with_one_line_for_a_blank_label_map(tmp_path):
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "Traceback" not in proc.stderr, f"not one line: {proc.stderr!r}"
     assert not (tmp_path / "out").exists(), "output written for a refused input"
+
+
+def test_vertices_moved_across_a_thin_sheet_go_back_and_the_others_stay():
+    """The remeshing's relaxation can push a vertex through a sheet thinner than a triangle
+    (a gyral blade of white matter); such crossings must be undone where they are, without
+    giving back the relaxation everywhere else."""
+    from BrainMeshLib.surface_checks import self_intersecting_pairs
+    from BrainMeshLib.surfaces import _untangled, marching_tetrahedra, polydata_from_arrays
+    h = 0.5                                                   # grid step (mm)
+    z, y, x = (np.mgrid[:9, :49, :49] - np.array([4, 24, 24])[:, None, None, None]) * h
+    field = np.maximum(np.maximum(np.abs(x) - 10.0, np.abs(y) - 10.0), np.abs(z) - 0.6)
+    points, tris = marching_tetrahedra(field, min_abs=0.05)
+    before = points * h                                       # a closed slab 1.2 mm thick
+    after = before.copy()
+    centre = before.mean(axis=0)
+    top = (before[:, 0] > centre[0] + 0.3) & (np.linalg.norm(before[:, 1:] - centre[1:], axis=1) < 3.0)
+    after[top, 0] -= 1.6                                      # through the bottom face
+    far = np.linalg.norm(before[:, 1:] - centre[1:], axis=1) > 6.0
+    after[far] += 0.01                                        # a harmless move elsewhere
+    assert len(self_intersecting_pairs(polydata_from_arrays(after, tris))[0]) > 0, \
+        "the test must start with crossings"
+    fixed = _untangled(before, after, tris)
+    left = len(self_intersecting_pairs(polydata_from_arrays(fixed, tris))[0])
+    assert left == 0, f"{left} crossing triangle pairs left after undoing the moves"
+    assert np.allclose(fixed[far], after[far]), "moves far from the crossings were undone too"
+    assert np.allclose(fixed[top], before[top]), "the vertices pushed through stayed there"

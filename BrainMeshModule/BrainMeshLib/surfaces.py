@@ -912,7 +912,7 @@ def _relax_on_surface(pts: np.ndarray, tris: np.ndarray, fixed: np.ndarray,
     return _untangled(start, pts, tris)
 
 
-def _untangled(before: np.ndarray, after: np.ndarray, tris: np.ndarray, rounds: int = 4) -> np.ndarray:
+def _untangled(before: np.ndarray, after: np.ndarray, tris: np.ndarray, rounds: int = 12) -> np.ndarray:
     """*after* with the vertices of its new self-intersections (and one ring) put back to *before*.
 
     A tangential move projected back onto a thin sheet can land on its other side; the
