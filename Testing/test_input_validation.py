@@ -236,3 +236,21 @@ def test_a_usage_error_is_one_line_with_exit_2(capsys):
     """argparse's multi-line usage dump is replaced by one line."""
     _assert_one_line_exit_2(["phantom"], capsys, "required")
     _assert_one_line_exit_2(["phantom", "--out", "x", "--noise", "2"], capsys, "between 0 and 1")
+
+
+def test_every_subcommand_and_option_says_what_it_is_for():
+    """`brainmesh COMMAND --help` is the first thing a user reads: every subcommand has a
+    description and every option a help text (an option without one shows a bare name)."""
+    import argparse
+    parser = cli.build_parser()
+    subparsers = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    undocumented = []
+    for name, sub in subparsers.choices.items():
+        if not sub.description:
+            undocumented.append(f"{name} (no description)")
+        for action in sub._actions:
+            if action.option_strings and not action.help:
+                undocumented.append(f"{name} {action.option_strings[0]}")
+            elif not action.option_strings and not action.help:
+                undocumented.append(f"{name} <{action.dest}>")
+    assert not undocumented, f"undocumented in --help: {undocumented}"

@@ -187,43 +187,65 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_register)
 
     p = sub.add_parser("compartments", parents=[common], help="scalp, skull, CSF, grey and white matter labels",
-                       description="Segment the head into the labels of DESIGN.md on the T1 grid.")
-    p.add_argument("--t1", required=True)
+                       description="Segment the head into the labels of DESIGN.md on the T1 grid (bias "
+                                   "correction, brain extraction, grey/white matter, CSF and ventricles, skull "
+                                   "and scalp); writes OUT/labels.nii.gz, OUT/compartments.seg.nrrd and "
+                                   "OUT/biometrics.tsv. A brain-extracted T1 gets no scalp or skull.")
+    p.add_argument("--t1", required=True, help="T1-weighted volume (NIfTI, NRRD, MHA or a DICOM series folder): "
+                                               "every label is on its grid")
     p.add_argument("--t2", default=None, help="T2 (any grid; it is registered to the T1) for CSF")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="output folder (created if missing)")
     p.set_defaults(func=cmd_compartments)
 
-    p = sub.add_parser("surfaces", parents=[common], help="surfaces and tetrahedral head mesh from a label map")
-    p.add_argument("--labels", required=True)
-    p.add_argument("--out", required=True)
+    p = sub.add_parser("surfaces", parents=[common], help="surfaces and tetrahedral head mesh from a label map",
+                       description="Closed, nested, intersection-free surfaces (0.2 mm apart) of every compartment "
+                                   "and the tetrahedral head mesh conforming to them; writes OUT/surfaces/<name>.vtp "
+                                   "(and .stl), OUT/head_mesh.vtu and .msh, OUT/mesh_quality.tsv.")
+    p.add_argument("--labels", required=True, help="label map with the values of DESIGN.md (e.g. labels.nii.gz "
+                                                   "of brainmesh compartments, or an edited one)")
+    p.add_argument("--out", required=True, help="output folder (created if missing)")
     p.set_defaults(func=cmd_surfaces)
 
-    p = sub.add_parser("vessels", parents=[common], help="arteries and veins, centerlines, vessel graph")
-    p.add_argument("--mra", required=True)
-    p.add_argument("--mrv", default=None)
+    p = sub.add_parser("vessels", parents=[common], help="arteries and veins, centerlines, vessel graph",
+                       description="Segment arteries (and veins) by Hessian vesselness, fast marching and a "
+                                   "geodesic active contour; centerlines with radii and the branch graph; writes "
+                                   "OUT/vessel_labels.nii.gz, OUT/vessels.seg.nrrd, OUT/surfaces/arteries.vtp "
+                                   "(veins.vtp), OUT/centerlines.vtp, OUT/centerlines.mrk.json, OUT/branches.tsv.")
+    p.add_argument("--mra", required=True, help="time-of-flight MR angiogram (arteries bright)")
+    p.add_argument("--mrv", default=None, help="MR venogram (veins bright); without it the veins are not segmented")
     p.add_argument("--reference", default=None, help="grid to write vessel labels on (usually the T1)")
     p.add_argument("--seeds", default=None,
                    help="Slicer markups fiducials (.mrk.json): extra seed points (LPS/RAS, frame of --reference "
                         "or the MRA) for vessels the automatic seeding missed; a point labelled 'vein...' seeds the veins")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="output folder (created if missing)")
     p.set_defaults(func=cmd_vessels)
 
-    p = sub.add_parser("hexmesh", parents=[common], help="structured hexahedral vessel mesh from centerlines")
-    p.add_argument("--centerlines", required=True)
-    p.add_argument("--out", required=True)
+    p = sub.add_parser("hexmesh", parents=[common], help="structured hexahedral vessel mesh from centerlines",
+                       description="Structured hexahedral mesh of the vessel lumen swept along the centerlines "
+                                   "(butterfly cross-sections, meshed junctions); writes OUT/hexmesh.vtu and "
+                                   "OUT/hex_quality.tsv.")
+    p.add_argument("--centerlines", required=True, help="centerlines.vtp of brainmesh vessels (point data Radius, mm)")
+    p.add_argument("--out", required=True, help="output folder (created if missing)")
     p.set_defaults(func=cmd_hexmesh)
 
-    p = sub.add_parser("flow", parents=[common], help="Poiseuille network flow and dye transport")
-    p.add_argument("--centerlines", required=True)
-    p.add_argument("--out", required=True)
+    p = sub.add_parser("flow", parents=[common], help="Poiseuille network flow and dye transport",
+                       description="Steady Poiseuille flow through the vessel graph (conductance from each "
+                                   "segment's radius and length) and the transport of a dye bolus along it; "
+                                   "writes OUT/flow.tsv and OUT/dye.tsv.")
+    p.add_argument("--centerlines", required=True, help="centerlines.vtp of brainmesh vessels (point data Radius, mm)")
+    p.add_argument("--out", required=True, help="output folder (created if missing)")
     p.set_defaults(func=cmd_flow)
 
-    p = sub.add_parser("run", parents=[common], help="every stage on one subject")
-    p.add_argument("--t1", required=True)
-    p.add_argument("--t2", default=None)
-    p.add_argument("--mra", default=None)
-    p.add_argument("--mrv", default=None)
-    p.add_argument("--out", required=True)
+    p = sub.add_parser("run", parents=[common], help="every stage on one subject",
+                       description="Every stage on one subject into one results folder: registration of T2, "
+                                   "MRA and MRV to the T1, compartments, vessels, surfaces and tetrahedra, hex "
+                                   "mesh, flow, biometrics, report.html and scene.mrml/scene.mrb for Slicer. "
+                                   "Stages whose inputs did not change since the last run are reused.")
+    p.add_argument("--t1", required=True, help="T1-weighted volume: the reference grid of every result")
+    p.add_argument("--t2", default=None, help="T2 for the CSF (optional; without it CSF comes from the T1)")
+    p.add_argument("--mra", default=None, help="time-of-flight MR angiogram for the arteries (optional)")
+    p.add_argument("--mrv", default=None, help="MR venogram for the veins (optional; used together with --mra)")
+    p.add_argument("--out", required=True, help="results folder (created if missing; re-used on a re-run)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("update", parents=[common],
@@ -236,9 +258,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vessel-labels", default=None, help="edited vessels (labels 9 arteries, 10 veins)")
     p.set_defaults(func=cmd_update)
 
-    p = sub.add_parser("demo", parents=[common], help="phantom + run: the README's first command")
+    p = sub.add_parser("demo", parents=[common], help="phantom + run: the README's first command",
+                       description="Write the digital head phantom into OUT/phantom and run every stage on it "
+                                   "into OUT; the phantom's truth/ makes the results' accuracy measurable.")
     p.add_argument("--out", default="demo", help="output folder (default ./demo)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="phantom random seed (default 0)")
     p.add_argument("--spacing", type=_positive_float, default=1.5,
                    help="phantom T1 voxel size in mm (default 1.5: a few minutes on 2 cores; 1.0 = full size)")
     p.set_defaults(func=cmd_demo)
