@@ -53,6 +53,78 @@ def _phantom_dices(result, truth):
             for name, v in COMPARTMENTS.items()}
 
 
+# ------------------------------------------------------------------ naming the ventricles
+
+def _named_csf(labels: sitk.Image) -> sitk.Image:
+    """The CSF of a label map named again by split_ventricles (grey + white as parenchyma)."""
+    from BrainMeshLib.csf import split_ventricles
+    arr = sitk.GetArrayFromImage(labels)
+    csf = np.isin(arr, L.ALL_CSF)
+    named = split_ventricles(csf, np.isin(arr, (L.GREY_MATTER, L.WHITE_MATTER)),
+                             np.isin(arr, L.INTRACRANIAL), labels.GetSpacing(),
+                             direction=labels.GetDirection())
+    arr[csf] = named[csf]
+    out = sitk.GetImageFromArray(arr)
+    out.CopyInformation(labels)
+    return out
+
+
+@pytest.fixture(scope="module")
+def phantom_tissue(phantom_dir):
+    """The phantom's true labels with the vessel voxels given to the tissue around them, as
+    the compartments stage sees the head (it labels no vessels)."""
+    from BrainMeshLib.surfaces import tissue_map
+    truth = sitk.ReadImage(str(phantom_dir / "truth" / "labels.nii.gz"), sitk.sitkUInt8)
+    out = sitk.GetImageFromArray(tissue_map(sitk.GetArrayFromImage(truth), np.array(truth.GetSpacing())[::-1]))
+    out.CopyInformation(truth)
+    return out
+
+
+@pytest.mark.parametrize("order", ["RAS", "PIR"])
+def test_the_ventricles_are_named_alike_whatever_the_voxel_order_of_the_file(phantom_tissue, order):
+    """A NIfTI stored right-to-left and anterior-first (RAS-wise, as dcm2niix and the Seg3D
+    head write them) or with permuted axes is the same head: the ventricles must be found
+    where they are in the patient, not where the array's indices point (the fourth
+    ventricle, behind the brainstem, was looked for in front of it)."""
+    truth = sitk.GetArrayFromImage(phantom_tissue)
+    reference = sitk.GetArrayFromImage(_named_csf(phantom_tissue))
+    stored = sitk.DICOMOrient(phantom_tissue, order)
+    assert not np.allclose(stored.GetDirection(), np.eye(3).ravel()), "the test grid is not reoriented"
+    back = sitk.GetArrayFromImage(sitk.Resample(_named_csf(stored), phantom_tissue, sitk.Transform(),
+                                                sitk.sitkNearestNeighbor, 0))
+    changed = np.count_nonzero(back != reference)
+    assert changed == 0, f"{changed} voxels named differently when the file is stored {order}"
+    for value in L.VENTRICLES:
+        d = dice(back == value, truth == value)
+        assert d >= 0.95, f"{L.BY_VALUE[value].name} stored {order}: Dice {d:.3f} with the truth"
+
+
+def test_a_deep_interhemispheric_fissure_is_not_taken_for_the_lateral_ventricles():
+    """In an atrophic brain the interhemispheric fissure above the corpus callosum is a deep,
+    wide CSF sheet on the midline, with sulci branching off it; joined to the outer CSF like
+    ventricles whose foramina partial volume opens, it was named lateral ventricle (24 mL on
+    the Seg3D head, which more than doubled its lateral ventricles). A synthetic cavity with
+    two lateral ventricles and such a fissure: the fissure stays subarachnoid CSF, the
+    ventricles are named."""
+    from BrainMeshLib.csf import split_ventricles
+    h = 1.25                                                       # mm
+    z, y, x = np.mgrid[-64:64:h, -90:90:h, -74:74:h]
+    cavity = (x / 70) ** 2 + (y / 86) ** 2 + (z / 60) ** 2 <= 1
+    outer_csf = cavity & ((x / 67) ** 2 + (y / 83) ** 2 + (z / 57) ** 2 > 1)
+    ventricles = {side: cavity & (((x - side * 12) / 5) ** 2 + (y / 25) ** 2 + ((z - 5) / 8) ** 2 <= 1)
+                  for side in (-1, 1)}
+    fissure = cavity & (np.abs(y) <= 40) & (((np.abs(x) <= 3) & (z >= 20))
+                                             | ((np.abs(x) <= 16) & (z >= 20) & (z <= 24)))
+    csf = outer_csf | fissure | ventricles[-1] | ventricles[1]
+    named = split_ventricles(csf, cavity & ~csf, cavity, (h, h, h))
+    fissure_ml = np.count_nonzero(fissure) * h ** 3 / 1000
+    taken = np.count_nonzero(np.isin(named[fissure], L.VENTRICLES)) * h ** 3 / 1000
+    assert taken == 0, f"{taken:.1f} of {fissure_ml:.1f} mL of midline fissure named ventricle"
+    for side, mask in ventricles.items():
+        share = np.mean(named[mask] == L.LATERAL_VENTRICLES)
+        assert share >= 0.99, f"only {100 * share:.0f} % of the {'right' if side < 0 else 'left'} lateral ventricle named"
+
+
 # ------------------------------------------------------------------ phantom, default noise
 
 @pytest.mark.parametrize("name", ["scalp", "skull", "grey matter", "white matter"])

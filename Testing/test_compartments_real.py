@@ -65,6 +65,35 @@ def test_the_skull_matches_the_seg3d_skull_mask(seg3d):
     assert d >= 0.80, f"skull against Seg3D Skull.nrrd: Dice {d:.3f} < 0.80"
 
 
+def _lps_points(image: sitk.Image, mask: np.ndarray) -> np.ndarray:
+    """Physical LPS positions (mm) of the voxels of *mask* (a (z, y, x) array on *image*)."""
+    index = np.argwhere(mask)[:, ::-1].astype(float)
+    direction = np.array(image.GetDirection()).reshape(3, 3)
+    return np.array(image.GetOrigin()) + (index * np.array(image.GetSpacing())) @ direction.T
+
+
+def test_the_ventricles_of_the_seg3d_head_sit_where_the_anatomy_has_them(seg3d):
+    """Ventricle volumes are the biometrics of hydrocephalus and atrophy. The Seg3D file is
+    stored RAS-wise (its array's y runs anterior): the fourth ventricle must be found behind
+    the brainstem, posterior and inferior to the third (it was taken 1.5 mm from the third,
+    in the cisterns in front of the brainstem), and the lateral ventricles are two cavities
+    beside the midline, not the interhemispheric fissure above them (46 % of them lay within
+    4 mm of the midline, 54 mL)."""
+    result, _ = seg3d
+    lab = sitk.GetArrayViewFromImage(result.labels)
+    third = _lps_points(result.labels, lab == L.THIRD_VENTRICLE)
+    fourth = _lps_points(result.labels, lab == L.FOURTH_VENTRICLE)
+    assert len(third) and len(fourth), "the third or the fourth ventricle was not found"
+    behind, below = fourth.mean(axis=0)[1:] - third.mean(axis=0)[1:]
+    below = -below
+    assert behind >= 15.0 and below >= 10.0, \
+        f"the fourth ventricle lies {behind:.1f} mm posterior and {below:.1f} mm inferior of the third"
+    centre = _lps_points(result.labels, np.isin(lab, L.INTRACRANIAL)).mean(axis=0)
+    lateral = _lps_points(result.labels, lab == L.LATERAL_VENTRICLES)
+    on_midline = float(np.mean(np.abs(lateral[:, 0] - centre[0]) < 4.0))
+    assert on_midline < 0.25, f"{100 * on_midline:.0f} % of the lateral ventricles lie within 4 mm of the midline"
+
+
 def test_a_whole_head_is_not_taken_for_a_brain_extracted_volume(seg3d):
     """A whole head must get a scalp and a skull, each a plausible adult volume."""
     result, _ = seg3d

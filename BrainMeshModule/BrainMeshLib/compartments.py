@@ -425,7 +425,7 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         csf |= seam
 
     progress(0.75, "ventricles")
-    csf_named = split_ventricles(csf, grey | white, icv, sp)
+    csf_named = split_ventricles(csf, grey | white, icv, sp, direction=t1.GetDirection())
 
     progress(0.85, "skull and scalp")
     masks: Dict[str, np.ndarray] = {}

@@ -80,24 +80,33 @@ def csf_from_t2(t2: sitk.Image, head: sitk.Image, *, region: Optional[sitk.Image
 
 
 def split_ventricles(csf: np.ndarray, parenchyma: np.ndarray, intracranial: np.ndarray,
-                     spacing_mm, *, surface_mm: float = 3.0, deep_mm: float = 12.0,
+                     spacing_mm, *, direction=None, surface_mm: float = 3.0, deep_mm: float = 12.0,
                      opening_mm: float = 2.0, min_volume_ml: float = 0.05,
-                     min_depth_mm: float = 15.0) -> np.ndarray:
+                     min_depth_mm: float = 15.0, side_share: float = 0.25,
+                     side_mm: float = 4.0) -> np.ndarray:
     """Name the CSF voxels: subarachnoid (3), lateral (6), third (7), fourth (8) ventricles.
 
     Parameters
     ----------
     csf : boolean (z, y, x) CSF mask (all CSF).
     parenchyma : boolean grey + white matter mask (ventricles are enclosed by it).
-    intracranial : boolean intracranial mask. Its centroid and extent orient the naming; the
-        grid's axes are taken as LPS (+x left, +y posterior, +z superior), which holds for
-        images in standard orientation.
+    intracranial : boolean intracranial mask. Its centroid and extent along the patient's
+        axes (LPS: +x left, +y posterior, +z superior) orient the naming.
     spacing_mm : (x, y, z) voxel size.
+    direction : the image's direction cosines (SimpleITK ``GetDirection()``, 9 numbers, row
+        major), which turn voxel axes into patient axes: a NIfTI stored RAS-wise (direction
+        diag(-1, -1, 1), as the Seg3D head) has its array's y running anterior. Default
+        identity (the array's axes are LPS).
     surface_mm : a CSF component reaching this close to the inner skull is outer CSF.
     deep_mm, opening_mm, min_depth_mm : inside the outer CSF, ventricles still joined to it
         (foramina, aqueduct) are found as thick (survive an opening of *opening_mm*) parts
         deeper than *deep_mm*, whose median depth is at least *min_depth_mm*.
     min_volume_ml : smaller candidates stay subarachnoid CSF.
+    side_share, side_mm : a single candidate on the midline is the lateral pair (the septum
+        not resolved) only when at least *side_share* of it lies more than *side_mm* to each
+        side of the midline; the deep interhemispheric fissure above the corpus callosum, a
+        sheet on the midline, does not (Seg3D head: 24 mL of fissure named lateral ventricle
+        before, 14 / 15 % of it beyond 4 mm each side, the lateral pair 42 / 45 %).
 
     Returns
     -------
@@ -112,14 +121,20 @@ def split_ventricles(csf: np.ndarray, parenchyma: np.ndarray, intracranial: np.n
     idx = np.nonzero(intracranial)
     box = tuple(slice(max(int(i.min()) - 1, 0), int(i.max()) + 2) for i in idx)
     csf = csf[box] & intracranial[box]
+    # voxel (z, y, x) -> patient LPS offsets (mm); the origin does not matter for positions
+    # relative to the cavity
+    axes = np.eye(3) if direction is None else np.asarray(direction, dtype=float).reshape(3, 3)
+    to_lps = (axes * np.asarray(spacing_mm, dtype=float)[None, :])[:, ::-1].T    # rows: z, y, x steps
     out[box][csf] = _name_ventricles(csf, parenchyma[box], intracranial[box], spacing_mm, surface_mm,
-                                     deep_mm, opening_mm, min_volume_ml, min_depth_mm)[csf]
+                                     deep_mm, opening_mm, min_volume_ml, min_depth_mm, to_lps,
+                                     side_share, side_mm)[csf]
     return out
 
 
 def _name_ventricles(csf, parenchyma, intracranial, spacing_mm, surface_mm, deep_mm, opening_mm,
-                     min_volume_ml, min_depth_mm) -> np.ndarray:
-    """:func:`split_ventricles` on arrays cropped to the cavity."""
+                     min_volume_ml, min_depth_mm, to_lps, side_share, side_mm) -> np.ndarray:
+    """:func:`split_ventricles` on arrays cropped to the cavity; *to_lps*: (3, 3) matrix whose
+    rows are the LPS steps (mm) of one voxel along z, y and x."""
     out = np.zeros(csf.shape, np.uint8)
     out[csf] = CSF
     sp = tuple(spacing_mm)
@@ -139,44 +154,45 @@ def _name_ventricles(csf, parenchyma, intracranial, spacing_mm, surface_mm, deep
     lab, n = ndi.label(cand)
     if n == 0:
         return out
-    zz, yy, xx = np.nonzero(intracranial)
-    centre = np.array([xx.mean(), yy.mean(), zz.mean()])
-    extent = np.array([xx.max() - xx.min(), yy.max() - yy.min(), zz.max() - zz.min()]) + 1
-    sx = sp[0]
+    cavity = np.argwhere(intracranial[::2, ::2, ::2]) * 2 @ to_lps     # every 8th voxel: enough
+    centre = cavity.mean(axis=0)
+    extent = np.ptp(cavity, axis=0) + np.abs(to_lps).sum(axis=0)
     objs = ndi.find_objects(lab)
     vols = np.bincount(lab.ravel())
-    coms = ndi.center_of_mass(cand, lab, range(1, n + 1))
     info = []
     for i in range(1, n + 1):
         vol = vols[i] * voxel_ml
         if vol < min_volume_ml:
             continue
-        cz, cy, cx = coms[i - 1]
-        rel = (np.array([cx, cy, cz]) - centre) / extent    # -0.5..0.5 of the cavity
-        width_mm = (objs[i - 1][2].stop - objs[i - 1][2].start) * sx
-        joined = bool(np.any(outer[objs[i - 1]][lab[objs[i - 1]] == i]))
-        info.append((i, vol, rel, width_mm, joined))
+        piece = lab[objs[i - 1]] == i
+        where = (np.argwhere(piece) + [s.start for s in objs[i - 1]]) @ to_lps
+        rel = (where.mean(axis=0) - centre) / extent    # -0.5..0.5 of the cavity, LPS
+        width_mm = float(np.ptp(where[:, 0])) + abs(to_lps[:, 0]).max()
+        off = where[:, 0] - centre[0]
+        both_sides = min(np.mean(off > side_mm), np.mean(off < -side_mm)) >= side_share
+        joined = bool(np.any(outer[objs[i - 1]][piece]))
+        info.append((i, vol, rel, width_mm, joined, both_sides))
     named: Dict[int, int] = {}
     # the lateral pair: large, one each side of the midline, at or above the centre of the
     # cavity (or one component spanning both sides when the septum is not resolved)
-    big = [i for i, vol, rel, w, j in info
+    big = [i for i, vol, rel, w, j, both in info
            if vol >= 1.0 and abs(rel[1]) < 0.2 and -0.1 < rel[2] < 0.3
-           and (0.04 <= abs(rel[0]) < 0.2 or (abs(rel[0]) < 0.04 and w > 25.0 and vol >= 5.0))]
+           and (0.04 <= abs(rel[0]) < 0.2 or (abs(rel[0]) < 0.04 and w > 25.0 and vol >= 5.0 and both))]
     for i in big:
         named[i] = LATERAL_VENTRICLES
     if big:
         near_big = ndi.distance_transform_edt(~np.isin(lab, big), sampling=sp[::-1])
-        for i, vol, rel, w, j in info:
+        for i, vol, rel, w, j, _ in info:
             if (i not in named and not j and abs(rel[0]) >= 0.04 and rel[2] > -0.25
                     and np.min(near_big[lab == i]) <= 6.0):
                 named[i] = LATERAL_VENTRICLES     # pieces of a horn cut by partial volume
     # the third: thin, on the midline, below the lateral bodies
-    third = [(vol, i) for i, vol, rel, w, j in info if i not in named and abs(rel[0]) < 0.04
+    third = [(vol, i) for i, vol, rel, w, j, _ in info if i not in named and abs(rel[0]) < 0.04
              and w < 12.0 and vol < 3.0 and abs(rel[1]) < 0.15 and -0.25 < rel[2] < 0.1]
     if third:
         named[max(third)[1]] = THIRD_VENTRICLE
     # the fourth: posterior and inferior, on the midline; an enclosed one first
-    fourth = [(not j, vol, i) for i, vol, rel, w, j in info if i not in named
+    fourth = [(not j, vol, i) for i, vol, rel, w, j, _ in info if i not in named
               and rel[2] < -0.12 and rel[1] > 0.05 and abs(rel[0]) < 0.08 and vol < 5.0]
     if fourth:
         named[max(fourth)[2]] = FOURTH_VENTRICLE
@@ -196,3 +212,4 @@ def _name_ventricles(csf, parenchyma, intracranial, spacing_mm, surface_mm, deep
         grown = joined[iz, iy, ix]
         out[reach] = grown[reach]
     return out
+
