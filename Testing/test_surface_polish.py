@@ -173,3 +173,28 @@ def test_each_mended_patch_can_be_kept_or_given_back_on_its_own(ball, seeds):
         _, f, _ = SP._patched(points, tris, edit, accepted)
         torn += not SP._edges_manifold(f)
     assert torn == 0, f"{torn} of {40 + n_patches} partial acceptances tore the surface open"
+
+
+def test_the_ring_of_a_vertex_is_each_of_its_neighbours_once(ball):
+    """Collapses keep the surface manifold by the link condition (the common neighbours of
+    the edge's two ends are the two opposite vertices), and tangential moves aim at the mean
+    of the neighbours: both count on the ring holding every neighbour exactly once."""
+    points, tris = ball
+    n = len(points)
+    fans = [[] for _ in range(n)]
+    for f, t in enumerate(tris):
+        for x in t:
+            fans[x].append(f)
+    cap = max(len(v) for v in fans)
+    vf = np.full((n, cap), -1, dtype=np.int64)
+    cnt = np.array([len(v) for v in fans], dtype=np.int64)
+    for x, v in enumerate(fans):
+        vf[x, :len(v)] = v
+    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    wrong = 0
+    for x in range(0, n, 7):
+        out = np.empty(3 * cap, dtype=np.int64)
+        k = SP._ring(tris.astype(np.int64), vf, cnt, x, x, out)
+        truth = set(edges[edges[:, 0] == x, 1]) | set(edges[edges[:, 1] == x, 0])
+        wrong += k != len(truth) or set(out[:k].tolist()) != truth
+    assert wrong == 0, f"{wrong} vertices whose ring is not their set of neighbours, each once"

@@ -170,6 +170,20 @@ def _in(buf, k, x):
 
 
 @_kernel
+def _ring(faces, vf, cnt, s, centre, out):
+    """Gather into *out* the vertices of the fan of slot *s* other than its *centre* (each
+    once, in fan order); returns their number. *out* holds at least 3 * cnt[s] entries."""
+    n = 0
+    for i in range(cnt[s]):
+        for k in range(3):
+            x = faces[vf[s, i], k]
+            if x != centre and not _in(out, n, x):
+                out[n] = x
+                n += 1
+    return n
+
+
+@_kernel
 def _try_flip(f, tri, angles, pts, faces, movable, group, slot, vf, cnt, cos_turn):
     """Flip the edge opposite the obtuse corner (over 100 degrees) of face *f* when it raises
     the smallest angle of the two faces and turns neither from their mean normal by more than
@@ -279,24 +293,13 @@ def _try_collapse(tri, pts, orig, faces, alive, movable, slot, vf, cnt,
                 opp[no] = x
                 no += 1
     ring_u = np.empty(3 * cap, dtype=np.int64)
-    nru = 0
-    for i in range(cnt[su]):
-        for k in range(3):
-            x = faces[vf[su, i], k]
-            if x != u and not _in(ring_u, nru, x):
-                ring_u[nru] = x
-                nru += 1
+    nru = _ring(faces, vf, cnt, su, u, ring_u)
+    ring_v = np.empty(3 * cap, dtype=np.int64)
+    nrv = _ring(faces, vf, cnt, sv, v, ring_v)
     n_common = 0
-    seen = np.empty(3 * cap, dtype=np.int64)
-    nseen = 0
-    for i in range(cnt[sv]):
-        for k in range(3):
-            x = faces[vf[sv, i], k]
-            if x != v and not _in(seen, nseen, x):
-                seen[nseen] = x
-                nseen += 1
-                if _in(ring_u, nru, x):
-                    n_common += 1
+    for i in range(nrv):
+        if _in(ring_u, nru, ring_v[i]):
+            n_common += 1
     if n_common != no:                          # link condition: common neighbours = opposite
         return False
     for i in range(no):
@@ -356,17 +359,12 @@ def _try_move(w, pts, orig, faces, slot, vf, cnt, max_shift_mm, cos_turn):
     sw = slot[w]
     n_fan = cnt[sw]
     ring = np.empty(3 * n_fan, dtype=np.int64)
-    nr = 0
+    nr = _ring(faces, vf, cnt, sw, w, ring)
     nx, ny, nz = 0.0, 0.0, 0.0
     for i in range(n_fan):
         h = vf[sw, i]
         m = _tri_normal(pts[faces[h, 0]], pts[faces[h, 1]], pts[faces[h, 2]])
         nx, ny, nz = nx + m[0], ny + m[1], nz + m[2]
-        for k in range(3):
-            x = faces[h, k]
-            if x != w and not _in(ring, nr, x):
-                ring[nr] = x
-                nr += 1
     s = max(math.sqrt(nx * nx + ny * ny + nz * nz), 1e-300)
     nx, ny, nz = nx / s, ny / s, nz / s
     cx, cy, cz = 0.0, 0.0, 0.0
