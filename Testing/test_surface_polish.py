@@ -198,3 +198,42 @@ def test_the_ring_of_a_vertex_is_each_of_its_neighbours_once(ball):
         truth = set(edges[edges[:, 0] == x, 1]) | set(edges[edges[:, 1] == x, 0])
         wrong += k != len(truth) or set(out[:k].tolist()) != truth
     assert wrong == 0, f"{wrong} vertices whose ring is not their set of neighbours, each once"
+
+
+def _bipyramid(sides: int, radius_mm: float = 10.0, height_mm: float = 10.0):
+    """A closed, outward bipyramid: two apices of *sides* faces each (thin triangles)."""
+    a = 2 * np.pi * np.arange(sides) / sides
+    ring = np.stack([radius_mm * np.cos(a), radius_mm * np.sin(a), np.zeros(sides)], axis=1)
+    points = np.concatenate([ring, [[0, 0, height_mm], [0, 0, -height_mm]]])
+    i, j = np.arange(sides), (np.arange(sides) + 1) % sides
+    top, bottom = np.full(sides, sides), np.full(sides, sides + 1)
+    tris = np.concatenate([np.stack([i, j, top], axis=1), np.stack([j, i, bottom], axis=1)])
+    return points, tris.astype(np.int64)
+
+
+def test_vertices_beyond_the_face_table_are_frozen_and_the_user_is_warned():
+    """A vertex with more faces than the polish's table (VALENCE_CAP) is left as it was: the
+    user must learn that part of a surface was not polished, not find it in the mesh."""
+    from BrainMeshLib.progress import Progress
+    sides = SP.VALENCE_CAP + 10
+    points, tris = _bipyramid(sides)
+    seeds = np.arange(len(tris))
+    movable = np.ones(len(points), dtype=bool)
+    pts, _, _, mov, counts = SP.polish_sweeps(points, tris, seeds, movable,
+                                              min_angle_deg=MIN_ANGLE_DEG, max_shift_mm=1.0)
+    assert counts["frozen"] == 2, f"{counts['frozen']} frozen vertices, the two apices expected"
+    assert counts["overflows"] == 2 * (sides - SP.VALENCE_CAP), f"table overflows: {counts}"
+    assert np.array_equal(pts[sides:], points[sides:]) and not mov[sides:].any(), \
+        "an apex beyond the face table moved or stayed movable"
+    messages = []
+    progress = Progress(lambda stage, f, m: messages.append(m), quiet=True)
+    surface = {"bipyramid": polydata_from_arrays(points, tris)}
+    SP.polish_to_exact(surface, [], 0.2, 2.0, progress=progress)
+    warned = [m for m in messages if m.startswith("warning:") and "bipyramid" in m]
+    assert warned and " 2 vertices" in warned[0], \
+        f"no warning names the surface and its 2 unpolished vertices: {messages}"
+    few = _bipyramid(SP.VALENCE_CAP // 2 - 1)
+    messages.clear()
+    SP.polish_to_exact({"bipyramid": polydata_from_arrays(*few)}, [], 0.2, 2.0, progress=progress)
+    assert not [m for m in messages if m.startswith("warning:")], \
+        f"a warning where every vertex fits the table: {messages}"

@@ -517,7 +517,9 @@ def polish_sweeps(points: np.ndarray, tris: np.ndarray, faces_in_play: np.ndarra
     -------
     (points, tris, alive, movable, counts): the edited copies (same vertex and face indices;
     collapsed faces flagged dead in *alive*, collapsed vertices no longer *movable*) and the
-    counts dict of flips, collapses, moves and sweeps made.
+    counts dict of flips, collapses, moves and sweeps made, of the face entries beyond the
+    vertex -> face table ("overflows") and of the movable vertices left as they were because
+    :data:`VALENCE_CAP` faces or more surround them ("frozen").
     """
     pf = np.ascontiguousarray(faces_in_play, dtype=np.int64)
     pts = np.array(points, dtype=np.float64, order="C")
@@ -530,10 +532,13 @@ def polish_sweeps(points: np.ndarray, tris: np.ndarray, faces_in_play: np.ndarra
     slot[used] = np.arange(len(used))
     group = (np.zeros(len(faces), dtype=np.int64) if face_group is None
              else np.ascontiguousarray(face_group, dtype=np.int64))
+    valence = np.bincount(faces[pf].ravel(), minlength=len(pts))
+    frozen = int((mov & (valence >= VALENCE_CAP)).sum())      # the kernel does not move them
     c = _sweep_patches(pts, orig, faces, alive, mov, group, pf, slot, len(used), VALENCE_CAP,
                        float(min_angle_deg), float(max_shift_mm),
                        math.cos(math.radians(max_turn_deg)), int(sweeps), float(short_mm))
     counts = dict(zip(("flips", "collapses", "moves", "overflows", "sweeps"), (int(x) for x in c)))
+    counts["frozen"] = frozen
     return pts, faces, alive, mov, counts
 
 
@@ -555,9 +560,9 @@ def _improve_patches(points: np.ndarray, tris: np.ndarray, seeds: np.ndarray, *,
 
     Returns
     -------
-    (points, tris, alive, face_patch, vertex_patch, n_patches): the edited arrays (same
-    vertex indices; dead faces flagged in *alive*), the patch of every input face and of
-    every vertex (-1 outside every patch).
+    (points, tris, alive, face_patch, vertex_patch, n_patches, counts): the edited arrays
+    (same vertex indices; dead faces flagged in *alive*), the patch of every input face and
+    of every vertex (-1 outside every patch), and the counts of :func:`polish_sweeps`.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -578,7 +583,7 @@ def _improve_patches(points: np.ndarray, tris: np.ndarray, seeds: np.ndarray, *,
     face_patch[pf] = lab
     vertex_patch = np.full(n, -1, dtype=np.int64)
     vertex_patch[tris[pf].ravel()] = np.repeat(lab, 3)
-    pts, faces, alive, movable, _ = polish_sweeps(
+    pts, faces, alive, movable, counts = polish_sweeps(
         points, tris, pf, inner, min_angle_deg=min_angle_deg, max_shift_mm=max_shift_mm,
         max_turn_deg=max_turn_deg, sweeps=sweeps, short_mm=short_mm, face_group=face_patch)
     # collapses to edge midpoints cut chords into a curved surface: move each patch's free
@@ -598,13 +603,13 @@ def _improve_patches(points: np.ndarray, tris: np.ndarray, seeds: np.ndarray, *,
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
     free = np.flatnonzero(movable)
     pts[free] += shift[vertex_patch[free], None] * normals[free]
-    return pts, faces, alive, face_patch, vertex_patch, n_patches
+    return pts, faces, alive, face_patch, vertex_patch, n_patches, counts
 
 
 def _patched(points, tris, edit, accepted: np.ndarray):
     """The surface with the *accepted* patches of *edit* (from :func:`_improve_patches`) in
     place and the others as they were: (points, tris, patch of each output vertex)."""
-    pts, faces, alive, face_patch, vertex_patch, _ = edit
+    pts, faces, alive, face_patch, vertex_patch = edit[:5]
     take = np.concatenate([accepted, [False]])        # index -1 (outside every patch): False
     new_face = alive & take[face_patch]
     out_faces = np.concatenate([tris[~take[face_patch]], faces[new_face]])
@@ -657,6 +662,10 @@ def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     target_edge_mm : the surfaces' edge length (mm); moves stay within a quarter of it.
     min_angle_deg : triangles with a smaller angle (degrees) are mended.
     short_edge : edges shorter than this fraction of *target_edge_mm* are collapsed.
+    max_rounds : rounds of exact checks and give-backs before the clean input is returned.
+    progress : progress reporter; says which patches were given back, and warns (a message
+        starting "warning:") of the vertices left unpolished because :data:`VALENCE_CAP`
+        faces or more surround them.
 
     Returns
     -------
@@ -675,6 +684,10 @@ def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
                                         max_shift_mm=0.25 * target_edge_mm, short_mm=short,
                                         rings=1)
             accepted[n] = np.ones(edits[n][5], dtype=bool)
+            frozen = edits[n][6]["frozen"]
+            if frozen:                          # the user learns that part was not polished
+                progress(0.0, f"warning: {n}: {frozen} vertices with {VALENCE_CAP} or more "
+                              "faces around them were left unpolished")
     current = dict(surfaces)
     patch_of: Dict[str, np.ndarray] = {}
     dirty = set(edits)
