@@ -237,3 +237,53 @@ def test_vertices_beyond_the_face_table_are_frozen_and_the_user_is_warned():
     SP.polish_to_exact({"bipyramid": polydata_from_arrays(*few)}, [], 0.2, 2.0, progress=progress)
     assert not [m for m in messages if m.startswith("warning:")], \
         f"a warning where every vertex fits the table: {messages}"
+
+
+_FIRST_RUN = """
+import json, sys, time
+import numpy as np
+sys.path.insert(0, {testing!r})
+from test_surface_polish import _bipyramid
+from BrainMeshLib import surface_polish as SP
+from BrainMeshLib.progress import Progress
+from BrainMeshLib.surfaces import polydata_from_arrays
+events = []
+progress = Progress(lambda stage, f, m: events.append((time.perf_counter(), m)), quiet=True)
+before = SP.kernels_compiled()
+for run in range(2):
+    t0 = time.perf_counter()
+    events.append((t0, "start %d" % run))
+    SP.polish_to_exact({{"b": polydata_from_arrays(*_bipyramid(20))}}, [], 0.2, 2.0,
+                       progress=progress)
+    events.append((time.perf_counter(), "run %d done in %.2f s" % (run, time.perf_counter() - t0)))
+print(json.dumps({{"before": before, "after": SP.kernels_compiled(), "events": events}}))
+"""
+
+
+def test_a_first_run_says_it_is_compiling_the_polish_and_later_runs_do_not():
+    """The first polish in a fresh process (no numba cache yet) compiles for about 10 s; with
+    no message the stage looks hung. The message must come before the compile, once."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        code = _FIRST_RUN.format(testing=str(Path(__file__).parent))
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                             text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    messages = [m for _, m in res["events"]]
+    assert not res["before"] and res["after"], \
+        f"compiled before the first run {res['before']}, after it {res['after']}: wrong"
+    said = [i for i, m in enumerate(messages) if m == SP.COMPILING_MESSAGE]
+    done = [i for i, m in enumerate(messages) if m.startswith("run ")]
+    assert len(said) == 1 and said[0] < done[0], \
+        f"the compile message must come once, before the first run ends: {messages}"
+    t_start, t_said, t_done = (res["events"][messages.index(m)][0]
+                               for m in ("start 0", SP.COMPILING_MESSAGE, messages[done[0]]))
+    assert t_said - t_start < 0.25 * (t_done - t_start), \
+        f"the message came late, after most of the compile: {res['events']}"

@@ -61,6 +61,24 @@ def _kernel(func):
 #: most faces one vertex may hold during the polish (a move that would exceed it is not made)
 VALENCE_CAP = 40
 
+#: what the user reads while numba compiles the kernels (about 10 s, once per machine)
+COMPILING_MESSAGE = "compiling the surface polish (first run only)"
+
+
+def kernels_compiled() -> bool:
+    """True when the sweep kernels need no compiling before they run: compiled in this
+    process already, their machine code in numba's disk cache for this source, or plain
+    Python (no numba)."""
+    dispatcher = _sweep_patches
+    if not hasattr(dispatcher, "signatures"):             # the plain-Python fallback
+        return True
+    if dispatcher.signatures:
+        return True
+    try:                                                  # numba's index of cached overloads
+        return bool(dispatcher._cache._cache_file._load_index())
+    except (AttributeError, OSError):                     # no cache (or another numba layout)
+        return False
+
 
 def triangle_angles_deg(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
     """The three corner angles (degrees) of each triangle, shape (n, 3)."""
@@ -680,6 +698,8 @@ def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
         seeds = np.flatnonzero((triangle_angles_deg(p, t).min(axis=1) < min_angle_deg)
                                | (_shortest_edges(p, t) < short)) if len(t) else []
         if len(seeds):
+            if not kernels_compiled():          # about 10 s with no other message
+                progress(0.0, COMPILING_MESSAGE)
             edits[n] = _improve_patches(p, t, seeds, min_angle_deg=min_angle_deg,
                                         max_shift_mm=0.25 * target_edge_mm, short_mm=short,
                                         rings=1)
