@@ -287,3 +287,35 @@ def test_a_first_run_says_it_is_compiling_the_polish_and_later_runs_do_not():
                                for m in ("start 0", SP.COMPILING_MESSAGE, messages[done[0]]))
     assert t_said - t_start < 0.25 * (t_done - t_start), \
         f"the message came late, after most of the compile: {res['events']}"
+
+
+def test_the_plain_python_fallback_polishes_exactly_as_the_compiled_kernels(monkeypatch):
+    """Without numba (a Python where it does not install) the polish runs the same functions
+    as plain Python: the surfaces, and so the tetrahedral mesh, must not depend on it."""
+    z, y, x = np.mgrid[:12, :12, :12].astype(float)
+    field = np.sqrt((z - 5.5) ** 2 + (y - 5.7) ** 2 + (x - 5.3) ** 2) - 3.6
+    points, tris = marching_tetrahedra(field, min_abs=0.1)
+    points = points + np.random.default_rng(2).normal(0.0, 0.01, points.shape)
+    assert len(tris) < 2000, f"{len(tris)} faces: too many for plain Python in a test"
+    seeds = np.flatnonzero((SP.triangle_angles_deg(points, tris).min(axis=1) < MIN_ANGLE_DEG)
+                           | (SP._shortest_edges(points, tris) < SHORT_MM))
+
+    def polish():
+        return SP._improve_patches(points, tris, seeds, min_angle_deg=MIN_ANGLE_DEG,
+                                   max_shift_mm=MAX_SHIFT_MM, short_mm=SHORT_MM, rings=1)
+
+    compiled = polish()
+    kernels = [n for n, v in vars(SP).items() if hasattr(v, "py_func")]
+    if not kernels:
+        pytest.skip("numba is not installed: the polish is plain Python already")
+    assert "_sweep_patches" in kernels and "_try_collapse" in kernels, kernels
+    for n in kernels:                   # each kernel calls the others through the module
+        monkeypatch.setattr(SP, n, getattr(SP, n).py_func)
+    plain = polish()
+    counts = compiled[6]
+    assert counts["flips"] and counts["collapses"] and counts["moves"], \
+        f"the test surface needs every kind of move: {counts}"
+    assert plain[6] == counts, f"moves made: plain Python {plain[6]}, compiled {counts}"
+    for name, a, b in zip(("points", "faces", "alive", "face patches", "vertex patches"),
+                          compiled[:5], plain[:5]):
+        assert np.array_equal(a, b), f"the {name} differ between plain Python and compiled"
