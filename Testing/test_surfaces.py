@@ -357,3 +357,59 @@ def test_vertices_moved_across_a_thin_sheet_go_back_and_the_others_stay():
     assert left == 0, f"{left} crossing triangle pairs left after undoing the moves"
     assert np.allclose(fixed[far], after[far]), "moves far from the crossings were undone too"
     assert np.allclose(fixed[top], before[top]), "the vertices pushed through stayed there"
+
+
+def test_the_gap_search_finds_the_same_vertices_as_exact_distances():
+    """The exact checks give back every mended patch whose vertices come closer than the gap
+    to the next surface: a vertex the search misses would leave surfaces closer than the
+    gap (or crossing) in the mesh; one it finds wrongly gives back mending for nothing."""
+    from BrainMeshLib.surfaces import near_vertices, polydata_arrays, polydata_from_arrays
+    import vtk
+
+    def sphere(radius_mm, resolution):
+        src = vtk.vtkSphereSource()
+        src.SetRadius(radius_mm)
+        src.SetThetaResolution(resolution)
+        src.SetPhiResolution(resolution)
+        src.Update()
+        return polydata_arrays(src.GetOutput())
+
+    within_mm = GAP_MM
+    inner = polydata_from_arrays(*sphere(10.0, 90))
+    p, t = sphere(1.0, 120)
+    # outer shell 0.25 mm out, a bump coming in towards the inner sphere and through it
+    # (0.3 mm inside at its top), and a slow wave that puts many vertices near the threshold
+    up = p[:, 2]
+    radius = (10.0 + within_mm + 0.05 + 0.04 * np.sin(7 * np.arctan2(p[:, 1], p[:, 0]))
+              - 0.55 * np.exp(-((1.0 - up) / 0.08) ** 2))
+    outer = polydata_from_arrays(p * radius[:, None], t)
+    points, _ = polydata_arrays(outer)
+    locator = vtk.vtkCellLocator()
+    locator.SetDataSet(inner)
+    locator.BuildLocator()
+    closest, cell, sub, d2 = [0.0, 0.0, 0.0], vtk.reference(0), vtk.reference(0), vtk.reference(0.0)
+    exact = np.empty(len(points))
+    for i, q in enumerate(points):
+        locator.FindClosestPoint(q.tolist(), closest, cell, sub, d2)
+        exact[i] = np.sqrt(d2.get())
+    found = np.zeros(len(points), dtype=bool)
+    found[near_vertices(outer, inner, within_mm)] = True
+    truth = exact < within_mm
+    band = np.abs(exact - within_mm) <= 1e-3 * within_mm     # the documented float32 margin
+    assert truth.sum() > 20 and (~truth).sum() > 20, \
+        f"the test needs vertices on both sides of the gap: {truth.sum()} near, {(~truth).sum()} far"
+    assert (np.abs(exact - within_mm) < 0.1 * within_mm).sum() > 50, \
+        "the test needs many vertices near the threshold"
+    crossing = exact < 0.1 * within_mm
+    assert crossing.sum() > 10 and found[crossing].all(), \
+        f"of {crossing.sum()} vertices where the bump goes through the inner sphere, " \
+        f"{(~found[crossing]).sum()} were not found"
+    missed = np.flatnonzero(truth & ~found & ~band)
+    wrong = np.flatnonzero(found & ~truth & ~band)
+    assert len(missed) == 0, (f"{len(missed)} vertices closer than {within_mm} mm missed, "
+                              f"exact distances {np.round(exact[missed][:5], 4)} mm")
+    assert len(wrong) == 0, (f"{len(wrong)} vertices found that are farther than {within_mm} mm, "
+                             f"exact distances {np.round(exact[wrong][:5], 4)} mm")
+    # the other way round too: inner vertices near the outer surface (the bump's top)
+    back = near_vertices(inner, outer, within_mm)
+    assert len(back) > 0, "no inner vertex found near the bump that goes through it"
