@@ -55,6 +55,20 @@ PIP_PACKAGES = {"skimage": "scikit-image", "slicerio": "slicerio", "meshio": "me
                 "numba": "numba"}
 
 
+def pinnedRequirements(pipNames) -> list:
+    """The pip requirements that install *pipNames* into Slicer's Python without moving its
+    numpy: numpy pinned to the version installed (Slicer and its extensions are built against
+    it, and a package's own pins, e.g. numba 0.68's numpy < 2.6, would otherwise let pip up-
+    or downgrade it)."""
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        numpyVersion = version("numpy")
+    except PackageNotFoundError:                  # numpy without its metadata: ask the module
+        import numpy
+        numpyVersion = numpy.__version__
+    return [name for name in pipNames if name != "numpy"] + [f"numpy=={numpyVersion}"]
+
+
 #
 # BrainMeshModule
 #
@@ -412,9 +426,10 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         return [pip for module, pip in PIP_PACKAGES.items() if importlib.util.find_spec(module) is None]
 
     def installPackages(self, pipNames) -> None:
-        """Install *pipNames* into Slicer's Python (the widget asks the user first)."""
+        """Install *pipNames* into Slicer's Python (the widget asks the user first), numpy kept
+        at Slicer's version (:func:`pinnedRequirements`)."""
         if pipNames:
-            slicer.util.pip_install(list(pipNames))
+            slicer.util.pip_install(pinnedRequirements(pipNames))
 
     # ---- what to run
 

@@ -822,3 +822,29 @@ def test_every_package_the_cores_import_is_offered_for_install_in_slicer():
     third_party = imported - stdlib - SLICER_NAMES - SHIPPED_WITH_SLICER - {"BrainMeshLib", "VesselLib"}
     missing = sorted(third_party - set(offered))
     assert not missing, f"the cores import {missing} but the Slicer module never offers to install them"
+
+
+def test_installing_the_missing_packages_keeps_slicers_numpy_where_it_is():
+    """Slicer and every extension are built against the numpy Slicer ships; a package's own
+    pins (numba 0.68 wants numpy < 2.6) could make pip up- or downgrade it inside Slicer and
+    break modules that have nothing to do with BrainMesh. The install must pin numpy to the
+    version installed, and still ask for every missing package."""
+    import types
+    from importlib.metadata import version
+    calls = []
+    fake_slicer = types.SimpleNamespace(util=types.SimpleNamespace(pip_install=calls.append))
+    ns = module_functions("BrainMeshModule", ["BrainMeshModuleLogic", "pinnedRequirements"],
+                          {"slicer": fake_slicer, "ScriptedLoadableModuleLogic": object,
+                           "pathlib": __import__("pathlib")})
+    logic = ns["BrainMeshModuleLogic"]()
+    logic.installPackages([])
+    assert not calls, f"pip was called with nothing to install: {calls}"
+    wanted = ["numba", "meshio", "scikit-image"]
+    logic.installPackages(wanted)
+    assert len(calls) == 1, f"pip was called {len(calls)} times for one install"
+    requirements = calls[0] if isinstance(calls[0], list) else str(calls[0]).split()
+    pins = [r for r in requirements if re.match(r"numpy\b", r)]
+    assert pins == [f"numpy=={version('numpy')}"], \
+        f"numpy is not pinned to the installed {version('numpy')}: pip was asked for {requirements}"
+    assert [r for r in requirements if r not in pins] == wanted, \
+        f"pip was asked for {requirements}, not for every missing package {wanted}"
