@@ -21,6 +21,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/imageio.py
   BrainMeshLib/labels.py
   BrainMeshLib/markups.py
+  BrainMeshLib/masks.py
   BrainMeshLib/mesh_quality.py
   BrainMeshLib/mrml.py
   BrainMeshLib/phantom.py

@@ -274,7 +274,7 @@ def test_the_implicit_field_says_inside_where_the_surface_encloses_on_an_oblique
     """The remeshing finds thin parts from each surface's field (_field_inside): the field must
     be read at the same physical place the surface was contoured from, on any grid orientation,
     origin and anisotropic spacing, or thin sheets would be missed and coarse chords cut them."""
-    from BrainMeshLib.brain import bounding_box
+    from BrainMeshLib.masks import bounding_box
     from BrainMeshLib.surfaces import (_coarse_steps, _field_inside, _tetra_surface,
                                        _to_contour_grid, _vertex_normals_of, implicit_field,
                                        polydata_arrays)

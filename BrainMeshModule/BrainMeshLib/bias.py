@@ -28,7 +28,7 @@ from typing import List, Optional, Sequence
 import numpy as np
 import SimpleITK as sitk
 
-from .brain import bounding_box
+from .masks import bounding_box
 
 
 @dataclass

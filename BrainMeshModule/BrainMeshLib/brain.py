@@ -26,6 +26,8 @@ import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage as ndi
 
+from .masks import bounding_box
+
 
 @dataclass
 class TissueIntensities:
@@ -56,33 +58,6 @@ def ball(radius_mm: float, spacing_mm: Tuple[float, float, float]) -> np.ndarray
 def _margin_vox(radius_mm: float, spacing_mm) -> Tuple[int, int, int]:
     """Voxels (z, y, x) that a radius of *radius_mm* spans on a grid of *spacing_mm* (x, y, z)."""
     return tuple(int(np.ceil(radius_mm / s)) + 1 for s in tuple(spacing_mm)[::-1])
-
-
-def bounding_box(mask: np.ndarray, margin_vox) -> Tuple[Tuple[slice, ...], list]:
-    """Bounding box of a boolean (z, y, x) *mask* grown by *margin_vox* voxels.
-
-    Parameters
-    ----------
-    mask : boolean array (not empty).
-    margin_vox : int (every axis) or (z, y, x) ints: voxels added on either side
-        (:func:`_margin_vox` converts a radius in mm).
-
-    Returns
-    -------
-    (box, beyond): the numpy slices (z, y, x) of the box clipped to the grid (a SimpleITK
-    image is cut with them reversed, ``image[box[2], box[1], box[0]]``), and per axis how far
-    the box reaches beyond the grid on either side (voxels).
-    """
-    if np.isscalar(margin_vox):
-        margin_vox = (int(margin_vox),) * mask.ndim
-    slices, beyond = [], []
-    for axis, m in enumerate(margin_vox):
-        other = tuple(i for i in range(mask.ndim) if i != axis)
-        idx = np.flatnonzero(mask.any(axis=other))
-        lo, hi = int(idx[0]) - m, int(idx[-1]) + 1 + m
-        slices.append(slice(max(lo, 0), min(hi, mask.shape[axis])))
-        beyond.append((max(0, -lo), max(0, hi - mask.shape[axis])))
-    return tuple(slices), beyond
 
 
 def _squared_distance_mm2(mask: np.ndarray, spacing_mm) -> np.ndarray:

@@ -25,10 +25,11 @@ from scipy import ndimage as ndi
 
 from . import labels as L
 from .bias import bias_from_tissues, correct_bias, denoise_nonlocal, denoise_nonlocal_joint, noise_sigma
-from .brain import bounding_box, close_mm, dilate_mm, erode_mm, extract_brain, is_brain_extracted, largest_component
+from .brain import close_mm, dilate_mm, erode_mm, extract_brain, is_brain_extracted, largest_component
 from .csf import csf_from_t2, split_ventricles
 from .errors import InputError
 from .imageio import validate_image
+from .masks import bounding_box
 from .progress import Progress, silent
 from .separation import sulcal_seam
 from .skull_scalp import head_mask, outer_skull, skull_from_t1

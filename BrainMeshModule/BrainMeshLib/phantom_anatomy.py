@@ -27,9 +27,9 @@ from typing import Tuple
 import numpy as np
 import SimpleITK as sitk
 
-from .brain import bounding_box
 from .labels import (ARTERIES, CSF, VEINS, FOURTH_VENTRICLE, GREY_MATTER, LATERAL_VENTRICLES, SCALP, SKULL,
                      THIRD_VENTRICLE, WHITE_MATTER)
+from .masks import bounding_box
 
 
 # ---------------------------------------------------------------- grids

@@ -27,7 +27,8 @@ import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage as ndi
 
-from .brain import _margin_vox, bounding_box, close_mm, dilate_mm, erode_mm, largest_component, open_mm
+from .brain import _margin_vox, close_mm, dilate_mm, erode_mm, largest_component, open_mm
+from .masks import bounding_box
 
 
 def _fill_holes_slicewise(mask: np.ndarray) -> np.ndarray:

@@ -60,7 +60,7 @@ from scipy import ndimage as ndi
 from vtk.util import numpy_support as nps
 
 from . import labels as L
-from .brain import bounding_box
+from .masks import bounding_box
 from .progress import Progress, silent
 
 #: (surface name, label value, parent surface name): the nesting of the compartments.

@@ -27,7 +27,7 @@ import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage as ndi
 
-from .brain import bounding_box
+from .masks import bounding_box
 
 #: class indices of :class:`TissueResult.classes`
 BACKGROUND, CSF_CLASS, GM_CLASS, WM_CLASS = 0, 1, 2, 3
