@@ -173,3 +173,149 @@ def test_each_mended_patch_can_be_kept_or_given_back_on_its_own(ball, seeds):
         _, f, _ = SP._patched(points, tris, edit, accepted)
         torn += not SP._edges_manifold(f)
     assert torn == 0, f"{torn} of {40 + n_patches} partial acceptances tore the surface open"
+
+
+def test_the_ring_of_a_vertex_is_each_of_its_neighbours_once(ball):
+    """Collapses keep the surface manifold by the link condition (the common neighbours of
+    the edge's two ends are the two opposite vertices), and tangential moves aim at the mean
+    of the neighbours: both count on the ring holding every neighbour exactly once."""
+    points, tris = ball
+    n = len(points)
+    fans = [[] for _ in range(n)]
+    for f, t in enumerate(tris):
+        for x in t:
+            fans[x].append(f)
+    cap = max(len(v) for v in fans)
+    vf = np.full((n, cap), -1, dtype=np.int64)
+    cnt = np.array([len(v) for v in fans], dtype=np.int64)
+    for x, v in enumerate(fans):
+        vf[x, :len(v)] = v
+    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    wrong = 0
+    for x in range(0, n, 7):
+        out = np.empty(3 * cap, dtype=np.int64)
+        k = SP._ring(tris.astype(np.int64), vf, cnt, x, x, out)
+        truth = set(edges[edges[:, 0] == x, 1]) | set(edges[edges[:, 1] == x, 0])
+        wrong += k != len(truth) or set(out[:k].tolist()) != truth
+    assert wrong == 0, f"{wrong} vertices whose ring is not their set of neighbours, each once"
+
+
+def _bipyramid(sides: int, radius_mm: float = 10.0, height_mm: float = 10.0):
+    """A closed, outward bipyramid: two apices of *sides* faces each (thin triangles)."""
+    a = 2 * np.pi * np.arange(sides) / sides
+    ring = np.stack([radius_mm * np.cos(a), radius_mm * np.sin(a), np.zeros(sides)], axis=1)
+    points = np.concatenate([ring, [[0, 0, height_mm], [0, 0, -height_mm]]])
+    i, j = np.arange(sides), (np.arange(sides) + 1) % sides
+    top, bottom = np.full(sides, sides), np.full(sides, sides + 1)
+    tris = np.concatenate([np.stack([i, j, top], axis=1), np.stack([j, i, bottom], axis=1)])
+    return points, tris.astype(np.int64)
+
+
+def test_vertices_beyond_the_face_table_are_frozen_and_the_user_is_warned():
+    """A vertex with more faces than the polish's table (VALENCE_CAP) is left as it was: the
+    user must learn that part of a surface was not polished, not find it in the mesh."""
+    from BrainMeshLib.progress import Progress
+    sides = SP.VALENCE_CAP + 10
+    points, tris = _bipyramid(sides)
+    seeds = np.arange(len(tris))
+    movable = np.ones(len(points), dtype=bool)
+    pts, _, _, mov, counts = SP.polish_sweeps(points, tris, seeds, movable,
+                                              min_angle_deg=MIN_ANGLE_DEG, max_shift_mm=1.0)
+    assert counts["frozen"] == 2, f"{counts['frozen']} frozen vertices, the two apices expected"
+    assert counts["overflows"] == 2 * (sides - SP.VALENCE_CAP), f"table overflows: {counts}"
+    assert np.array_equal(pts[sides:], points[sides:]) and not mov[sides:].any(), \
+        "an apex beyond the face table moved or stayed movable"
+    messages = []
+    progress = Progress(lambda stage, f, m: messages.append(m), quiet=True)
+    surface = {"bipyramid": polydata_from_arrays(points, tris)}
+    SP.polish_to_exact(surface, [], 0.2, 2.0, progress=progress)
+    warned = [m for m in messages if m.startswith("warning:") and "bipyramid" in m]
+    assert warned and " 2 vertices" in warned[0], \
+        f"no warning names the surface and its 2 unpolished vertices: {messages}"
+    few = _bipyramid(SP.VALENCE_CAP // 2 - 1)
+    messages.clear()
+    SP.polish_to_exact({"bipyramid": polydata_from_arrays(*few)}, [], 0.2, 2.0, progress=progress)
+    assert not [m for m in messages if m.startswith("warning:")], \
+        f"a warning where every vertex fits the table: {messages}"
+
+
+_FIRST_RUN = """
+import json, sys, time
+import numpy as np
+sys.path.insert(0, {testing!r})
+from test_surface_polish import _bipyramid
+from BrainMeshLib import surface_polish as SP
+from BrainMeshLib.progress import Progress
+from BrainMeshLib.surfaces import polydata_from_arrays
+events = []
+progress = Progress(lambda stage, f, m: events.append((time.perf_counter(), m)), quiet=True)
+before = SP.kernels_compiled()
+for run in range(2):
+    t0 = time.perf_counter()
+    events.append((t0, "start %d" % run))
+    SP.polish_to_exact({{"b": polydata_from_arrays(*_bipyramid(20))}}, [], 0.2, 2.0,
+                       progress=progress)
+    events.append((time.perf_counter(), "run %d done in %.2f s" % (run, time.perf_counter() - t0)))
+print(json.dumps({{"before": before, "after": SP.kernels_compiled(), "events": events}}))
+"""
+
+
+def test_a_first_run_says_it_is_compiling_the_polish_and_later_runs_do_not():
+    """The first polish in a fresh process (no numba cache yet) compiles for about 10 s; with
+    no message the stage looks hung. The message must come before the compile, once."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        code = _FIRST_RUN.format(testing=str(Path(__file__).parent))
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                             text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    messages = [m for _, m in res["events"]]
+    assert not res["before"] and res["after"], \
+        f"compiled before the first run {res['before']}, after it {res['after']}: wrong"
+    said = [i for i, m in enumerate(messages) if m == SP.COMPILING_MESSAGE]
+    done = [i for i, m in enumerate(messages) if m.startswith("run ")]
+    assert len(said) == 1 and said[0] < done[0], \
+        f"the compile message must come once, before the first run ends: {messages}"
+    t_start, t_said, t_done = (res["events"][messages.index(m)][0]
+                               for m in ("start 0", SP.COMPILING_MESSAGE, messages[done[0]]))
+    assert t_said - t_start < 0.25 * (t_done - t_start), \
+        f"the message came late, after most of the compile: {res['events']}"
+
+
+def test_the_plain_python_fallback_polishes_exactly_as_the_compiled_kernels(monkeypatch):
+    """Without numba (a Python where it does not install) the polish runs the same functions
+    as plain Python: the surfaces, and so the tetrahedral mesh, must not depend on it."""
+    z, y, x = np.mgrid[:12, :12, :12].astype(float)
+    field = np.sqrt((z - 5.5) ** 2 + (y - 5.7) ** 2 + (x - 5.3) ** 2) - 3.6
+    points, tris = marching_tetrahedra(field, min_abs=0.1)
+    points = points + np.random.default_rng(2).normal(0.0, 0.01, points.shape)
+    assert len(tris) < 2000, f"{len(tris)} faces: too many for plain Python in a test"
+    seeds = np.flatnonzero((SP.triangle_angles_deg(points, tris).min(axis=1) < MIN_ANGLE_DEG)
+                           | (SP._shortest_edges(points, tris) < SHORT_MM))
+
+    def polish():
+        return SP._improve_patches(points, tris, seeds, min_angle_deg=MIN_ANGLE_DEG,
+                                   max_shift_mm=MAX_SHIFT_MM, short_mm=SHORT_MM, rings=1)
+
+    compiled = polish()
+    kernels = [n for n, v in vars(SP).items() if hasattr(v, "py_func")]
+    if not kernels:
+        pytest.skip("numba is not installed: the polish is plain Python already")
+    assert "_sweep_patches" in kernels and "_try_collapse" in kernels, kernels
+    for n in kernels:                   # each kernel calls the others through the module
+        monkeypatch.setattr(SP, n, getattr(SP, n).py_func)
+    plain = polish()
+    counts = compiled[6]
+    assert counts["flips"] and counts["collapses"] and counts["moves"], \
+        f"the test surface needs every kind of move: {counts}"
+    assert plain[6] == counts, f"moves made: plain Python {plain[6]}, compiled {counts}"
+    for name, a, b in zip(("points", "faces", "alive", "face patches", "vertex patches"),
+                          compiled[:5], plain[:5]):
+        assert np.array_equal(a, b), f"the {name} differ between plain Python and compiled"

@@ -61,6 +61,24 @@ def _kernel(func):
 #: most faces one vertex may hold during the polish (a move that would exceed it is not made)
 VALENCE_CAP = 40
 
+#: what the user reads while numba compiles the kernels (about 10 s, once per machine)
+COMPILING_MESSAGE = "compiling the surface polish (first run only)"
+
+
+def kernels_compiled() -> bool:
+    """True when the sweep kernels need no compiling before they run: compiled in this
+    process already, their machine code in numba's disk cache for this source, or plain
+    Python (no numba)."""
+    dispatcher = _sweep_patches
+    if not hasattr(dispatcher, "signatures"):             # the plain-Python fallback
+        return True
+    if dispatcher.signatures:
+        return True
+    try:                                                  # numba's index of cached overloads
+        return bool(dispatcher._cache._cache_file._load_index())
+    except (AttributeError, OSError):                     # no cache (or another numba layout)
+        return False
+
 
 def triangle_angles_deg(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
     """The three corner angles (degrees) of each triangle, shape (n, 3)."""
@@ -167,6 +185,20 @@ def _in(buf, k, x):
         if buf[i] == x:
             return True
     return False
+
+
+@_kernel
+def _ring(faces, vf, cnt, s, centre, out):
+    """Gather into *out* the vertices of the fan of slot *s* other than its *centre* (each
+    once, in fan order); returns their number. *out* holds at least 3 * cnt[s] entries."""
+    n = 0
+    for i in range(cnt[s]):
+        for k in range(3):
+            x = faces[vf[s, i], k]
+            if x != centre and not _in(out, n, x):
+                out[n] = x
+                n += 1
+    return n
 
 
 @_kernel
@@ -279,24 +311,13 @@ def _try_collapse(tri, pts, orig, faces, alive, movable, slot, vf, cnt,
                 opp[no] = x
                 no += 1
     ring_u = np.empty(3 * cap, dtype=np.int64)
-    nru = 0
-    for i in range(cnt[su]):
-        for k in range(3):
-            x = faces[vf[su, i], k]
-            if x != u and not _in(ring_u, nru, x):
-                ring_u[nru] = x
-                nru += 1
+    nru = _ring(faces, vf, cnt, su, u, ring_u)
+    ring_v = np.empty(3 * cap, dtype=np.int64)
+    nrv = _ring(faces, vf, cnt, sv, v, ring_v)
     n_common = 0
-    seen = np.empty(3 * cap, dtype=np.int64)
-    nseen = 0
-    for i in range(cnt[sv]):
-        for k in range(3):
-            x = faces[vf[sv, i], k]
-            if x != v and not _in(seen, nseen, x):
-                seen[nseen] = x
-                nseen += 1
-                if _in(ring_u, nru, x):
-                    n_common += 1
+    for i in range(nrv):
+        if _in(ring_u, nru, ring_v[i]):
+            n_common += 1
     if n_common != no:                          # link condition: common neighbours = opposite
         return False
     for i in range(no):
@@ -356,17 +377,12 @@ def _try_move(w, pts, orig, faces, slot, vf, cnt, max_shift_mm, cos_turn):
     sw = slot[w]
     n_fan = cnt[sw]
     ring = np.empty(3 * n_fan, dtype=np.int64)
-    nr = 0
+    nr = _ring(faces, vf, cnt, sw, w, ring)
     nx, ny, nz = 0.0, 0.0, 0.0
     for i in range(n_fan):
         h = vf[sw, i]
         m = _tri_normal(pts[faces[h, 0]], pts[faces[h, 1]], pts[faces[h, 2]])
         nx, ny, nz = nx + m[0], ny + m[1], nz + m[2]
-        for k in range(3):
-            x = faces[h, k]
-            if x != w and not _in(ring, nr, x):
-                ring[nr] = x
-                nr += 1
     s = max(math.sqrt(nx * nx + ny * ny + nz * nz), 1e-300)
     nx, ny, nz = nx / s, ny / s, nz / s
     cx, cy, cz = 0.0, 0.0, 0.0
@@ -519,7 +535,9 @@ def polish_sweeps(points: np.ndarray, tris: np.ndarray, faces_in_play: np.ndarra
     -------
     (points, tris, alive, movable, counts): the edited copies (same vertex and face indices;
     collapsed faces flagged dead in *alive*, collapsed vertices no longer *movable*) and the
-    counts dict of flips, collapses, moves and sweeps made.
+    counts dict of flips, collapses, moves and sweeps made, of the face entries beyond the
+    vertex -> face table ("overflows") and of the movable vertices left as they were because
+    :data:`VALENCE_CAP` faces or more surround them ("frozen").
     """
     pf = np.ascontiguousarray(faces_in_play, dtype=np.int64)
     pts = np.array(points, dtype=np.float64, order="C")
@@ -532,10 +550,13 @@ def polish_sweeps(points: np.ndarray, tris: np.ndarray, faces_in_play: np.ndarra
     slot[used] = np.arange(len(used))
     group = (np.zeros(len(faces), dtype=np.int64) if face_group is None
              else np.ascontiguousarray(face_group, dtype=np.int64))
+    valence = np.bincount(faces[pf].ravel(), minlength=len(pts))
+    frozen = int((mov & (valence >= VALENCE_CAP)).sum())      # the kernel does not move them
     c = _sweep_patches(pts, orig, faces, alive, mov, group, pf, slot, len(used), VALENCE_CAP,
                        float(min_angle_deg), float(max_shift_mm),
                        math.cos(math.radians(max_turn_deg)), int(sweeps), float(short_mm))
     counts = dict(zip(("flips", "collapses", "moves", "overflows", "sweeps"), (int(x) for x in c)))
+    counts["frozen"] = frozen
     return pts, faces, alive, mov, counts
 
 
@@ -557,9 +578,9 @@ def _improve_patches(points: np.ndarray, tris: np.ndarray, seeds: np.ndarray, *,
 
     Returns
     -------
-    (points, tris, alive, face_patch, vertex_patch, n_patches): the edited arrays (same
-    vertex indices; dead faces flagged in *alive*), the patch of every input face and of
-    every vertex (-1 outside every patch).
+    (points, tris, alive, face_patch, vertex_patch, n_patches, counts): the edited arrays
+    (same vertex indices; dead faces flagged in *alive*), the patch of every input face and
+    of every vertex (-1 outside every patch), and the counts of :func:`polish_sweeps`.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -580,7 +601,7 @@ def _improve_patches(points: np.ndarray, tris: np.ndarray, seeds: np.ndarray, *,
     face_patch[pf] = lab
     vertex_patch = np.full(n, -1, dtype=np.int64)
     vertex_patch[tris[pf].ravel()] = np.repeat(lab, 3)
-    pts, faces, alive, movable, _ = polish_sweeps(
+    pts, faces, alive, movable, counts = polish_sweeps(
         points, tris, pf, inner, min_angle_deg=min_angle_deg, max_shift_mm=max_shift_mm,
         max_turn_deg=max_turn_deg, sweeps=sweeps, short_mm=short_mm, face_group=face_patch)
     # collapses to edge midpoints cut chords into a curved surface: move each patch's free
@@ -600,13 +621,13 @@ def _improve_patches(points: np.ndarray, tris: np.ndarray, seeds: np.ndarray, *,
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
     free = np.flatnonzero(movable)
     pts[free] += shift[vertex_patch[free], None] * normals[free]
-    return pts, faces, alive, face_patch, vertex_patch, n_patches
+    return pts, faces, alive, face_patch, vertex_patch, n_patches, counts
 
 
 def _patched(points, tris, edit, accepted: np.ndarray):
     """The surface with the *accepted* patches of *edit* (from :func:`_improve_patches`) in
     place and the others as they were: (points, tris, patch of each output vertex)."""
-    pts, faces, alive, face_patch, vertex_patch, _ = edit
+    pts, faces, alive, face_patch, vertex_patch = edit[:5]
     take = np.concatenate([accepted, [False]])        # index -1 (outside every patch): False
     new_face = alive & take[face_patch]
     out_faces = np.concatenate([tris[~take[face_patch]], faces[new_face]])
@@ -659,6 +680,10 @@ def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     target_edge_mm : the surfaces' edge length (mm); moves stay within a quarter of it.
     min_angle_deg : triangles with a smaller angle (degrees) are mended.
     short_edge : edges shorter than this fraction of *target_edge_mm* are collapsed.
+    max_rounds : rounds of exact checks and give-backs before the clean input is returned.
+    progress : progress reporter; says which patches were given back, and warns (a message
+        starting "warning:") of the vertices left unpolished because :data:`VALENCE_CAP`
+        faces or more surround them.
 
     Returns
     -------
@@ -673,10 +698,16 @@ def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
         seeds = np.flatnonzero((triangle_angles_deg(p, t).min(axis=1) < min_angle_deg)
                                | (_shortest_edges(p, t) < short)) if len(t) else []
         if len(seeds):
+            if not kernels_compiled():          # about 10 s with no other message
+                progress(0.0, COMPILING_MESSAGE)
             edits[n] = _improve_patches(p, t, seeds, min_angle_deg=min_angle_deg,
                                         max_shift_mm=0.25 * target_edge_mm, short_mm=short,
                                         rings=1)
             accepted[n] = np.ones(edits[n][5], dtype=bool)
+            frozen = edits[n][6]["frozen"]
+            if frozen:                          # the user learns that part was not polished
+                progress(0.0, f"warning: {n}: {frozen} vertices with {VALENCE_CAP} or more "
+                              "faces around them were left unpolished")
     current = dict(surfaces)
     patch_of: Dict[str, np.ndarray] = {}
     dirty = set(edits)
