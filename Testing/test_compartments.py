@@ -154,6 +154,57 @@ def test_each_ventricle_has_its_true_volume(phantom, value):
                                             f"({100 * (got - want) / want:+.1f} %)")
 
 
+def _wall_grey_share(lab: np.ndarray) -> float:
+    """Share of grey matter among the grey and white voxels touching the lateral ventricles."""
+    from scipy import ndimage as ndi
+    vent = lab == L.LATERAL_VENTRICLES
+    wall = lab[ndi.binary_dilation(vent) & ~vent]
+    grey, white = np.count_nonzero(wall == L.GREY_MATTER), np.count_nonzero(wall == L.WHITE_MATTER)
+    return grey / max(1, grey + white)
+
+
+def test_the_lateral_ventricles_are_walled_by_the_tissue_the_truth_has(phantom):
+    """Partial volume between ventricle and white matter looks grey on T1; a grey lining would
+    wall the ventricles off from the white matter they lie in (and shrink their surfaces,
+    which must stay inside the white matter's). Where the truth has caudate and thalamus the
+    wall is grey (taking those for partial volume too would be as wrong); elsewhere it must be
+    white: the grey share of the wall within 0.1 of the truth's (63 % against 34 % before)."""
+    result, truth = phantom
+    got = _wall_grey_share(sitk.GetArrayViewFromImage(result.labels))
+    want = _wall_grey_share(np.where(np.isin(truth, (L.ARTERIES, L.VEINS)), 0, truth))
+    assert abs(got - want) <= 0.10, f"grey matter is {100 * got:.0f} % of the ventricles' wall, {100 * want:.0f} % in the truth"
+
+
+def test_a_partial_volume_lining_goes_to_the_ventricle_or_the_white_matter_it_is_made_of():
+    """A one-voxel grey sheet between a ventricle and white matter whose T1 says how much of
+    each it holds goes to the one filling more than half of it; a thick grey nucleus beside
+    the ventricle (a caudate) stays grey."""
+    from BrainMeshLib.csf import resolve_ventricle_lining
+    rng = np.random.default_rng(0)
+    z, y, x = np.mgrid[:40, :40, :60]
+    vent = ((x - 30) / 8.0) ** 2 + ((y - 20) / 5.0) ** 2 + ((z - 20) / 5.0) ** 2 <= 1
+    from scipy import ndimage as ndi
+    lining = ndi.binary_dilation(vent) & ~vent
+    caudate = (x >= 39) & (x < 50) & (np.abs(y - 20) <= 6) & (np.abs(z - 20) <= 6) & ~vent & ~lining
+    grey = lining | caudate
+    white = ~vent & ~grey
+    csf_t1, grey_t1, white_t1 = 90.0, 190.0, 260.0
+    wm_fraction = rng.uniform(0.1, 0.9, size=vent.shape)
+    t1 = np.where(vent, csf_t1, np.where(caudate, grey_t1, white_t1)).astype(np.float32)
+    t1[lining] = (csf_t1 + wm_fraction * (white_t1 - csf_t1))[lining]
+    named = np.where(vent, L.LATERAL_VENTRICLES, 0).astype(np.uint8)
+    named2, grey2, white2 = resolve_ventricle_lining(named, grey, white, t1, white_t1, (1.0, 1.0, 1.0))
+    sheet = lining & ~ndi.binary_dilation(caudate)       # lining voxels away from the nucleus
+    to_csf = wm_fraction < 0.5
+    wrong = np.count_nonzero(sheet & to_csf & (named2 != L.LATERAL_VENTRICLES)) + \
+        np.count_nonzero(sheet & ~to_csf & ~white2)
+    assert wrong == 0, f"{wrong} of {np.count_nonzero(sheet)} lining voxels went to the tissue filling less of them"
+    deep = caudate & (ndi.distance_transform_edt(~white) > 2.5)
+    kept = np.mean(grey2[deep])
+    assert kept == 1.0, f"only {100 * kept:.1f} % of the nucleus farther than 2 voxels from white matter kept grey"
+    assert not np.any(grey2 & white2) and not np.any((named2 > 0) & (grey2 | white2)), "a voxel got two tissues"
+
+
 def test_the_skull_is_a_closed_shell_between_csf_and_scalp(phantom):
     """A mesh needs nested surfaces: nothing inside the skull may touch the scalp or the air,
     and the skull must be at least a voxel thick everywhere around the cavity."""

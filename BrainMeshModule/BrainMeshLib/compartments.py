@@ -26,7 +26,7 @@ from scipy import ndimage as ndi
 from . import labels as L
 from .bias import bias_from_tissues, correct_bias, denoise_nonlocal, denoise_nonlocal_joint, noise_sigma
 from .brain import close_mm, dilate_mm, erode_mm, extract_brain, is_brain_extracted, largest_component
-from .csf import csf_from_t2, split_ventricles
+from .csf import csf_from_t2, resolve_ventricle_lining, split_ventricles
 from .errors import InputError
 from .imageio import validate_image
 from .masks import bounding_box
@@ -54,6 +54,7 @@ DEFAULTS = dict(
     min_skull_mm=2.0,         # the skull is at least this thick everywhere
     min_scalp_mm=2.0,         # and at least this much scalp covers it
     separate_sulci=True,      # keep a CSF layer between touching sulcal banks
+    ventricle_lining=1,       # passes giving the grey lining partial volume draws around the ventricles back to CSF / white (0: off)
     csf_histogram_margin_mm=2.0,  # T2 Otsu classes computed in the brain dilated by this
     seam_min_csf_posterior=0.1,  # a sulcal seam is cut only where P(CSF) reaches this
     csf_source="t1_mixture",  # CSF inside the cavity: "t1_mixture" or "t2_otsu" (the paper)
@@ -427,6 +428,9 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
 
     progress(0.75, "ventricles")
     csf_named = split_ventricles(csf, grey | white, icv, sp, direction=t1.GetDirection())
+    for _ in range(int(opt["ventricle_lining"])):
+        csf_named, grey, white = resolve_ventricle_lining(
+            csf_named, grey, white, sitk.GetArrayViewFromImage(t1_tissue), float(tis.means[WM_CLASS - 1, 0]), sp)
 
     progress(0.85, "skull and scalp")
     masks: Dict[str, np.ndarray] = {}

@@ -22,13 +22,14 @@ Otsu N. A threshold selection method from gray-level histograms. IEEE Trans SMC 
 doi:10.1109/TSMC.1979.4310076
 """
 
-from typing import Dict, Optional
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage as ndi
 
 from .brain import close_mm, largest_component, open_mm
+from .masks import bounding_box
 from .labels import CSF, FOURTH_VENTRICLE, LATERAL_VENTRICLES, THIRD_VENTRICLE
 
 
@@ -213,3 +214,58 @@ def _name_ventricles(csf, parenchyma, intracranial, spacing_mm, surface_mm, deep
         out[reach] = grown[reach]
     return out
 
+
+def resolve_ventricle_lining(named: np.ndarray, grey: np.ndarray, white: np.ndarray,
+                             t1: np.ndarray, white_level: float, spacing_mm, *,
+                             pv_voxels: float = 1.0) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Give the grey-matter lining that partial volume draws around the ventricles back to
+    the ventricle or the white matter it is made of.
+
+    A voxel half ventricular CSF, half white matter has a T1 between theirs, where grey
+    matter lies, and the tissue mixture calls it grey: the ventricles of a real head come
+    out lined with a one- or two-voxel sheet of grey matter (Seg3D head: grey is 90 % of the
+    grey and white voxels touching the lateral ventricles, T1 median 163 between ventricle 87
+    and white 259), which walls them off from the white matter they lie in. A grey voxel
+    touching a ventricle (26-neighbours) and a white voxel (within *pv_voxels* voxels) goes to
+    the ventricle when its T1 is below the CSF/white midpoint (more than half CSF), else to
+    the white matter; grey voxels behind it, the deep grey nuclei beside the ventricles
+    (caudate, thalamus), keep their grey. 1.5 mm phantom (truth: grey 34 % of the wall): grey
+    63 -> 33 % of the wall, grey Dice 0.9670 -> 0.9684, white 0.9578 -> 0.9604 (within 2
+    voxels, or two passes, took the truth's nuclei too: 23 / 7 %); Seg3D head: 90 -> 35 %.
+    See :data:`BrainMeshLib.compartments.DEFAULTS` ``ventricle_lining``.
+
+    Parameters
+    ----------
+    named : uint8 (z, y, x) CSF naming of :func:`split_ventricles` (0 outside the CSF).
+    grey, white : boolean (z, y, x) grey and white matter masks.
+    t1 : (z, y, x) T1 array the tissues were classified on.
+    white_level : white matter T1 level (image units).
+    spacing_mm : voxel size (x, y, z) in mm.
+    pv_voxels : largest distance (voxels) from white matter of a lining voxel.
+
+    Returns
+    -------
+    (named, grey, white): new arrays, the lining moved.
+    """
+    ventricles = np.isin(named, (LATERAL_VENTRICLES, THIRD_VENTRICLE, FOURTH_VENTRICLE))
+    if not ventricles.any() or not white.any():
+        return named, grey, white
+    box, _ = bounding_box(ventricles, int(np.ceil(pv_voxels)) + 2)
+    vent, g, w = ventricles[box], grey[box], white[box]
+    pure = ndi.binary_erosion(vent)                     # the ventricles' core: no partial volume
+    csf_level = float(np.median(t1[box][pure if pure.sum() >= 50 else vent]))
+    step = float(max(spacing_mm))
+    near_white = ndi.distance_transform_edt(~w, sampling=tuple(spacing_mm)[::-1]) <= pv_voxels * step * 1.01
+    lining = g & near_white & ndi.binary_dilation(vent, structure=np.ones((3, 3, 3), bool))
+    if not lining.any():
+        return named, grey, white
+    to_csf = lining & (t1[box] < 0.5 * (csf_level + float(white_level)))
+    # a voxel going to the ventricles takes the name of the nearest ventricle voxel
+    _, nearest = ndi.distance_transform_edt(~vent, return_indices=True)
+    sub_named = named[box].copy()
+    sub_named[to_csf] = sub_named[tuple(i[to_csf] for i in nearest)]
+    named, grey, white = named.copy(), grey.copy(), white.copy()
+    named[box] = sub_named
+    grey[box] &= ~lining
+    white[box] |= lining & ~to_csf
+    return named, grey, white
