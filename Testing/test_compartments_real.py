@@ -94,6 +94,33 @@ def test_the_ventricles_of_the_seg3d_head_sit_where_the_anatomy_has_them(seg3d):
     assert on_midline < 0.25, f"{100 * on_midline:.0f} % of the lateral ventricles lie within 4 mm of the midline"
 
 
+def test_the_seg3d_ventricle_surfaces_keep_the_ventricles_volumes(seg3d):
+    """The mesh's ventricles are what a CSF-flow model fills: each ventricle surface nests in
+    the white matter's with a gap, so a ventricle the segmentation walled off with grey
+    matter (partial volume) or mixed with the fissure lost its outer layer there (lateral
+    -27 %, third -56 %, fourth -35 % on this head). The brain around the ventricles of the
+    Seg3D segmentation, meshed: each ventricle surface encloses its label volume within 3 %."""
+    from BrainMeshLib.masks import bounding_box
+    from BrainMeshLib.surfaces import extract_surfaces, signed_volume_mm3
+    result, _ = seg3d
+    lab = sitk.GetArrayFromImage(result.labels)
+    box, _ = bounding_box(np.isin(lab, L.VENTRICLES), 12)
+    brain = lab[box].copy()
+    brain[~np.isin(brain, (L.GREY_MATTER, L.WHITE_MATTER) + tuple(L.VENTRICLES))] = 0
+    crop = sitk.GetImageFromArray(brain)
+    crop.SetSpacing(result.labels.GetSpacing())
+    crop.SetDirection(result.labels.GetDirection())
+    crop.SetOrigin(result.labels.TransformIndexToPhysicalPoint([int(b.start) for b in box[::-1]]))
+    surfaces = extract_surfaces(crop)
+    ml = float(np.prod(crop.GetSpacing())) / 1000.0
+    for value in L.VENTRICLES:
+        name = L.BY_VALUE[value].name
+        want = np.count_nonzero(brain == value) * ml
+        assert want > 0 and name in surfaces, f"no {name} in the Seg3D segmentation or its surfaces"
+        got = abs(signed_volume_mm3(surfaces[name])) / 1000.0
+        assert abs(got - want) <= 0.03 * want, f"{name}: the surface encloses {got:.2f} mL of {want:.2f} mL"
+
+
 def test_a_whole_head_is_not_taken_for_a_brain_extracted_volume(seg3d):
     """A whole head must get a scalp and a skull, each a plausible adult volume."""
     result, _ = seg3d
