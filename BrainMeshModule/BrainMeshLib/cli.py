@@ -145,6 +145,10 @@ def cmd_demo(args, progress: Progress) -> None:
 
 # ---------------------------------------------------------------- parser
 
+_OUT_HELP = "output folder (created if missing)"
+_CENTERLINES_HELP = "centerlines.vtp of brainmesh vessels (point data Radius, mm)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="brainmesh",
                      description="Whole-head meshes from MRI (T1, T2, MRA, MRV), after Hsu et al. 2015.")
@@ -194,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--t1", required=True, help="T1-weighted volume (NIfTI, NRRD, MHA or a DICOM series folder): "
                                                "every label is on its grid")
     p.add_argument("--t2", default=None, help="T2 (any grid; it is registered to the T1) for CSF")
-    p.add_argument("--out", required=True, help="output folder (created if missing)")
+    p.add_argument("--out", required=True, help=_OUT_HELP)
     p.set_defaults(func=cmd_compartments)
 
     p = sub.add_parser("surfaces", parents=[common], help="surfaces and tetrahedral head mesh from a label map",
@@ -203,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "(and .stl), OUT/head_mesh.vtu and .msh, OUT/mesh_quality.tsv.")
     p.add_argument("--labels", required=True, help="label map with the values of DESIGN.md (e.g. labels.nii.gz "
                                                    "of brainmesh compartments, or an edited one)")
-    p.add_argument("--out", required=True, help="output folder (created if missing)")
+    p.add_argument("--out", required=True, help=_OUT_HELP)
     p.set_defaults(func=cmd_surfaces)
 
     p = sub.add_parser("vessels", parents=[common], help="arteries and veins, centerlines, vessel graph",
@@ -217,23 +221,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", default=None,
                    help="Slicer markups fiducials (.mrk.json): extra seed points (LPS/RAS, frame of --reference "
                         "or the MRA) for vessels the automatic seeding missed; a point labelled 'vein...' seeds the veins")
-    p.add_argument("--out", required=True, help="output folder (created if missing)")
+    p.add_argument("--out", required=True, help=_OUT_HELP)
     p.set_defaults(func=cmd_vessels)
 
     p = sub.add_parser("hexmesh", parents=[common], help="structured hexahedral vessel mesh from centerlines",
                        description="Structured hexahedral mesh of the vessel lumen swept along the centerlines "
                                    "(butterfly cross-sections, meshed junctions); writes OUT/hexmesh.vtu and "
                                    "OUT/hex_quality.tsv.")
-    p.add_argument("--centerlines", required=True, help="centerlines.vtp of brainmesh vessels (point data Radius, mm)")
-    p.add_argument("--out", required=True, help="output folder (created if missing)")
+    p.add_argument("--centerlines", required=True, help=_CENTERLINES_HELP)
+    p.add_argument("--out", required=True, help=_OUT_HELP)
     p.set_defaults(func=cmd_hexmesh)
 
     p = sub.add_parser("flow", parents=[common], help="Poiseuille network flow and dye transport",
                        description="Steady Poiseuille flow through the vessel graph (conductance from each "
                                    "segment's radius and length) and the transport of a dye bolus along it; "
                                    "writes OUT/flow.tsv and OUT/dye.tsv.")
-    p.add_argument("--centerlines", required=True, help="centerlines.vtp of brainmesh vessels (point data Radius, mm)")
-    p.add_argument("--out", required=True, help="output folder (created if missing)")
+    p.add_argument("--centerlines", required=True, help=_CENTERLINES_HELP)
+    p.add_argument("--out", required=True, help=_OUT_HELP)
     p.set_defaults(func=cmd_flow)
 
     p = sub.add_parser("run", parents=[common], help="every stage on one subject",
