@@ -96,6 +96,106 @@ def test_the_mesh_conforms_to_every_compartment_surface(phantom_run):
         assert d.max() < 1e-6, f"the {name} surface is not part of the mesh ({d.max():.3f} mm off)"
 
 
+def test_every_surface_triangle_is_a_face_of_the_tetrahedral_mesh(phantom_run):
+    """Gmsh keeps the surfaces as they are: each compartment surface triangle must be the face
+    of a tetrahedron, so the tissue interfaces a solver sees are the surfaces the user checked
+    (the graded interior sizes and the extra size triangles must not change that)."""
+    from scipy.spatial import cKDTree
+    from BrainMeshLib.surfaces import polydata_arrays
+    from BrainMeshLib.volume_mesh import _tet_faces
+    nodes, elems, _ = grid_arrays(phantom_run["grid"])
+    faces = _tet_faces(elems)
+    n = len(nodes)
+    keys = np.sort((faces[:, 0] * n + faces[:, 1]) * n + faces[:, 2])
+    tree = cKDTree(nodes)
+    for name in ("scalp", "skull", "csf", "grey_matter", "white_matter", "lateral_ventricles"):
+        pts, tris = polydata_arrays(phantom_run["surfaces"][name])
+        d, idx = tree.query(pts, k=1)
+        assert d.max() < 1e-6, f"the {name} surface is not part of the mesh ({d.max():.3f} mm off)"
+        t = np.sort(idx[tris], axis=1)
+        key = (t[:, 0] * n + t[:, 1]) * n + t[:, 2]
+        found = keys[np.minimum(np.searchsorted(keys, key), len(keys) - 1)] == key
+        assert found.all(), \
+            f"{int((~found).sum())} of {len(tris)} {name} surface triangles are not faces of the mesh"
+
+
+def test_the_tetrahedra_deep_in_the_white_matter_are_larger_than_at_its_surface(phantom_run):
+    """A simulation needs fine tetrahedra at the tissue interfaces, not 15 mm deep in the white
+    matter: the graded interior (sizes growing with the distance from the nearest surface) is
+    what keeps the tetrahedron count, the solver's time and memory down."""
+    from scipy.spatial import cKDTree
+    from BrainMeshLib.surfaces import polydata_arrays
+    nodes, elems, lab = grid_arrays(phantom_run["grid"])
+    wm = elems[lab == L.WHITE_MATTER]
+    surface = np.concatenate([polydata_arrays(phantom_run["surfaces"][n])[0]
+                              for n in ("grey_matter", "white_matter", "lateral_ventricles",
+                                        "third_ventricle", "fourth_ventricle")
+                              if n in phantom_run["surfaces"]])
+    depth, _ = cKDTree(surface).query(nodes[wm].mean(axis=1), k=1)
+    edge = np.cbrt(6 * np.sqrt(2) * np.abs(tet_volumes(nodes, wm)))   # edge of the regular tet of that volume
+    near, deep = edge[depth < 1.0], edge[depth >= 6.0]
+    assert len(deep) > 100, f"only {len(deep)} white-matter tetrahedra 6 mm or more from a surface"
+    ratio = deep.mean() / near.mean()
+    assert ratio >= 2.0, \
+        (f"white-matter tetrahedra 6 mm or more from a surface are only {ratio:.2f} times the size of those "
+         f"within 1 mm (mean edge {deep.mean():.2f} vs {near.mean():.2f} mm): the interior is not graded")
+
+
+def _icosphere(radius_mm, levels):
+    """An icosahedron subdivided *levels* times, on a sphere of *radius_mm* mm."""
+    import vtk
+    from vtk.util import numpy_support as nps
+    ico = vtk.vtkPlatonicSolidSource()
+    ico.SetSolidTypeToIcosahedron()
+    sub = vtk.vtkLinearSubdivisionFilter()
+    sub.SetInputConnection(ico.GetOutputPort())
+    sub.SetNumberOfSubdivisions(levels)
+    clean = vtk.vtkCleanPolyData()
+    clean.SetInputConnection(sub.GetOutputPort())
+    clean.Update()
+    poly = clean.GetOutput()
+    pts = nps.vtk_to_numpy(poly.GetPoints().GetData()).astype(float)
+    poly.GetPoints().SetData(nps.numpy_to_vtk(pts * radius_mm / np.linalg.norm(pts, axis=1, keepdims=True), deep=True))
+    return poly
+
+
+@pytest.fixture(scope="module")
+def graded_and_ungraded():
+    """Gmsh tetrahedra of a thick shell and the ball inside it (icospheres of 30 and 15 mm radius,
+    edges about 2 mm), with the graded interior (default) and without (interior_growth=None)."""
+    from BrainMeshLib.volume_mesh import gmsh_tetrahedra
+    polys = [_icosphere(30.0, 4), _icosphere(15.0, 3)]
+    return {"polys": polys, "graded": gmsh_tetrahedra(polys),
+            "ungraded": gmsh_tetrahedra(polys, interior_growth=None)}
+
+
+def test_the_graded_interior_needs_far_fewer_tetrahedra_and_keeps_quality_and_volumes(graded_and_ungraded):
+    """Fewer, larger tetrahedra away from the surfaces must not cost what the solver needs: the
+    quality bounds (99.9 % with radius-edge <= 2 and dihedral >= 10 deg) and each region's volume."""
+    from BrainMeshLib.volume_mesh import quality_ok
+    from BrainMeshLib.surfaces import polydata_arrays
+    g_nodes, g_elems, g_region = graded_and_ungraded["graded"]
+    u_nodes, u_elems, u_region = graded_and_ungraded["ungraded"]
+    assert len(g_elems) <= 0.6 * len(u_elems), \
+        f"graded interior: {len(g_elems)} tetrahedra, ungraded {len(u_elems)} (want at most 60 %)"
+    for kind in ("graded", "ungraded"):
+        nodes, elems, _ = graded_and_ungraded[kind]
+        share = quality_ok(nodes, elems).mean()
+        assert share >= 0.999, f"{kind}: only {100 * share:.2f} % of tetrahedra meet both bounds"
+        assert np.all(tet_volumes(nodes, elems) > 0), f"{kind}: inverted or flat tetrahedra"
+    # the regions: the shell between the spheres and the ball inside; their volumes from the surfaces
+    enclosed = []
+    for poly in graded_and_ungraded["polys"]:
+        pts, tris = polydata_arrays(poly)
+        a, b, c = (pts[tris[:, k]] for k in range(3))
+        enclosed.append(abs(np.einsum("ij,ij->i", a, np.cross(b, c)).sum()) / 6.0)
+    truth = sorted([enclosed[0] - enclosed[1], enclosed[1]])
+    got = sorted(float(np.abs(tet_volumes(g_nodes, g_elems))[g_region == r].sum()) for r in np.unique(g_region))
+    assert len(got) == 2, f"{len(got)} regions in the graded mesh, want 2"
+    for v, t in zip(got, truth):
+        assert abs(v / t - 1) <= 1e-3, f"a region of the graded mesh has {v:.0f} mm3, its surfaces enclose {t:.0f} mm3"
+
+
 def test_meshio_reads_back_the_msh_with_the_same_cells_and_labels(phantom_run):
     """gmsh-based solvers (GetDP, FEniCS through meshio) must see the same mesh."""
     import meshio

@@ -8,7 +8,11 @@ refused with the failed check named, never repaired. Each region the surfaces bo
 the label the label map holds at most of its tetrahedron centroids.
 
 Default mesher: Gmsh's HXT (parallel Delaunay) on the surfaces as they are, with its
-sliver optimisation; sizes grow inside the compartments as the surface triangles allow.
+sliver optimisation. The interior is graded: a simulation needs fine tetrahedra at the
+tissue interfaces, not deep in the white matter, so the sizes grow with the distance from
+the nearest surface triangle (and short surface edge) by :data:`INTERIOR_GROWTH` mm per mm,
+through Gmsh's Extend fields (:func:`_size_fields`); on the 1 mm phantom 24 % fewer
+tetrahedra and a third less Gmsh CPU time (:data:`INTERIOR_GROWTH` has the table).
 What limits quality is the surface: a tetrahedron's circumsphere holds the circumcircle of
 each face, so one on a triangle whose smallest angle is under 14.5 degrees has a
 radius-edge ratio over 2 whatever the mesher does, and a short surface edge in a layer too
@@ -67,6 +71,24 @@ TETGEN_MIN_DIHEDRAL_DEG = 10.0
 #: 0.3: 99.52 % within both bounds, 22.5 s CPU; 0.25: 99.54 %, 20.5 s; 0.2: 99.55 %, 17.0 s
 #: (as many as without optimisation: 17.2 s, 98.24 %); 0.15: 99.33 %, 15.1 s (slivers left).
 GMSH_OPTIMIZE_THRESHOLD = 0.2
+#: Graded interior: sizes grow by this many mm per mm of distance from the nearest surface
+#: triangle and from the nearest short surface edge, up to INTERIOR_MAX_MM (None: the sizes HXT
+#: interpolates from the surface triangles, about the surface edge throughout, and the
+#: short-edge ramps of session 5). Measured on the phantom truth surfaces of this session
+#: (tetrahedra; share within both bounds; Gmsh wall / CPU s on 2 shared cores):
+#:   growth  1.5 mm phantom                     1 mm phantom
+#:   None    2.29 M  99.938 %  29 / 30-33 s     2.47 M  99.884 %  32 / 35 s
+#:   0.2     2.23 M  99.934 %                   2.40 M  99.857 %
+#:   0.25    2.02 M  99.928 %                   2.09 M  99.861 %
+#:   0.3     1.85 M  99.913 %  16 / 17 s        1.88 M  99.848 %  28 / 24 s (load 2-4)
+#:   0.4     1.63 M  99.835 %  (misses the 99.9 % bound)
+#:   0.5     1.49 M  99.584 %
+#: The number of bad tetrahedra hardly changes with the grading (1 mm: 2868 without, 2849 at
+#: 0.3; most sit on short surface edges or small surface angles); the share falls because the
+#: good ones are fewer. The growth from the short edges sets the quality: it is the one of the
+#: Extend fields that binds almost everywhere (a third of the surface nodes are short).
+INTERIOR_GROWTH: Optional[float] = 0.3
+INTERIOR_MAX_MM = 6.0
 
 
 def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
@@ -76,6 +98,7 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
                    min_dihedral_deg: float = TETGEN_MIN_DIHEDRAL_DEG,
                    improve: bool = False,
                    mesher: str = "gmsh",
+                   interior_growth: Optional[float] = INTERIOR_GROWTH,
                    progress: Optional[Progress] = None) -> vtk.vtkUnstructuredGrid:
     """Tetrahedra filling the scalp surface, conforming to every compartment surface.
 
@@ -100,6 +123,8 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
     mesher : ``"gmsh"`` (default: :func:`gmsh_tetrahedra`, surfaces kept, HXT with its
         optimisation; TetGen when Gmsh is missing or fails, said in the notes) or
         ``"tetgen"`` (:func:`tetgen_attempts`). *improve* and *max_volume_mm3* use TetGen.
+    interior_growth : Gmsh only: growth of the sizes (mm per mm) away from the surfaces, the
+        graded interior (:func:`gmsh_tetrahedra`); None for the surface sizes throughout.
     progress : progress reporter.
 
     Returns
@@ -129,7 +154,8 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
     if mesher == "gmsh" and not improve and max_volume_mm3 is None:
         progress(0.05, f"Gmsh (HXT) on {n_tri} surface triangles")
         try:
-            nodes, elems, region = gmsh_tetrahedra([surfaces[n] for n in names])
+            nodes, elems, region = gmsh_tetrahedra([surfaces[n] for n in names],
+                                                   interior_growth=interior_growth)
         except (ImportError, RuntimeError) as exc:
             notes.append(f"Gmsh failed ({str(exc).strip().splitlines()[0]}); meshed with TetGen")
             nodes = None
@@ -308,6 +334,8 @@ def ray_parity_inside(point: np.ndarray, triangles: np.ndarray, lo: Optional[np.
 def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
                     optimize_threshold: float = GMSH_OPTIMIZE_THRESHOLD,
                     grade_short_edges: bool = True,
+                    interior_growth: Optional[float] = INTERIOR_GROWTH,
+                    interior_max_mm: float = INTERIOR_MAX_MM,
                     threads: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gmsh (HXT, parallel Delaunay) tetrahedra of the regions the closed surfaces bound.
 
@@ -317,7 +345,13 @@ def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
     inside follow the surface triangles (HXT: the mean length of the edges at each surface
     node, interpolated), except near short surface edges (:func:`short_edge_sizes`), where
     the size starts at the short edge and grows with distance; HXT's optimisation
-    (``Mesh.Optimize``) removes the slivers.
+    (``Mesh.Optimize``) removes the slivers. With *interior_growth* (the default) the sizes
+    grow away from the surfaces instead (graded interior, :func:`_size_fields`): each surface
+    triangle and each short-edge point sizes the space around it, growing by
+    *interior_growth* mm per mm up to *interior_max_mm*, so a compartment's depth (the white
+    matter, the thick scalp) gets fewer, larger tetrahedra; the surface triangles stay as
+    they are. Two Gmsh Extend fields (a kd-tree query each) give these sizes, against the 11
+    Distance fields of the short-edge ramps otherwise: Gmsh takes half the time.
 
     Parameters
     ----------
@@ -331,6 +365,12 @@ def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
     optimize_threshold : HXT optimises the tetrahedra whose aspect ratio (inradius over
         longest edge, 1 for the regular tetrahedron) is under this value
         (``Mesh.OptimizeThreshold``; Gmsh's default 0.3). See :data:`GMSH_OPTIMIZE_THRESHOLD`.
+    interior_growth : size increase (mm per mm of distance, dimensionless) away from the
+        surfaces and the short surface edges; None for the sizes of the surfaces throughout
+        (the behaviour before the graded interior). Measured figures at
+        :data:`INTERIOR_GROWTH`; above 0.3 the share of tetrahedra within both bounds drops
+        under 99.9 % on the phantom.
+    interior_max_mm : largest interior size (mm) of the graded interior.
     threads : threads of the Delaunay and optimisation passes (default: all cores).
 
     Returns
@@ -341,11 +381,16 @@ def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
     pieces, parent = surface_components(polys)
     threads = threads or os.cpu_count() or 1
     sizes = short_edge_sizes(pieces) if grade_short_edges else []
+    interior = interior_extension(pieces, interior_growth, interior_max_mm) if interior_growth else None
     nodes, elems, region = _in_child(_gmsh_worker, pieces, parent, optimize, float(optimize_threshold),
-                                     sizes, int(threads), crashed="Gmsh crashed")
+                                     sizes, interior, int(threads), crashed="Gmsh crashed")
     if len(elems) == 0:
         raise RuntimeError("Gmsh made no tetrahedra")
-    used = np.unique(elems)         # the size points are Gmsh nodes of no tetrahedron
+    # the size points are Gmsh nodes of no tetrahedron (a mask: np.unique of the 4 m node
+    # numbers takes seconds)
+    mark = np.zeros(len(nodes), dtype=bool)
+    mark[elems.ravel()] = True
+    used = np.flatnonzero(mark)
     if len(used) < len(nodes):
         renum = np.full(len(nodes), -1, dtype=np.int64)
         renum[used] = np.arange(len(used))
@@ -364,6 +409,8 @@ SHORT_EDGE_RATIO = 0.8
 SIZE_GROWTH = 0.3
 SIZE_REACH_MM = 3.0
 #: short-edge sizes are grouped in classes this wide (mm), one Gmsh distance field each
+#: (graded interior: the classes in this many groups, one Gmsh Extend field each)
+SHORT_EDGE_GROUPS = 1
 SIZE_CLASS_MM = 0.2
 
 
@@ -391,8 +438,7 @@ def short_edge_sizes(pieces: Sequence[Tuple[np.ndarray, np.ndarray]], *,
     for pts, tris in pieces:
         if len(tris) == 0:
             continue
-        edges = np.unique(np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [0, 2]]]),
-                                  axis=1), axis=0)
+        edges = _unique_edges(tris)
         length = np.linalg.norm(pts[edges[:, 0]] - pts[edges[:, 1]], axis=1)
         low = np.full(len(pts), np.inf)
         total = np.zeros(len(pts))
@@ -411,9 +457,98 @@ def short_edge_sizes(pieces: Sequence[Tuple[np.ndarray, np.ndarray]], *,
     return [(max(float(c) * class_mm, 0.5 * class_mm), pts_all[cls == c]) for c in np.unique(cls)]
 
 
-def _size_fields(gmsh, sizes) -> None:
-    """Background size: for each class, size_mm at its points growing by SIZE_GROWTH per mm."""
+def _unique_edges(tris: np.ndarray) -> np.ndarray:
+    """The edges (k, 2) of triangles (m, 3), each once, lower node first (sorted int64 keys:
+    np.unique with axis=0 is far slower)."""
+    e = np.sort(np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [0, 2]]]), axis=1).astype(np.int64)
+    n = int(e.max()) + 1 if len(e) else 1
+    key = np.sort(e[:, 0] * n + e[:, 1])
+    key = key[np.concatenate([[True], key[1:] != key[:-1]])]
+    return np.stack([key // n, key % n], axis=1)
+
+
+def interior_extension(pieces: Sequence[Tuple[np.ndarray, np.ndarray]], growth: float,
+                       max_mm: float) -> Tuple[float, float, float]:
+    """Reach and size (mm) of the Gmsh Extend field that grows the sizes away from the surfaces.
+
+    Gmsh's Extend field sizes a point at distance d from the nearest surface triangle
+    (barycentre) of mean edge s as s + (max_mm - s) d / dist_max up to dist_max, max_mm beyond;
+    dist_max is chosen so that the growth is *growth* mm per mm at the median triangle size.
+
+    Parameters
+    ----------
+    pieces : (points (n, 3) mm, triangles (m, 3)) of each surface piece.
+    growth : size increase (mm) per mm of distance from the surfaces.
+    max_mm : largest size (mm).
+
+    Returns
+    -------
+    (dist_max_mm, size_max_mm, growth)
+    """
+    means = []
+    for pts, tris in pieces:
+        if len(tris):
+            c = pts[tris]
+            means.append((np.linalg.norm(c[:, 0] - c[:, 1], axis=1) + np.linalg.norm(c[:, 1] - c[:, 2], axis=1)
+                          + np.linalg.norm(c[:, 2] - c[:, 0], axis=1)) / 3.0)
+    typical = float(np.median(np.concatenate(means))) if means else 1.0
+    size_max = max(float(max_mm), typical)
+    return max((size_max - typical) / float(growth), 1e-3), size_max, float(growth)
+
+
+def _size_fields(gmsh, sizes, interior=None, n_surfaces: int = 0, first_node: int = 1,
+                 first_element: int = 1) -> None:
+    """Background size of the Gmsh model, the smaller of these fields.
+
+    Without *interior*: for each class of :func:`short_edge_sizes`, size_mm at its points
+    growing by SIZE_GROWTH per mm up to SIZE_REACH_MM (Distance and Threshold fields; a
+    kd-tree query per class and point); elsewhere the sizes HXT interpolates from the surfaces.
+
+    With *interior* (dist_max_mm, size_max_mm from :func:`interior_extension`): Gmsh's Extend
+    field of the surfaces (the mean edge of the nearest surface triangle, growing to
+    size_max_mm at dist_max_mm), and one more Extend field for all the short-edge points: each
+    point is the centre of a small equilateral triangle of its class size (an extra discrete
+    surface of no volume, numbered from *first_node* / *first_element*), so one kd-tree query
+    gives the nearest short-edge size, growing by about SIZE_GROWTH per mm.
+    """
     fields = []
+    if interior is not None:
+        dist_max, size_max, growth = interior
+        ext = gmsh.model.mesh.field.add("Extend")
+        gmsh.model.mesh.field.setNumbers(ext, "SurfacesList", list(range(1, n_surfaces + 1)))
+        gmsh.model.mesh.field.setNumber(ext, "DistMax", float(dist_max))
+        gmsh.model.mesh.field.setNumber(ext, "SizeMax", float(size_max))
+        gmsh.model.mesh.field.setNumber(ext, "Power", 1.0)
+        fields.append(ext)
+        # the interior sizes come from the fields alone, not from the surface sizes interpolated
+        # (HXT takes the smaller of the two, which would cap the growth at the surface sizes)
+        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+        groups = np.array_split(np.arange(len(sizes)), max(1, min(SHORT_EDGE_GROUPS, len(sizes)))) if sizes else []
+        tag = n_surfaces
+        for group in groups:
+            size = np.concatenate([np.full(len(sizes[k][1]), sizes[k][0]) for k in group])
+            centre = np.concatenate([sizes[k][1] for k in group])
+            # corners at size / sqrt(3) from the centre: edges of length size, barycentre the point
+            turn = np.radians([90.0, 210.0, 330.0])
+            u, v = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+            corners = centre[:, None, :] + (size[:, None, None] / np.sqrt(3.0)) * (
+                np.cos(turn)[None, :, None] * u + np.sin(turn)[None, :, None] * v)
+            tag += 1
+            gmsh.model.addDiscreteEntity(2, tag)
+            gmsh.model.mesh.addNodes(2, tag, np.arange(first_node, first_node + 3 * len(size)),
+                                     corners.ravel())
+            gmsh.model.mesh.addElementsByType(tag, 2, np.arange(first_element, first_element + len(size)),
+                                              np.arange(first_node, first_node + 3 * len(size)))
+            first_node += 3 * len(size)
+            first_element += len(size)
+            s_ref = float(np.median(size))
+            short = gmsh.model.mesh.field.add("Extend")
+            gmsh.model.mesh.field.setNumbers(short, "SurfacesList", [tag])
+            gmsh.model.mesh.field.setNumber(short, "DistMax", max(size_max - s_ref, 0.0) / growth + 1e-3)
+            gmsh.model.mesh.field.setNumber(short, "SizeMax", float(size_max))
+            gmsh.model.mesh.field.setNumber(short, "Power", 1.0)
+            fields.append(short)
+        sizes = []
     for size, pts in sizes:
         tags = [gmsh.model.geo.addPoint(float(x), float(y), float(z)) for x, y, z in pts]
         gmsh.model.geo.synchronize()
@@ -434,7 +569,7 @@ def _size_fields(gmsh, sizes) -> None:
         gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
 
 
-def _gmsh_worker(pieces, parent, optimize, optimize_threshold, sizes, threads):
+def _gmsh_worker(pieces, parent, optimize, optimize_threshold, sizes, interior, threads):
     import gmsh
     gmsh.initialize(readConfigFiles=False)
     try:
@@ -457,7 +592,7 @@ def _gmsh_worker(pieces, parent, optimize, optimize_threshold, sizes, threads):
         gmsh.option.setNumber("Mesh.MaxNumThreads3D", int(threads))
         gmsh.option.setNumber("Mesh.Optimize", 1 if optimize else 0)
         gmsh.option.setNumber("Mesh.OptimizeThreshold", float(optimize_threshold))
-        _size_fields(gmsh, sizes)
+        _size_fields(gmsh, sizes, interior, len(pieces), node0, elem0)
         gmsh.model.mesh.generate(3)
         tags, coords, _ = gmsh.model.mesh.getNodes()
         index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
