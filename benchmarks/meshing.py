@@ -7,10 +7,12 @@ load average before and after is printed). Target (issue 5): at most 40 s on 2 c
 benchmarks/_output/phantom_1mm), or a label map given with --labels.
 
     .venv/bin/python benchmarks/meshing.py [--labels FILE] [--spacing 1.0] [--mesher gmsh|tetgen] [--improve]
-                                           [--surfaces DIR]
+                                           [--surfaces DIR] [--interior-growth G|none]
 
 --surfaces DIR meshes the surfaces saved there (<name>.vtp, e.g. a surfaces engineer's fixtures)
-instead of extracting them, to time the tet step alone. The bad tetrahedra are split by cause
+instead of extracting them, to time the tet step alone. --interior-growth sets the graded
+interior of the Gmsh tetrahedra (mm per mm; ``none``: the surface sizes throughout, as before
+session 7; default volume_mesh.INTERIOR_GROWTH). The bad tetrahedra are split by cause
 (mesh_quality.bad_tetrahedra_causes): on a surface triangle over the radius-edge bound (no
 mesher can help), shortest edge a surface edge, or the mesher's own.
 
@@ -46,13 +48,18 @@ def main() -> None:
                     help="volume_mesh.tetrahedralize mesher (default gmsh)")
     ap.add_argument("--surfaces", default=None,
                     help="folder of <name>.vtp surfaces to mesh instead of extracting them from the labels")
+    ap.add_argument("--interior-growth", default=None,
+                    help="graded interior growth (mm per mm), 'none' for the ungraded interior "
+                         "(default volume_mesh.INTERIOR_GROWTH)")
     args = ap.parse_args()
     import SimpleITK as sitk
     from BrainMeshLib.mesh_quality import bad_tetrahedra_causes, mesh_quality
     from BrainMeshLib.progress import silent
     from BrainMeshLib.surface_checks import check_surfaces
     from BrainMeshLib.surfaces import extract_surfaces
-    from BrainMeshLib.volume_mesh import grid_arrays, mesh_notes, tetrahedralize
+    from BrainMeshLib.volume_mesh import INTERIOR_GROWTH, grid_arrays, mesh_notes, tetrahedralize
+    growth = INTERIOR_GROWTH if args.interior_growth is None else \
+        (None if args.interior_growth.lower() == "none" else float(args.interior_growth))
 
     if args.labels is None:
         from BrainMeshLib.phantom import write_phantom
@@ -71,7 +78,7 @@ def main() -> None:
     else:
         surfaces = extract_surfaces(labels)
     t1, c1 = time.perf_counter(), _cpu_s()
-    grid = tetrahedralize(surfaces, labels, improve=args.improve, mesher=args.mesher)
+    grid = tetrahedralize(surfaces, labels, improve=args.improve, mesher=args.mesher, interior_growth=growth)
     t2, c2 = time.perf_counter(), _cpu_s()
     checks = check_surfaces(surfaces)
     t3 = time.perf_counter()
@@ -86,7 +93,7 @@ def main() -> None:
         "labels_to_tet_mesh_s": round(t2 - t0, 2), "target_s": 40.0,
         "surfaces_cpu_s": round(c1 - c0, 2), "tetrahedra_cpu_s": round(c2 - c1, 2),
         "load_average_1min": [round(load0, 2), round(os.getloadavg()[0], 2)],
-        "improve": bool(args.improve), "mesher": args.mesher,
+        "improve": bool(args.improve), "mesher": args.mesher, "interior_growth": growth,
         "mesh_notes": mesh_notes(grid),
         "checks_s": round(t3 - t2, 2),
         "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
