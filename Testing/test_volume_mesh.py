@@ -30,7 +30,8 @@ def test_at_least_999_per_mille_of_tetrahedra_meet_radius_edge_2_and_dihedral_10
     """Slivers and needles make the stiffness matrix ill-conditioned and the solution wrong.
     (Met in session 5 by grading the sizes from the short surface edges: 99.90 % of 2.32 M on
     the 1.5 mm phantom truth, 99.66 % without; the bad ones left: 10 % on a surface triangle with
-    an angle under 14.5 deg, 54 % with a short surface edge, 36 % the mesher's own.)"""
+    an angle under 14.5 deg, 54 % with a short surface edge, 36 % the mesher's own. Session 7,
+    graded interior: 99.91 % of 1.85 M; 99.94 % of 2.29 M without the grading.)"""
     rows = _rows(phantom_run)
     rer = rows[("head_mesh", "radius_edge_ratio")]
     dih = rows[("head_mesh", "min_dihedral_deg")]

@@ -12,7 +12,7 @@ sliver optimisation. The interior is graded: a simulation needs fine tetrahedra 
 tissue interfaces, not deep in the white matter, so the sizes grow with the distance from
 the nearest surface triangle (and short surface edge) by :data:`INTERIOR_GROWTH` mm per mm,
 through Gmsh's Extend fields (:func:`_size_fields`); on the 1 mm phantom 24 % fewer
-tetrahedra and a third less Gmsh CPU time (:data:`INTERIOR_GROWTH` has the table).
+tetrahedra and 40 % less CPU time in the tetrahedra step (:data:`INTERIOR_GROWTH` has the table).
 What limits quality is the surface: a tetrahedron's circumsphere holds the circumcircle of
 each face, so one on a triangle whose smallest angle is under 14.5 degrees has a
 radius-edge ratio over 2 whatever the mesher does, and a short surface edge in a layer too
@@ -75,14 +75,16 @@ GMSH_OPTIMIZE_THRESHOLD = 0.2
 #: triangle and from the nearest short surface edge, up to INTERIOR_MAX_MM (None: the sizes HXT
 #: interpolates from the surface triangles, about the surface edge throughout, and the
 #: short-edge ramps of session 5). Measured on the phantom truth surfaces of this session
-#: (tetrahedra; share within both bounds; Gmsh wall / CPU s on 2 shared cores):
+#: (tetrahedra; share within both bounds; wall / CPU s of the tetrahedra step on 2 cores
+#: shared with other jobs, load 1.5-4; 1 mm: benchmarks/meshing.py --surfaces, side by side):
 #:   growth  1.5 mm phantom                     1 mm phantom
-#:   None    2.29 M  99.938 %  29 / 30-33 s     2.47 M  99.884 %  32 / 35 s
+#:   None    2.29 M  99.938 %  29 / 30-33 s     2.47 M  99.884 %  36 / 42 s
 #:   0.2     2.23 M  99.934 %                   2.40 M  99.857 %
 #:   0.25    2.02 M  99.928 %                   2.09 M  99.861 %
-#:   0.3     1.85 M  99.913 %  16 / 17 s        1.88 M  99.848 %  28 / 24 s (load 2-4)
+#:   0.3     1.85 M  99.913 %  16 / 17 s        1.87 M  99.846 %  19 / 25 s
 #:   0.4     1.63 M  99.835 %  (misses the 99.9 % bound)
 #:   0.5     1.49 M  99.584 %
+#: (the 1 mm phantom misses the 99.9 % bound with or without the grading).
 #: The number of bad tetrahedra hardly changes with the grading (1 mm: 2868 without, 2849 at
 #: 0.3; most sit on short surface edges or small surface angles); the share falls because the
 #: good ones are fewer. The growth from the short edges sets the quality: it is the one of the
