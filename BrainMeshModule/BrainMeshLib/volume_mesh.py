@@ -353,7 +353,9 @@ def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
     *interior_growth* mm per mm up to *interior_max_mm*, so a compartment's depth (the white
     matter, the thick scalp) gets fewer, larger tetrahedra; the surface triangles stay as
     they are. Two Gmsh Extend fields (a kd-tree query each) give these sizes, against the 11
-    Distance fields of the short-edge ramps otherwise: Gmsh takes half the time.
+    Distance fields of the short-edge ramps otherwise (6 s of Gmsh's 27 s on the 1.5 mm
+    phantom for the queries alone): the tetrahedra step takes 45 % less wall time on the
+    1 mm phantom (19 s instead of 36 s).
 
     Parameters
     ----------
@@ -368,7 +370,7 @@ def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
         longest edge, 1 for the regular tetrahedron) is under this value
         (``Mesh.OptimizeThreshold``; Gmsh's default 0.3). See :data:`GMSH_OPTIMIZE_THRESHOLD`.
     interior_growth : size increase (mm per mm of distance, dimensionless) away from the
-        surfaces and the short surface edges; None for the sizes of the surfaces throughout
+        surfaces and the short surface edges; None (or 0) for the sizes of the surfaces throughout
         (the behaviour before the graded interior). Measured figures at
         :data:`INTERIOR_GROWTH`; above 0.3 the share of tetrahedra within both bounds drops
         under 99.9 % on the phantom.
@@ -411,9 +413,12 @@ SHORT_EDGE_RATIO = 0.8
 SIZE_GROWTH = 0.3
 SIZE_REACH_MM = 3.0
 #: short-edge sizes are grouped in classes this wide (mm), one Gmsh distance field each
-#: (graded interior: the classes in this many groups, one Gmsh Extend field each)
-SHORT_EDGE_GROUPS = 1
 SIZE_CLASS_MM = 0.2
+#: graded interior: the short-edge classes in this many groups, one Gmsh Extend field each
+#: (the nearest short-edge point of a group sizes a point). 1 mm phantom at growth 0.3:
+#: 1 group 1.88 M tetrahedra, 99.848 % within both bounds; 3 groups 2.03 M, 99.865 %;
+#: 11 groups 2.19 M, 99.868 % (about 2800-2900 bad tetrahedra in each).
+SHORT_EDGE_GROUPS = 1
 
 
 def short_edge_sizes(pieces: Sequence[Tuple[np.ndarray, np.ndarray]], *,
@@ -506,12 +511,15 @@ def _size_fields(gmsh, sizes, interior=None, n_surfaces: int = 0, first_node: in
     growing by SIZE_GROWTH per mm up to SIZE_REACH_MM (Distance and Threshold fields; a
     kd-tree query per class and point); elsewhere the sizes HXT interpolates from the surfaces.
 
-    With *interior* (dist_max_mm, size_max_mm from :func:`interior_extension`): Gmsh's Extend
-    field of the surfaces (the mean edge of the nearest surface triangle, growing to
-    size_max_mm at dist_max_mm), and one more Extend field for all the short-edge points: each
-    point is the centre of a small equilateral triangle of its class size (an extra discrete
-    surface of no volume, numbered from *first_node* / *first_element*), so one kd-tree query
-    gives the nearest short-edge size, growing by about SIZE_GROWTH per mm.
+    With *interior* (dist_max_mm, size_max_mm, growth from :func:`interior_extension`): Gmsh's
+    Extend field of the surfaces (the mean edge of the nearest surface triangle, growing to
+    size_max_mm at dist_max_mm), and one more Extend field per group of short-edge classes
+    (:data:`SHORT_EDGE_GROUPS`): each short-edge point is the barycentre of a small equilateral
+    triangle with edges of its class size (an extra discrete surface of no volume, numbered
+    from *first_node* / *first_element*; Extend sizes by the mean edge of the nearest
+    triangle), so one kd-tree query gives the nearest short-edge size, growing by about
+    *growth* per mm. HXT then takes the interior sizes from the fields alone
+    (``Mesh.MeshSizeExtendFromBoundary`` 0); the surface nodes keep their mean-edge sizes.
     """
     fields = []
     if interior is not None:
