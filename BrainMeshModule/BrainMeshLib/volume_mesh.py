@@ -89,7 +89,9 @@ GMSH_OPTIMIZE_THRESHOLD = 0.2
 #: 0.3; most sit on short surface edges or small surface angles); the share falls because the
 #: good ones are fewer. The growth from the short edges sets the quality: it is the one of the
 #: Extend fields that binds almost everywhere (a third of the surface nodes are short).
-INTERIOR_GROWTH: Optional[float] = 0.3
+#: Default 0.25, not 0.3: it keeps the 1.5 mm phantom 0.028 % above the 99.9 % bound (640
+#: tetrahedra) rather than 0.013 %, for 12 % fewer tetrahedra than without the grading.
+INTERIOR_GROWTH: Optional[float] = 0.25
 INTERIOR_MAX_MM = 6.0
 
 
