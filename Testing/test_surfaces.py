@@ -413,3 +413,85 @@ def test_the_gap_search_finds_the_same_vertices_as_exact_distances():
     # the other way round too: inner vertices near the outer surface (the bump's top)
     back = near_vertices(inner, outer, within_mm)
     assert len(back) > 0, "no inner vertex found near the bump that goes through it"
+
+
+def _blades_label_map(n: int = 64) -> sitk.Image:
+    """1 mm labels: a white-matter core in grey matter with eight one-voxel blades radiating from
+    it in oblique directions (the gyral white matter of a 1 mm scan), inside a scalp."""
+    z, y, x = np.mgrid[:n, :n, :n].astype(float)
+    c = (n - 1) / 2
+    r = np.sqrt((x - c) ** 2 + (y - c) ** 2 + (z - c) ** 2)
+    arr = np.zeros((n, n, n), np.uint8)
+    arr[r < 30] = L.SCALP
+    arr[r < 26] = L.GREY_MATTER
+    arr[r < 12] = L.WHITE_MATTER
+    for a, b in [(0.0, 0.0), (0.6, 0.3), (1.2, 1.0), (2.0, 0.5), (2.7, 1.3), (3.5, 0.2), (4.3, 0.9), (5.2, 0.4)]:
+        normal = np.array([np.cos(a) * np.cos(b), np.sin(a) * np.cos(b), np.sin(b)])
+        axis = np.cross(normal, [0, 0, 1.0]) if abs(normal[2]) < 0.9 else np.cross(normal, [1.0, 0, 0])
+        axis /= np.linalg.norm(axis)
+        d = (x - c) * normal[0] + (y - c) * normal[1] + (z - c) * normal[2]
+        along = (x - c) * axis[0] + (y - c) * axis[1] + (z - c) * axis[2]
+        arr[(np.abs(d) < 0.5) & (r < 21) & (along > 4)] = L.WHITE_MATTER
+    image = sitk.GetImageFromArray(arr)
+    image.SetSpacing((1.0, 1.0, 1.0))
+    return image
+
+
+def _share_thinner_than(poly, thickness_mm: float) -> float:
+    """Share of the faces from whose centroid the point thickness_mm / 2 inward is outside."""
+    import vtk
+    from vtk.util import numpy_support as nps
+    from BrainMeshLib.surfaces import polydata_arrays
+    p, t = polydata_arrays(poly)
+    fn = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    probe = vtk.vtkPoints()
+    probe.SetData(nps.numpy_to_vtk(np.ascontiguousarray(p[t].mean(axis=1) - 0.5 * thickness_mm * fn), deep=True))
+    cloud = vtk.vtkPolyData()
+    cloud.SetPoints(probe)
+    sel = vtk.vtkSelectEnclosedPoints()
+    sel.SetInputData(cloud)
+    sel.SetSurfaceData(poly)
+    sel.SetTolerance(1e-6)
+    sel.Update()
+    return 1.0 - nps.vtk_to_numpy(sel.GetOutput().GetPointData().GetArray("SelectedPoints")).mean()
+
+
+def test_one_voxel_white_matter_blades_keep_a_thickness_the_contouring_grid_resolves():
+    """1 mm labels are contoured on a 1.5 mm grid: a one-voxel blade falls between its nodes
+    and comes out as slivers under half a millimetre, whose needle triangles make tetrahedra
+    over the quality bounds. The white-matter field is thickened where it is thin
+    (thicken_thin_parts), so the blades keep 2 mm and the volume stays the label volume."""
+    image = _blades_label_map()
+    arr = sitk.GetArrayFromImage(image)
+    thick = extract_surfaces(image, gap_mm=GAP_MM)
+    bare = extract_surfaces(image, gap_mm=GAP_MM, min_thickness_mm=0.0)
+    report = check_surfaces(thick, gap_mm=GAP_MM)
+    assert report["ok"], "; ".join(report["problems"])
+    assert _share_thinner_than(bare["white_matter"], 1.0) > 0.08, "the fixture has no thin blades"
+    share = _share_thinner_than(thick["white_matter"], 1.0)
+    assert share < 0.05, f"{100 * share:.1f} % of the white-matter faces lie on parts under 1 mm thick"
+    truth = float((arr == L.WHITE_MATTER).sum())
+    err = signed_volume_mm3(thick["white_matter"]) / truth - 1
+    assert abs(err) <= 0.03, f"the thickened white matter encloses {100 * err:+.1f} % of its label volume"
+
+
+def test_thickening_leaves_thick_parts_and_their_surroundings_as_they_were():
+    """Only thin parts change: a 20 mm cube's field is the same within 2 mm of its surface
+    (farther out it is lowered by half the thickness at most), a one-voxel sheet becomes as
+    thick as asked."""
+    from BrainMeshLib.surfaces import implicit_field, thicken_thin_parts
+    n = 48
+    mask = np.zeros((n, n, n), bool)
+    mask[6:26, 6:26, 6:26] = True                    # thick
+    mask[34, 8:40, 8:40] = True                       # a one-voxel sheet, far from the cube
+    spacing = np.array([1.0, 1.0, 1.0])
+    phi = implicit_field(mask, spacing, 0.4)
+    out = thicken_thin_parts(phi, spacing, 1.0)
+    near_cube = np.zeros_like(mask)
+    near_cube[4:28, 4:28, 4:28] = True
+    assert np.abs(out - phi)[near_cube].max() < 1e-5
+    assert (out >= phi - 1.0 - 1e-5).all() and (out <= phi + 1e-5).all()
+    line = out[:, 24, 24]                            # across the sheet
+    assert (line[30:39] < 0).sum() >= 2 and (phi[30:39, 24, 24] < 0).sum() <= 1
+    assert line[30:39].min() <= -0.95, "the sheet is not as deep as asked"

@@ -4,4 +4,4 @@ Plain functions over SimpleITK images, numpy arrays and vtkPolyData. Nothing her
 ``slicer`` except :mod:`BrainMeshLib.mrml`, which does so lazily.
 """
 
-__version__ = "0.2.0"
+__version__ = "0.2.1"

@@ -81,6 +81,16 @@ VESSEL_LABELS = (L.ARTERIES, L.VEINS)
 #: surfaces that may have more than one component (two lateral ventricles, many vessels)
 MULTI_COMPONENT = ("lateral_ventricles", "arteries", "veins")
 
+#: surfaces whose thin parts are thickened (:func:`thicken_thin_parts`): the gyral blades of
+#: white matter, a voxel thin on 1 mm labels, come out of a 1.5 mm contouring grid as
+#: slivers (thickening the slit ventricles too moved their surfaces 0.36 -> 0.54 mm from the
+#: truth on the 1 mm phantom, and their triangles were fine without)
+THICKENED = ("white_matter",)
+#: the thinnest part of a :data:`THICKENED` compartment, in contouring-grid steps: a part
+#: thinner than about 1.3 steps can fall between the grid's nodes (at 1.5 mm, 1.5 mm left 261
+#: triangles under 14.5 degrees on the 1 mm phantom's white matter, 2 mm 43, none 368)
+MIN_THICKNESS_STEPS = 4.0 / 3.0
+
 _PAD = 4  # voxels of background around every cropped field, so surfaces always close
 
 
@@ -187,6 +197,27 @@ def implicit_field(mask: np.ndarray, spacing_zyx: Sequence[float], sigma_mm: flo
     d_out = sitk.SignedMaurerDistanceMap(sitk.InvertIntensity(img, 1), **kw)
     phi = sitk.SmoothingRecursiveGaussian(0.5 * (d_in - d_out), float(sigma_mm))
     return sitk.GetArrayFromImage(phi).astype(np.float32)
+
+
+def thicken_thin_parts(phi: np.ndarray, spacing_zyx: Sequence[float], half_mm: float) -> np.ndarray:
+    """The field with every part thinner than ``2 * half_mm`` (mm) thickened to that.
+
+    ``depth`` is the largest depth inside (-phi, mm) within ``2 * half_mm`` plus a voxel of
+    each point (a grey dilation over a box): below *half_mm* the point is in or next to a
+    thin part (a one-voxel blade of white matter, a slit ventricle), and the field is lowered
+    there by the missing depth, so that the part becomes ``2 * half_mm`` thick. Parts as deep
+    as *half_mm* and their surroundings keep their field; far from every part the field is
+    lowered by *half_mm* (it stays positive there). A contouring grid coarser than a part
+    cuts it into slivers and holes (on the 1 mm phantom, contoured at 1.5 mm, 7 % of the
+    white-matter surface lay on blades under 0.5 mm thick: 96 % of its triangles under 14.5
+    degrees and 75 % of its edges under 0.5 mm were there).
+    """
+    if half_mm <= 0:
+        return phi
+    spacing_zyx = np.asarray(spacing_zyx, dtype=float)
+    size = [2 * int(math.ceil((2 * half_mm + float(s)) / float(s))) + 1 for s in spacing_zyx]
+    depth = ndi.maximum_filter(-phi, size=size, mode="nearest")
+    return (phi - np.clip(half_mm - depth, 0.0, half_mm)).astype(np.float32)
 
 
 def _contour(field: np.ndarray, spacing_zyx, offset_zyx, image: sitk.Image,
@@ -451,8 +482,8 @@ def near_vertices(x: vtk.vtkPolyData, y: vtk.vtkPolyData, within_mm: float) -> n
         return np.zeros(0, dtype=np.int64)
     probe = _geometry_cached(x, "meshlib", lambda s: _meshlib_mesh(*polydata_arrays(s)))
     reference = _geometry_cached(y, "meshlib", lambda s: _meshlib_mesh(*polydata_arrays(s)))
-    d = np.asarray(mr.projectAllMeshVertices(reference, probe, upDistLimitSq=(2.0 * within_mm) ** 2).vec,
-                   dtype=np.float64)[:len(px)]
+    d = _float_vector(mr.projectAllMeshVertices(reference, probe,
+                                                upDistLimitSq=(2.0 * within_mm) ** 2))[:len(px)]
     return np.flatnonzero(np.abs(d) < within_mm)
 
 
@@ -480,24 +511,32 @@ def relax_tangentially(poly: vtk.vtkPolyData, iterations: int = 10, step: float 
     if len(tris) == 0:
         return poly
     pts = pts.copy()
-    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
-    edges = np.concatenate([edges, edges[:, ::-1]])
-    deg = np.maximum(np.bincount(edges[:, 0], minlength=len(pts)), 1).astype(float)
     n = len(pts)
-
-    def scatter(index, values):          # sum of rows of values per index (bincount, fast)
-        return np.stack([np.bincount(index, weights=values[:, k], minlength=n) for k in range(3)], axis=1)
-
+    mean_of_neighbours, vertex_faces = _neighbour_operators(tris, n)
     for _ in range(iterations):
         a, b, c = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
-        fn = np.cross(b - a, c - a)
-        normals = scatter(tris.ravel(), np.repeat(fn, 3, axis=0))
+        normals = vertex_faces @ np.cross(b - a, c - a)
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        centroid = scatter(edges[:, 0], pts[edges[:, 1]]) / deg[:, None]
-        d = centroid - pts
+        d = mean_of_neighbours @ pts - pts
         d -= np.einsum("ij,ij->i", d, normals)[:, None] * normals
         pts += step * d
     return polydata_from_arrays(pts, tris)
+
+
+def _neighbour_operators(tris: np.ndarray, n: int):
+    """Sparse matrices of a triangle surface of *n* vertices: (the mean over each vertex's
+    edge neighbours, n x n; the sum over each vertex's faces, n x faces). A sparse product is
+    about five times faster than the same sums with ``numpy.bincount``."""
+    from scipy import sparse
+    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    edges = np.concatenate([edges, edges[:, ::-1]])
+    adjacency = sparse.csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    adjacency.data[:] = 1.0          # an edge shared by two faces counts once
+    deg = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
+    mean = sparse.diags(1.0 / deg) @ adjacency
+    faces = np.repeat(np.arange(len(tris)), 3)
+    vertex_faces = sparse.csr_matrix((np.ones(3 * len(tris)), (tris.ravel(), faces)), shape=(n, len(tris)))
+    return mean.tocsr(), vertex_faces
 
 
 def drop_small_components(poly: vtk.vtkPolyData, min_volume_mm3: float) -> vtk.vtkPolyData:
@@ -888,22 +927,15 @@ def _relax_on_surface(pts: np.ndarray, tris: np.ndarray, fixed: np.ndarray,
     """Tangential relaxation of the free vertices, each step projected back onto *reference*
     (a MeshLib mesh of the surface they came from); the crossings it makes are undone."""
     pts = pts.copy()
-    n = len(pts)
-    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
-    edges = np.concatenate([edges, edges[:, ::-1]])
-    deg = np.maximum(np.bincount(edges[:, 0], minlength=n), 1).astype(float)
+    mean_of_neighbours, vertex_faces = _neighbour_operators(tris, len(pts))
     free = ~fixed
-
-    def scatter(index, values):
-        return np.stack([np.bincount(index, weights=values[:, k], minlength=n) for k in range(3)], axis=1)
-
     start = pts.copy()
     probe = _meshlib_mesh(pts, tris)
     for it in range(iterations):
         a, b, c = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
-        normals = scatter(tris.ravel(), np.repeat(np.cross(b - a, c - a), 3, axis=0))
+        normals = vertex_faces @ np.cross(b - a, c - a)
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        d = scatter(edges[:, 0], pts[edges[:, 1]]) / deg[:, None] - pts
+        d = mean_of_neighbours @ pts - pts
         d -= np.einsum("ij,ij->i", d, normals)[:, None] * normals
         pts[free] += step * d[free]
         # back onto the input surface along the normal (exact signed distance)
@@ -955,8 +987,19 @@ def _signed_distances(reference, points: np.ndarray, tris: np.ndarray,
         probe.points.vec = mn.fromNumpyArray(np.ascontiguousarray(points, dtype=np.float32))
         probe.invalidateCaches()
     limit = float(limit_mm) ** 2 if np.isfinite(limit_mm) else 3.4e38
-    return np.asarray(mr.projectAllMeshVertices(reference, probe, upDistLimitSq=limit).vec,
-                      dtype=np.float64)[:len(points)]
+    return _float_vector(mr.projectAllMeshVertices(reference, probe, upDistLimitSq=limit))[:len(points)]
+
+
+def _float_vector(scalars) -> np.ndarray:
+    """A copy (float64) of MeshLib vertex scalars (a ``std::vector<float>``), read through its
+    data pointer (``numpy.asarray`` iterates it element by element in Python: 2 s for 2 M
+    values). *scalars* stays referenced here while its memory is read."""
+    import ctypes
+    vec = scalars.vec
+    n = int(vec.size())
+    if n == 0 or vec.element_type_byte_size != 4:
+        return np.asarray(vec, dtype=np.float64)
+    return np.ctypeslib.as_array((ctypes.c_float * n).from_address(vec.data_pointer())).astype(np.float64)
 
 
 def _meshlib_mesh(points: np.ndarray, tris: np.ndarray):
@@ -1142,6 +1185,7 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
                      smoothing_mm: Optional[float] = None, smoothing_iterations: int = 15,
                      smoothing_margin_mm: float = 0.3,
                      contour_spacing_mm: Optional[float] = None,
+                     min_thickness_mm: Optional[float] = None,
                      include_vessels: bool = False,
                      progress: Optional[Progress] = None) -> Dict[str, vtk.vtkPolyData]:
     """Closed, nested, non-touching surfaces of the compartments of a label map.
@@ -1159,6 +1203,9 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
         (mm): the larger, the fewer vertices go back to their raw position.
     contour_spacing_mm : spacing of the one contouring grid of all fields (mm); default
         :func:`contour_spacing_for` (the label spacing within 0.75-1 target edge).
+    min_thickness_mm : the parts of the :data:`THICKENED` compartments thinner than this (mm)
+        are thickened to it (:func:`thicken_thin_parts`); default :data:`MIN_THICKNESS_STEPS`
+        contouring steps, 0 for none.
     include_vessels : also return stand-alone "arteries" / "veins" surfaces when labelled.
     progress : progress reporter.
 
@@ -1181,6 +1228,8 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
         smoothing_mm = 0.4 * float(spacing_zyx.max())
     if contour_spacing_mm is None:
         contour_spacing_mm = contour_spacing_for(spacing_zyx, target_edge_mm)
+    if min_thickness_mm is None:
+        min_thickness_mm = MIN_THICKNESS_STEPS * contour_spacing_mm
     steps = _coarse_steps(spacing_zyx, contour_spacing_mm)
     pad = _PAD + int(math.ceil(3 * smoothing_mm / spacing_zyx.min())) + int(math.ceil(steps.max()))
     present = [int(v) for v in np.unique(arr) if v]
@@ -1200,8 +1249,10 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
         if not mask.any():
             continue
         box = bounding_box(mask, pad - 1)[0]
-        raw_fields[name] = _to_contour_grid(implicit_field(mask[box], spacing_zyx, smoothing_mm),
-                                            box, steps)
+        phi = implicit_field(mask[box], spacing_zyx, smoothing_mm)
+        if name in THICKENED:
+            phi = thicken_thin_parts(phi, spacing_zyx, 0.5 * min_thickness_mm)
+        raw_fields[name] = _to_contour_grid(phi, box, steps)
         # the label volume (before specks are dropped) is what the surface must enclose
         volumes[name] = float(union.sum()) * voxel_mm3
     # nesting and separation are imposed on the contour-grid fields, top-down: a child stays a
