@@ -175,6 +175,36 @@ def test_each_mended_patch_can_be_kept_or_given_back_on_its_own(ball, seeds):
     assert torn == 0, f"{torn} of {40 + n_patches} partial acceptances tore the surface open"
 
 
+def test_no_patch_spans_two_cubes_and_cube_patches_can_be_kept_on_their_own(ball):
+    """A cluster of short edges makes one patch of thousands of faces, and one problem the
+    exact checks find in it gives back every mend of the cluster (on the 1 mm phantom two such
+    patches held half of the white matter's short edges). With patch cubes of 4 mm every
+    patch stays in one cube, each can still be kept or given back alone, and most of the
+    seeds' vertices stay movable."""
+    points, tris = ball
+    every = np.arange(len(tris))                    # every face a seed: one patch without cubes
+    whole = SP._improve_patches(points, tris, every, min_angle_deg=MIN_ANGLE_DEG,
+                                max_shift_mm=MAX_SHIFT_MM, short_mm=SHORT_MM, rings=1)
+    assert whole[5] == 1
+    movable = SP._split_by_cells(points, tris, np.ones(len(points), dtype=bool), 4.0)
+    assert len(tris) > SP.MAX_PATCH_FACES, "the ball must make a large patch"
+    assert movable.mean() > 0.6, f"only {100 * movable.mean():.0f} % of the vertices stay movable"
+    edit = SP._improve_patches(points, tris, every, min_angle_deg=MIN_ANGLE_DEG,
+                               max_shift_mm=MAX_SHIFT_MM, short_mm=SHORT_MM, rings=1,
+                               patch_cell_mm=4.0)
+    face_patch, n_patches = edit[3], edit[5]
+    assert n_patches >= 20
+    cube = np.floor(points / 4.0).astype(np.int64)
+    for k in range(n_patches):
+        verts = np.unique(tris[face_patch == k].ravel())
+        inner = verts[movable[verts]]
+        assert len(np.unique(cube[inner], axis=0)) == 1, f"patch {k} spans two cubes"
+    rng = np.random.default_rng(5)
+    for trial in range(20):
+        _, f, _ = SP._patched(points, tris, edit, rng.random(n_patches) < 0.5)
+        assert SP._edges_manifold(f), "keeping some cube patches tore the surface"
+
+
 def test_the_ring_of_a_vertex_is_each_of_its_neighbours_once(ball):
     """Collapses keep the surface manifold by the link condition (the common neighbours of
     the edge's two ends are the two opposite vertices), and tangential moves aim at the mean

@@ -61,6 +61,12 @@ def _kernel(func):
 #: most faces one vertex may hold during the polish (a move that would exceed it is not made)
 VALENCE_CAP = 40
 
+#: size (mm) of the cubes no large mended patch spans (:func:`polish_to_exact`), and the
+#: faces (a patch of more is large): cutting every patch along the cubes left 2051 tetrahedra
+#: over the bounds on the stroke head instead of 1371
+PATCH_CELL_MM = 8.0
+MAX_PATCH_FACES = 1000
+
 #: what the user reads while numba compiles the kernels (about 10 s, once per machine)
 COMPILING_MESSAGE = "compiling the surface polish (first run only)"
 
@@ -562,7 +568,8 @@ def polish_sweeps(points: np.ndarray, tris: np.ndarray, faces_in_play: np.ndarra
 
 def _improve_patches(points: np.ndarray, tris: np.ndarray, seeds: np.ndarray, *,
                      rings: int = 2, min_angle_deg: float = 20.0, max_shift_mm: float = 0.5,
-                     max_turn_deg: float = 45.0, sweeps: int = 6, short_mm: float = 0.0):
+                     max_turn_deg: float = 45.0, sweeps: int = 6, short_mm: float = 0.0,
+                     patch_cell_mm: float = 0.0, cell_offset: float = 0.0):
     """Edge flips, short-edge collapses and tangential vertex moves around the *seeds* faces.
 
     The vertices within ``rings - 1`` rings of the seed triangles may move (their whole fan
@@ -574,7 +581,11 @@ def _improve_patches(points: np.ndarray, tris: np.ndarray, seeds: np.ndarray, *,
     An edge shorter than *short_mm* (mm) is collapsed too when no triangle it touches ends
     under *min_angle_deg* or under its smallest angle before (a short surface edge next to
     long ones makes a tetrahedron of large radius-edge ratio). The sweeps run compiled
-    (:func:`_sweep_patches`).
+    (:func:`_sweep_patches`). With *patch_cell_mm*, no patch of more than
+    :data:`MAX_PATCH_FACES` faces spans two cubes of that size (a grid shifted by
+    *cell_offset* cubes): the vertices where two cubes' patches would join stay, so that one problem gives back one cube's mends, not a whole cluster of short edges
+    (on the 1 mm phantom two patches of 10 000 faces held half of the white matter's short
+    edges).
 
     Returns
     -------
@@ -588,15 +599,28 @@ def _improve_patches(points: np.ndarray, tris: np.ndarray, seeds: np.ndarray, *,
     inner = np.zeros(n, dtype=bool)
     inner[tris[seeds].ravel()] = True
     inner = _rings(tris, inner, rings - 1)
-    # patches as small as they can be, so that a problem gives back little: faces connect
-    # only through movable vertices
-    pf = np.flatnonzero(inner[tris].any(axis=1))
-    k = len(pf)
-    rows = np.repeat(np.arange(k), 3)
-    cols = tris[pf].ravel()
-    on = inner[cols]
-    incidence = coo_matrix((np.ones(int(on.sum())), (rows[on], cols[on])), shape=(k, n)).tocsr()
-    n_patches, lab = connected_components(incidence @ incidence.T, directed=False)
+
+    def patches(inner):
+        # patches as small as they can be, so that a problem gives back little: faces
+        # connect only through movable vertices
+        pf = np.flatnonzero(inner[tris].any(axis=1))
+        k = len(pf)
+        rows = np.repeat(np.arange(k), 3)
+        cols = tris[pf].ravel()
+        on = inner[cols]
+        incidence = coo_matrix((np.ones(int(on.sum())), (rows[on], cols[on])), shape=(k, n)).tocsr()
+        return (pf,) + connected_components(incidence @ incidence.T, directed=False)
+
+    pf, n_patches, lab = patches(inner)
+    if patch_cell_mm > 0:           # only the large patches are cut along the cubes
+        sizes = np.bincount(lab, minlength=n_patches)
+        large = sizes[lab] > MAX_PATCH_FACES
+        if large.any():
+            in_large = np.zeros(n, dtype=bool)
+            in_large[tris[pf[large]].ravel()] = True
+            split = _split_by_cells(points, tris, inner & in_large, patch_cell_mm, cell_offset)
+            inner = (inner & ~in_large) | split
+            pf, n_patches, lab = patches(inner)
     face_patch = np.full(len(tris), -1, dtype=np.int64)
     face_patch[pf] = lab
     vertex_patch = np.full(n, -1, dtype=np.int64)
@@ -622,6 +646,24 @@ def _improve_patches(points: np.ndarray, tris: np.ndarray, seeds: np.ndarray, *,
     free = np.flatnonzero(movable)
     pts[free] += shift[vertex_patch[free], None] * normals[free]
     return pts, faces, alive, face_patch, vertex_patch, n_patches, counts
+
+
+def _split_by_cells(points: np.ndarray, tris: np.ndarray, movable: np.ndarray, cell_mm: float,
+                    offset: float = 0.0) -> np.ndarray:
+    """*movable* without the vertices that join two cubes' patches: a face whose movable
+    vertices lie in different cubes (of *cell_mm*, the grid shifted by *offset* cubes) keeps
+    only those of the lowest cube movable."""
+    cube = np.floor(points / float(cell_mm) + float(offset)).astype(np.int64)
+    cube -= cube.min(axis=0)
+    span = cube.max(axis=0) + 1
+    cell = (cube[:, 0] * span[1] + cube[:, 1]) * span[2] + cube[:, 2]
+    faces = tris[movable[tris].sum(axis=1) >= 2]
+    on = movable[faces]
+    c = np.where(on, cell[faces], np.iinfo(np.int64).max)
+    lowest = c.min(axis=1, keepdims=True)
+    out = movable.copy()
+    out[faces[on & (c != lowest)]] = False
+    return out
 
 
 def _patched(points, tris, edit, accepted: np.ndarray):
@@ -656,6 +698,7 @@ def _edges_manifold(tris: np.ndarray) -> bool:
 def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[str, str]],
                     gap_mm: float, target_edge_mm: float, min_angle_deg: float = 20.0,
                     short_edge: float = 0.5, max_rounds: int = 8,
+                    patch_cell_mm: Optional[float] = None, cell_offset: float = 0.0,
                     progress: Optional[Progress] = None):
     """Mend the triangles with an angle under *min_angle_deg* locally; keep the set clean.
 
@@ -681,6 +724,9 @@ def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     min_angle_deg : triangles with a smaller angle (degrees) are mended.
     short_edge : edges shorter than this fraction of *target_edge_mm* are collapsed.
     max_rounds : rounds of exact checks and give-backs before the clean input is returned.
+    patch_cell_mm, cell_offset : no patch spans two cubes of this size (mm; default
+        :data:`PATCH_CELL_MM`; 0: patches as large as their faces connect), the grid shifted by *cell_offset* cubes (a second pass
+        with another offset mends what the cube borders kept).
     progress : progress reporter; says which patches were given back, and warns (a message
         starting "warning:") of the vertices left unpolished because :data:`VALENCE_CAP`
         faces or more surround them.
@@ -691,6 +737,8 @@ def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     """
     from scipy.spatial import cKDTree
     progress = progress or silent()
+    if patch_cell_mm is None:
+        patch_cell_mm = PATCH_CELL_MM
     arrays = {n: polydata_arrays(p) for n, p in surfaces.items()}
     edits, accepted = {}, {}
     for n, (p, t) in arrays.items():
@@ -702,7 +750,8 @@ def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
                 progress(0.0, COMPILING_MESSAGE)
             edits[n] = _improve_patches(p, t, seeds, min_angle_deg=min_angle_deg,
                                         max_shift_mm=0.25 * target_edge_mm, short_mm=short,
-                                        rings=1)
+                                        rings=1, patch_cell_mm=patch_cell_mm,
+                                        cell_offset=cell_offset)
             accepted[n] = np.ones(edits[n][5], dtype=bool)
             frozen = edits[n][6]["frozen"]
             if frozen:                          # the user learns that part was not polished

@@ -30,9 +30,15 @@ so their surfaces are made clean by construction, not by repair:
 5. the triangles still holding an angle under 20 degrees or an edge under half the target
    are mended in place (edge flips, short-edge collapses, tangential vertex moves), patch
    by patch, each patch kept only where the exact checks pass
-   (:func:`BrainMeshLib.surface_polish.polish_to_exact`): a face angle under 14.5 degrees
-   forces a tetrahedron of radius-edge ratio over 2 on each side of the face, and a short
-   surface edge beside long ones makes such tetrahedra too.
+   (:func:`BrainMeshLib.surface_polish.polish_to_exact`; a large patch is cut along 8 mm
+   cubes, and a second pass on cubes shifted by half mends the cube borders): a face angle
+   under 14.5 degrees forces a tetrahedron of radius-edge ratio over 2 on each side of the
+   face, and a short surface edge beside long ones makes such tetrahedra too.
+
+Before contouring, white-matter blades thinner than 4/3 of the contouring step (one voxel
+of 1 mm labels on a 1.5 mm grid) are thickened where they stay clear of the pial surface
+(:func:`thicken_thin_parts`): a part thinner than the grid falls between its nodes and comes
+out as slivers.
 
 :mod:`BrainMeshLib.surface_checks` verifies the result with the same exact checks.
 
@@ -86,6 +92,11 @@ MULTI_COMPONENT = ("lateral_ventricles", "arteries", "veins")
 #: slivers (thickening the slit ventricles too moved their surfaces 0.36 -> 0.54 mm from the
 #: truth on the 1 mm phantom, and their triangles were fine without)
 THICKENED = ("white_matter",)
+#: how far (mm, in the parent's raw field) a thickened part stays inside its parent's surface:
+#: a thickened blade near the pial surface makes the grey-matter triangles there finer and its
+#: mends fail (stroke head, bad tetrahedra: 1371 unthickened, 2213 thickened with no clearance,
+#: 1636 with 1 mm, 1020 with 2 mm; with the cube patches of the polish, 775 unthickened)
+THICKENING_CLEARANCE_MM = 2.0
 #: the thinnest part of a :data:`THICKENED` compartment, in contouring-grid steps: a part
 #: thinner than about 1.3 steps can fall between the grid's nodes (at 1.5 mm, 1.5 mm left 261
 #: triangles under 14.5 degrees on the 1 mm phantom's white matter, 2 mm 43, none 368)
@@ -1250,9 +1261,16 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
             continue
         box = bounding_box(mask, pad - 1)[0]
         phi = implicit_field(mask[box], spacing_zyx, smoothing_mm)
-        if name in THICKENED:
-            phi = thicken_thin_parts(phi, spacing_zyx, 0.5 * min_thickness_mm)
         raw_fields[name] = _to_contour_grid(phi, box, steps)
+        parent = tree[name]["parent"]
+        if name in THICKENED and min_thickness_mm > 0 and parent in raw_fields:
+            # thickened only where it stays THICKENING_CLEARANCE_MM inside its parent: closer,
+            # the parent's triangles there are remeshed finer and its mends given back
+            bare, cbox = raw_fields[name]
+            thick, _ = _to_contour_grid(thicken_thin_parts(phi, spacing_zyx, 0.5 * min_thickness_mm),
+                                        box, steps)
+            pphi = _crop(*raw_fields[parent], cbox, fill=np.inf)
+            raw_fields[name] = (np.maximum(thick, np.minimum(bare, pphi + THICKENING_CLEARANCE_MM)), cbox)
         # the label volume (before specks are dropped) is what the surface must enclose
         volumes[name] = float(union.sum()) * voxel_mm3
     # nesting and separation are imposed on the contour-grid fields, top-down: a child stays a
@@ -1315,10 +1333,14 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     # edges, where the first pass was given back
     from .surface_polish import polish_to_exact
     settled, mended = polish_to_exact(settled, pairs, gap_mm, target_edge_mm,
-                                      progress=progress.sub("short edges", 0.985, 0.988))
+                                      progress=progress.sub("short edges", 0.985, 0.987))
+    # the large patches were cut along cubes: a second pass on cubes shifted by half mends
+    # what the cube borders kept
+    settled, shifted = polish_to_exact(settled, pairs, gap_mm, target_edge_mm, cell_offset=0.5,
+                                       progress=progress.sub("short edges", 0.987, 0.988))
     settled, again = polish_to_exact(settled, pairs, gap_mm, target_edge_mm, short_edge=0.0,
                                      progress=progress.sub("small angles", 0.988, 0.99))
-    mended = {n: mended[n] + again[n] for n in mended}
+    mended = {n: mended[n] + shifted[n] + again[n] for n in mended}
     out: Dict[str, vtk.vtkPolyData] = {}
     for name in raw_surfaces:
         poly = with_normals(settled[name])
