@@ -35,8 +35,9 @@ so their surfaces are made clean by construction, not by repair:
    under 14.5 degrees forces a tetrahedron of radius-edge ratio over 2 on each side of the
    face, and a short surface edge beside long ones makes such tetrahedra too.
 
-Before contouring, white-matter blades thinner than 4/3 of the contouring step (one voxel
-of 1 mm labels on a 1.5 mm grid) are thickened where they stay clear of the pial surface
+Before contouring on a grid coarser than the labels, white-matter blades thinner than 4/3
+of its step (one voxel of 1 mm labels on a 1.5 mm grid) are thickened where they stay clear
+of the pial surface
 (:func:`thicken_thin_parts`): a part thinner than the grid falls between its nodes and comes
 out as slivers.
 
@@ -1216,7 +1217,9 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
         :func:`contour_spacing_for` (the label spacing within 0.75-1 target edge).
     min_thickness_mm : the parts of the :data:`THICKENED` compartments thinner than this (mm)
         are thickened to it (:func:`thicken_thin_parts`); default :data:`MIN_THICKNESS_STEPS`
-        contouring steps, 0 for none.
+        contouring steps when the contouring grid is coarser than the labels, else 0 (none:
+        on the 1.5 mm demo labels, contoured on their own grid, thickening left 1367
+        tetrahedra over the bounds instead of 1116).
     include_vessels : also return stand-alone "arteries" / "veins" surfaces when labelled.
     progress : progress reporter.
 
@@ -1239,9 +1242,9 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
         smoothing_mm = 0.4 * float(spacing_zyx.max())
     if contour_spacing_mm is None:
         contour_spacing_mm = contour_spacing_for(spacing_zyx, target_edge_mm)
-    if min_thickness_mm is None:
-        min_thickness_mm = MIN_THICKNESS_STEPS * contour_spacing_mm
     steps = _coarse_steps(spacing_zyx, contour_spacing_mm)
+    if min_thickness_mm is None:       # only a grid coarser than the labels loses thin parts
+        min_thickness_mm = MIN_THICKNESS_STEPS * contour_spacing_mm if steps.max() > 1 else 0.0
     pad = _PAD + int(math.ceil(3 * smoothing_mm / spacing_zyx.min())) + int(math.ceil(steps.max()))
     present = [int(v) for v in np.unique(arr) if v]
     tissue = tissue_map(arr, spacing_zyx)
