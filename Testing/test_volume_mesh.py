@@ -299,21 +299,11 @@ def test_the_4mm_phantom_mesh_keeps_each_tissue_volume_within_3_percent(coarse_r
 def _nested_spheres():
     """Two nested icospheres (radius 10 and 6 mm), vertices jittered by 15 % of an edge so that
     the triangles are uneven like those of real surfaces: a small two-region PLC."""
-    import vtk
     from vtk.util import numpy_support as nps
     polys = []
     for seed, (radius, levels) in enumerate(((10.0, 3), (6.0, 2))):
-        ico = vtk.vtkPlatonicSolidSource()
-        ico.SetSolidTypeToIcosahedron()
-        sub = vtk.vtkLinearSubdivisionFilter()
-        sub.SetInputConnection(ico.GetOutputPort())
-        sub.SetNumberOfSubdivisions(levels)
-        clean = vtk.vtkCleanPolyData()
-        clean.SetInputConnection(sub.GetOutputPort())
-        clean.Update()
-        poly = clean.GetOutput()
+        poly = _icosphere(1.0, levels)
         pts = nps.vtk_to_numpy(poly.GetPoints().GetData()).astype(float)
-        pts /= np.linalg.norm(pts, axis=1, keepdims=True)
         pts += 0.15 * np.random.default_rng(seed).normal(size=pts.shape) / 2 ** levels
         pts *= radius / np.linalg.norm(pts, axis=1, keepdims=True)
         poly.GetPoints().SetData(nps.numpy_to_vtk(pts, deep=True))

@@ -583,9 +583,9 @@ def _improve_patches(points: np.ndarray, tris: np.ndarray, seeds: np.ndarray, *,
     long ones makes a tetrahedron of large radius-edge ratio). The sweeps run compiled
     (:func:`_sweep_patches`). With *patch_cell_mm*, no patch of more than
     :data:`MAX_PATCH_FACES` faces spans two cubes of that size (a grid shifted by
-    *cell_offset* cubes): the vertices where two cubes' patches would join stay, so that one problem gives back one cube's mends, not a whole cluster of short edges
-    (on the 1 mm phantom two patches of 10 000 faces held half of the white matter's short
-    edges).
+    *cell_offset* cubes): the vertices where two cubes' patches would join stay, so that
+    one problem gives back one cube's mends, not a whole cluster of short edges (on the 1 mm
+    phantom two patches of 10 000 faces held half of the white matter's short edges).
 
     Returns
     -------
@@ -724,9 +724,10 @@ def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     min_angle_deg : triangles with a smaller angle (degrees) are mended.
     short_edge : edges shorter than this fraction of *target_edge_mm* are collapsed.
     max_rounds : rounds of exact checks and give-backs before the clean input is returned.
-    patch_cell_mm, cell_offset : no patch spans two cubes of this size (mm; default
-        :data:`PATCH_CELL_MM`; 0: patches as large as their faces connect), the grid shifted by *cell_offset* cubes (a second pass
-        with another offset mends what the cube borders kept).
+    patch_cell_mm, cell_offset : no patch of more than :data:`MAX_PATCH_FACES` faces spans
+        two cubes of this size (mm; default :data:`PATCH_CELL_MM`; 0: patches as large as
+        their faces connect), the grid shifted by *cell_offset* cubes (a second pass with
+        another offset mends what the cube borders kept).
     progress : progress reporter; says which patches were given back, and warns (a message
         starting "warning:") of the vertices left unpolished because :data:`VALENCE_CAP`
         faces or more surround them.
