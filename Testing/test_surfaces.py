@@ -415,6 +415,54 @@ def test_the_gap_search_finds_the_same_vertices_as_exact_distances():
     assert len(back) > 0, "no inner vertex found near the bump that goes through it"
 
 
+def test_meshes_of_one_triangulation_share_its_topology_but_each_has_its_own_points():
+    """The exact checks ask for MeshLib meshes of one triangulation with moved vertices, round
+    after round; the topology is built once and copied. A copy that kept the first points, or
+    shared them with another copy, would check a geometry other than the one written."""
+    import meshlib.mrmeshnumpy as mn
+    from BrainMeshLib.surface_checks import self_intersecting_pairs
+    from BrainMeshLib.surfaces import (_TOPOLOGY_CACHE, meshlib_mesh, polydata_arrays,
+                                       polydata_from_arrays)
+    from test_volume_mesh import _icosphere
+    p, t = polydata_arrays(_icosphere(10.0, 3))
+    _TOPOLOGY_CACHE.clear()
+    first = meshlib_mesh(p, t)
+    moved = p.copy()
+    moved[0] *= -1.3                      # one vertex pushed through the far side: its faces cross it
+    second = meshlib_mesh(moved, t)
+    assert len(_TOPOLOGY_CACHE) == 1, "the second mesh of the same triangulation was built anew"
+    assert np.allclose(mn.getNumpyVerts(first), p, atol=1e-5)
+    assert np.allclose(mn.getNumpyVerts(second), moved, atol=1e-5), "the copy kept the first points"
+    assert np.array_equal(mn.getNumpyFaces(second.topology), t)
+    second.points.vec = mn.fromNumpyArray(np.ascontiguousarray(p + 1.0, dtype=np.float32))
+    assert np.allclose(mn.getNumpyVerts(first), p, atol=1e-5), "two copies share their points"
+    # the checks see each geometry: the sphere is clean, the pulled vertex makes crossings
+    assert len(self_intersecting_pairs(polydata_from_arrays(p, t))[0]) == 0
+    assert len(self_intersecting_pairs(polydata_from_arrays(moved, t))[0]) > 0
+
+
+def test_remeshed_vertices_are_matched_to_the_kept_input_vertices_they_sit_on():
+    """After remeshing, the vertices of the faces kept as they came are recognised by their
+    float32 coordinates (they are held fixed by the relaxation); a vertex anywhere else, or a
+    vertex of a face not kept, is no match."""
+    from BrainMeshLib.surfaces import _kept_vertices
+    rng = np.random.default_rng(3)
+    points = rng.normal(scale=20.0, size=(400, 3))
+    points[7] = (0.0, -5.0, 2.5)
+    tris = rng.integers(0, 400, size=(600, 3))
+    kept = np.zeros(600, dtype=bool)
+    kept[:200] = True
+    kept_ids = np.unique(tris[kept])
+    other = np.setdiff1d(np.arange(400), kept_ids)
+    out = np.concatenate([points[kept_ids[::-1]].astype(np.float32).astype(np.float64),
+                          points[other] + 1e-3, [(-0.0, -5.0, 2.5)]])
+    got = _kept_vertices(points, tris, kept, out)
+    n = len(kept_ids)
+    assert np.array_equal(got[:n], kept_ids[::-1])
+    assert (got[n:n + len(other)] == -1).all(), "vertices off the kept ones were matched"
+    assert got[-1] == (7 if 7 in kept_ids else -1), "-0.0 and 0.0 are the same coordinate"
+
+
 def _blades_label_map(n: int = 64) -> sitk.Image:
     """1 mm labels: a white-matter core in grey matter with eight one-voxel blades radiating from
     it in oblique directions (the gyral white matter of a 1 mm scan), inside a scalp."""

@@ -14,7 +14,6 @@ Si H. TetGen, a Delaunay-based quality tetrahedral mesh generator. ACM TOMS 2015
 doi:10.1145/2629697
 """
 
-import hashlib
 from typing import Dict, List, Tuple
 
 import numpy as np
@@ -22,8 +21,8 @@ import vtk
 from scipy.spatial import cKDTree
 
 from . import labels as L
-from .surfaces import (MULTI_COMPONENT, SURFACE_TREE, near_distances, polydata_arrays,
-                       signed_volume_mm3, surface_label_sets)
+from .surfaces import (MULTI_COMPONENT, SURFACE_TREE, fingerprint, meshlib_mesh, near_distances,
+                       polydata_arrays, signed_volume_mm3, surface_label_sets)
 
 VESSEL_SURFACES = ("arteries", "veins")
 _SELF_CACHE: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
@@ -58,13 +57,11 @@ def component_count(poly: vtk.vtkPolyData) -> int:
 
 def _mesh(pts: np.ndarray, tris: np.ndarray):
     """The MeshLib mesh of a triangle surface (float32 points), kept by geometry."""
-    import meshlib.mrmeshnumpy as mn
     key = ("mesh", _key(pts, tris))
     if key not in _MESH_CACHE:
         if len(_MESH_CACHE) > 32:
             _MESH_CACHE.clear()
-        _MESH_CACHE[key] = mn.meshFromFacesVerts(np.ascontiguousarray(tris, dtype=np.int32),
-                                                 np.ascontiguousarray(pts, dtype=np.float32))
+        _MESH_CACHE[key] = meshlib_mesh(pts, tris)
     return _MESH_CACHE[key]
 
 
@@ -103,8 +100,8 @@ def self_intersections(poly: vtk.vtkPolyData) -> int:
     return int(len(self_intersecting_pairs(poly)[0]))
 
 
-def _key(pts: np.ndarray, tris: np.ndarray) -> str:
-    return hashlib.sha1(pts.tobytes() + tris.tobytes()).hexdigest()
+def _key(pts: np.ndarray, tris: np.ndarray) -> tuple:
+    return fingerprint(pts, tris)
 
 
 def _remember(cache: dict, key, value):

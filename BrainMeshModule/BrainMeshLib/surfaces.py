@@ -411,19 +411,57 @@ def _vertex_normals(surface: vtk.vtkPolyData):
 
 
 _GEOMETRY_CACHE: dict = {}
+_TOPOLOGY_CACHE: dict = {}
+
+
+def fingerprint(*arrays: np.ndarray) -> tuple:
+    """A key for the exact content of numpy arrays (shape, type and a 64-bit hash of the bytes):
+    the caches of this stage are looked up many times on surfaces of a million values, where
+    a cryptographic digest cost seconds per run."""
+    out = []
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        out.append((a.shape, a.dtype.str, hash(a.tobytes())))
+    return tuple(out)
 
 
 def _geometry_cached(surface: vtk.vtkPolyData, what: str, make):
     """``make(surface)``, kept by the surface geometry (the exact checks ask the same surfaces
     again and again)."""
-    import hashlib
     pts, tris = polydata_arrays(surface)
-    key = (what, hashlib.sha1(pts.tobytes() + tris.tobytes()).hexdigest())
+    key = (what, fingerprint(pts, tris))
     if key not in _GEOMETRY_CACHE:
         if len(_GEOMETRY_CACHE) > 48:
             _GEOMETRY_CACHE.clear()
         _GEOMETRY_CACHE[key] = make(surface)
     return _GEOMETRY_CACHE[key]
+
+
+def meshlib_mesh(points: np.ndarray, tris: np.ndarray):
+    """A MeshLib mesh of a triangle surface (float32 points), the caller's own to change.
+
+    Building MeshLib's half-edge topology takes 0.3 s for a million faces, and this stage asks
+    for many meshes of one triangulation with moved vertices (each round of the exact checks,
+    each relaxation step): the topology is built once per triangulation and copied (20 ms),
+    and the points are set.
+    """
+    import meshlib.mrmeshnumpy as mn
+    import meshlib.mrmeshpy as mr
+    tris = np.ascontiguousarray(tris, dtype=np.int32)
+    verts = np.ascontiguousarray(points, dtype=np.float32)
+    key = fingerprint(tris) + ((len(verts),),)
+    base = _TOPOLOGY_CACHE.get(key)
+    if base is None:
+        base = mn.meshFromFacesVerts(tris, verts)
+        if len(_TOPOLOGY_CACHE) >= 8:
+            _TOPOLOGY_CACHE.pop(next(iter(_TOPOLOGY_CACHE)))
+        _TOPOLOGY_CACHE[key] = base
+    if base.points.size() != len(verts):     # MeshLib added vertices (non-manifold input)
+        return mn.meshFromFacesVerts(tris, verts)
+    mesh = mr.Mesh(base)
+    mesh.points.vec = mn.fromNumpyArray(verts)
+    mesh.invalidateCaches()
+    return mesh
 
 
 def _implicit_distance(surface: vtk.vtkPolyData) -> vtk.vtkImplicitPolyDataDistance:
@@ -492,8 +530,8 @@ def near_vertices(x: vtk.vtkPolyData, y: vtk.vtkPolyData, within_mm: float) -> n
     px, _ = polydata_arrays(x)
     if len(px) == 0 or y.GetNumberOfPolys() == 0:
         return np.zeros(0, dtype=np.int64)
-    probe = _geometry_cached(x, "meshlib", lambda s: _meshlib_mesh(*polydata_arrays(s)))
-    reference = _geometry_cached(y, "meshlib", lambda s: _meshlib_mesh(*polydata_arrays(s)))
+    probe = _geometry_cached(x, "meshlib", lambda s: meshlib_mesh(*polydata_arrays(s)))
+    reference = _geometry_cached(y, "meshlib", lambda s: meshlib_mesh(*polydata_arrays(s)))
     d = _float_vector(mr.projectAllMeshVertices(reference, probe,
                                                 upDistLimitSq=(2.0 * within_mm) ** 2))[:len(px)]
     return np.flatnonzero(np.abs(d) < within_mm)
@@ -854,8 +892,7 @@ def _meshlib_remesh(points: np.ndarray, tris: np.ndarray, region: np.ndarray,
     """MeshLib isotropic remeshing (split, collapse, flip) of the faces in *region* only."""
     import meshlib.mrmeshnumpy as mn
     import meshlib.mrmeshpy as mr
-    mesh = mn.meshFromFacesVerts(np.ascontiguousarray(tris, dtype=np.int32),
-                                 np.ascontiguousarray(points, dtype=np.float32))
+    mesh = meshlib_mesh(points, tris)
     s = mr.RemeshSettings()
     s.targetEdgeLen = float(target_edge_mm)
     s.projectOnOriginalMesh = True
@@ -873,11 +910,25 @@ def _meshlib_remesh(points: np.ndarray, tris: np.ndarray, region: np.ndarray,
 
 def _kept_vertices(points: np.ndarray, tris: np.ndarray, kept_faces: np.ndarray,
                    out_points: np.ndarray) -> np.ndarray:
-    """Index of the input vertex (of a kept face) each output vertex sits on, or -1."""
-    index = {tuple(v): int(i) for i, v in zip(np.unique(tris[kept_faces].ravel()),
-             np.asarray(points[np.unique(tris[kept_faces].ravel())], dtype=np.float32).tolist())}
-    return np.fromiter((index.get(tuple(v), -1) for v in out_points.astype(np.float32).tolist()),
-                       dtype=np.int64, count=len(out_points))
+    """Index of the input vertex (of a kept face) each output vertex sits on (the same float32
+    coordinates), or -1."""
+    kept = np.unique(tris[kept_faces].ravel())
+    out = np.full(len(out_points), -1, dtype=np.int64)
+    if len(kept) == 0 or len(out_points) == 0:
+        return out
+
+    def keys(p):                       # one 12-byte key per float32 point
+        p = np.asarray(p, dtype=np.float32) + np.float32(0.0)     # -0.0 becomes 0.0
+        return np.ascontiguousarray(p).view("V12").ravel()
+
+    k_in = keys(points[kept])
+    order = np.argsort(k_in, kind="stable")
+    k_sorted = k_in[order]
+    k_out = keys(out_points)
+    at = np.clip(np.searchsorted(k_sorted, k_out), 0, len(k_sorted) - 1)
+    hit = k_sorted[at] == k_out
+    out[hit] = kept[order[at[hit]]]
+    return out
 
 
 def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge_mm: float,
@@ -911,7 +962,7 @@ def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge
     movable = ~fixed & (level[nearest] == 0)      # the volume shift stays away from tight places
     if relax_iterations:
         if reference is None:
-            reference = _meshlib_mesh(points, tris)
+            reference = meshlib_mesh(points, tris)
         pts = _relax_on_surface(pts, out_tris, fixed, reference, relax_iterations, target_edge_mm)
     # vertices on a curved surface put chords inside it: move the free ones out along their
     # normals by the mean sag, so that the remeshed surface encloses the input volume
@@ -924,10 +975,7 @@ def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge
         v_out = float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
         if area <= 0:
             break
-        normals = np.zeros_like(pts)
-        for k in range(3):
-            np.add.at(normals, out_tris[:, k], fn)
-        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        normals = _vertex_normals_of(pts, out_tris)
         shift = np.clip((v_in - v_out) / area, -0.1 * target_edge_mm, 0.1 * target_edge_mm)
         pts[movable] += shift * normals[movable]
     return pts, out_tris
@@ -942,7 +990,7 @@ def _relax_on_surface(pts: np.ndarray, tris: np.ndarray, fixed: np.ndarray,
     mean_of_neighbours, vertex_faces = _neighbour_operators(tris, len(pts))
     free = ~fixed
     start = pts.copy()
-    probe = _meshlib_mesh(pts, tris)
+    probe = meshlib_mesh(pts, tris)
     for it in range(iterations):
         a, b, c = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
         normals = vertex_faces @ np.cross(b - a, c - a)
@@ -994,7 +1042,7 @@ def _signed_distances(reference, points: np.ndarray, tris: np.ndarray,
     import meshlib.mrmeshnumpy as mn
     import meshlib.mrmeshpy as mr
     if probe is None or probe.points.size() != len(points):
-        probe = _meshlib_mesh(points, tris)
+        probe = meshlib_mesh(points, tris)
     else:
         probe.points.vec = mn.fromNumpyArray(np.ascontiguousarray(points, dtype=np.float32))
         probe.invalidateCaches()
@@ -1012,12 +1060,6 @@ def _float_vector(scalars) -> np.ndarray:
     if n == 0 or vec.element_type_byte_size != 4:
         return np.asarray(vec, dtype=np.float64)
     return np.ctypeslib.as_array((ctypes.c_float * n).from_address(vec.data_pointer())).astype(np.float64)
-
-
-def _meshlib_mesh(points: np.ndarray, tris: np.ndarray):
-    import meshlib.mrmeshnumpy as mn
-    return mn.meshFromFacesVerts(np.ascontiguousarray(tris, dtype=np.int32),
-                                 np.ascontiguousarray(points, dtype=np.float32))
 
 
 def _vertex_normals_of(pts: np.ndarray, tris: np.ndarray) -> np.ndarray:
@@ -1048,7 +1090,7 @@ def _thin_faces(poly: vtk.vtkPolyData, target_edge_mm: float, inside=None) -> np
     if inside is not None:
         thin = ~inside(pts - h * normals) | inside(pts + h * normals)
         return thin[tris].any(axis=1)
-    reference = _meshlib_mesh(pts, tris)
+    reference = meshlib_mesh(pts, tris)
     thin = np.zeros(len(pts), dtype=bool)
     for sign in (-1.0, 1.0):
         d = _signed_distances(reference, pts + sign * h * normals, tris, limit_mm=2 * h)
@@ -1141,7 +1183,7 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     level = {n: _thin_faces(surfaces[n], target_edge_mm, inside.get(n)).astype(np.int8) for n in arrays}
     # where two surfaces are pressed together (a field gap apart) a coarse chord would cross
     # the gap: half the edge there from the start
-    meshes = {n: _meshlib_mesh(*arrays[n]) for n in arrays}
+    meshes = {n: meshlib_mesh(*arrays[n]) for n in arrays}
     for a, b in pairs:
         for x, y in ((a, b), (b, a)):
             p, t = arrays[x]
@@ -1281,6 +1323,7 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     # the gap). Marching tetrahedra then gives disjoint surfaces at least about that gap apart.
     field_gap = gap_mm + smoothing_margin_mm
     fields: Dict[str, Tuple[np.ndarray, Tuple[slice, ...]]] = {}
+    contoured: Dict[str, Optional[vtk.vtkPolyData]] = {}
     for name in names:
         if name not in raw_fields:
             continue
@@ -1304,8 +1347,9 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
                     phi = np.maximum(phi, 0.5 * (phi - other + field_gap))
             return phi
 
-        fields[name] = (calibrate_volume(nested, volumes[name], cbox, steps, spacing_zyx, pad,
-                                         labels), cbox)
+        phi, contoured[name] = calibrate_volume(nested, volumes[name], cbox, steps, spacing_zyx,
+                                                pad, labels)
+        fields[name] = (phi, cbox)
     min_volume_mm3 = 8.0 * voxel_mm3
     raw_surfaces: Dict[str, vtk.vtkPolyData] = {}
     smooth: Dict[str, vtk.vtkPolyData] = {}
@@ -1315,8 +1359,10 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
             continue
         progress(0.5 + 0.3 * i / len(names), f"surface {name}")
         phi, cbox = fields[name]
-        poly = drop_small_components(_tetra_surface(phi, cbox, steps, spacing_zyx, pad, labels),
-                                     min_volume_mm3)
+        poly = contoured[name]
+        if poly is None:
+            poly = _tetra_surface(phi, cbox, steps, spacing_zyx, pad, labels)
+        poly = drop_small_components(poly, min_volume_mm3)
         if poly.GetNumberOfPolys() == 0:
             continue
         raw_surfaces[name] = poly
@@ -1367,18 +1413,24 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
                     _tag(poly, "SmoothingVolumeChange", dv)
                     out[name] = poly
     _GEOMETRY_CACHE.clear()           # locators and MeshLib meshes of the intermediate surfaces
+    _TOPOLOGY_CACHE.clear()
     progress(1.0, f"{len(out)} surfaces")
     return out
 
 
 def calibrate_volume(field_at, volume_mm3: float, cbox, steps, spacing_zyx, pad, image,
-                     tolerance: float = 0.004, iterations: int = 4) -> np.ndarray:
+                     tolerance: float = 0.004, iterations: int = 4):
     """The field ``field_at(shift)`` whose surface encloses the label's voxel volume.
 
     Smoothing and contouring lose volume on thin parts (a one-voxel sheet of white
     matter, a slit ventricle), and the gap takes some where surfaces touch; lowering the
     level by ``shift = dV / area`` (first order, repeated) restores the voxel volume within
     *tolerance* (relative). *field_at* maps a level shift (mm) to the field.
+
+    Returns
+    -------
+    (field, surface): the surface (:func:`_tetra_surface`) of the field when it was
+    contoured here, else None.
     """
     shift = 0.0
     limit = float(np.max(spacing_zyx))
@@ -1386,13 +1438,13 @@ def calibrate_volume(field_at, volume_mm3: float, cbox, steps, spacing_zyx, pad,
         phi = field_at(shift)
         poly = _tetra_surface(phi, cbox, steps, spacing_zyx, pad, image)
         if poly.GetNumberOfPoints() == 0:
-            return phi
+            return phi, poly
         vol = abs(signed_volume_mm3(poly))
         if abs(vol - volume_mm3) <= tolerance * volume_mm3:
-            return phi
+            return phi, poly
         shift = float(np.clip(shift - (vol - volume_mm3) / max(surface_area_mm2(poly), 1e-9),
                               -limit, limit))
-    return field_at(shift)
+    return field_at(shift), None
 
 
 def _crop(field: np.ndarray, box: Tuple[slice, ...], target: Tuple[slice, ...], fill: float) -> np.ndarray:
