@@ -463,6 +463,36 @@ def test_remeshed_vertices_are_matched_to_the_kept_input_vertices_they_sit_on():
     assert got[-1] == (7 if 7 in kept_ids else -1), "-0.0 and 0.0 are the same coordinate"
 
 
+def test_a_fold_left_by_the_remeshing_is_mended_where_it_is_and_nowhere_else():
+    """MeshLib's collapses and flips leave a few triangles folded over their neighbours; the
+    remeshing mends them where they are (remeshing the whole surface again folds others
+    elsewhere). The mend must leave no crossing, keep the surface closed and on the surface
+    it was remeshed from, and leave every vertex away from the fold where it was."""
+    from BrainMeshLib.surface_checks import edge_counts, self_intersecting_pairs
+    from BrainMeshLib.surfaces import (_kept_vertices, _mend_locally, meshlib_mesh,
+                                       polydata_arrays, polydata_from_arrays)
+    from test_volume_mesh import _icosphere
+    reference = meshlib_mesh(*polydata_arrays(_icosphere(20.0, 5)))   # the surface remeshed
+    p, t = polydata_arrays(_icosphere(20.0, 3))                         # its remeshing, 3 mm edges
+    edge = float(np.linalg.norm(p[t[:, 0]] - p[t[:, 1]], axis=1).mean())
+    folded = p.copy()
+    ring = np.unique(t[(t == 0).any(axis=1)])
+    folded[0] = p[0] + 1.6 * (p[ring[ring != 0][0]] - p[0])            # past a neighbour
+    i, j = self_intersecting_pairs(polydata_from_arrays(folded, t))
+    assert len(i) > 0, "the test must start with a fold"
+    out, tris = _mend_locally(folded, t, folded[t[np.concatenate([i, j])].ravel()], reference, edge)
+    mended = polydata_from_arrays(out, tris)
+    assert len(self_intersecting_pairs(mended)[0]) == 0, "the fold is still there"
+    assert edge_counts(mended) == (0, 0), "the mend opened the surface or made it non-manifold"
+    radius = np.linalg.norm(out, axis=1)
+    assert np.abs(radius - 20.0).max() < 0.05, \
+        f"mended vertices left the surface: radius {radius.min():.3f}-{radius.max():.3f} mm"
+    far = np.linalg.norm(p - p[0], axis=1) > 6 * edge
+    kept = _kept_vertices(folded, t, far[t].all(axis=1), out)
+    assert np.isin(np.flatnonzero(far), kept).all(), \
+        "vertices far from the fold were moved"
+
+
 def _blades_label_map(n: int = 64) -> sitk.Image:
     """1 mm labels: a white-matter core in grey matter with eight one-voxel blades radiating from
     it in oblique directions (the gyral white matter of a 1 mm scan), inside a scalp."""

@@ -103,6 +103,9 @@ THICKENING_CLEARANCE_MM = 2.0
 #: triangles under 14.5 degrees on the 1 mm phantom's white matter, 2 mm 43, none 368)
 MIN_THICKNESS_STEPS = 4.0 / 3.0
 
+#: times the remeshing mends a surface where its problems are (:func:`_mend_locally`) before
+#: it remeshes the whole surface again, finer there
+MAX_LOCAL_MENDS = 2
 _PAD = 4  # voxels of background around every cropped field, so surfaces always close
 
 
@@ -981,6 +984,42 @@ def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge
     return pts, out_tris
 
 
+def _mend_locally(pts: np.ndarray, tris: np.ndarray, where: np.ndarray, reference,
+                  target_edge_mm: float, rings: int = 3,
+                  relax_iterations: int = 5) -> Tuple[np.ndarray, np.ndarray]:
+    """A remeshed surface remeshed again, at half the edge length, only around problem points.
+
+    MeshLib's collapses and flips leave a few triangles folded over their neighbours where a
+    surface bends tightly (on the 1 mm phantom: 2 pairs on the grey matter, 29 on the white
+    matter), and the relaxation, which only moves vertices back, cannot undo them. Remeshing
+    the whole surface again changes every triangle and folds others elsewhere; here only the
+    faces with a vertex within half an edge of *where* (points, mm), and *rings* rings
+    around them, are remeshed (MeshLib, region) and relaxed back onto *reference* (the
+    surface remeshed), and every other vertex stays where it was.
+    """
+    from scipy.spatial import cKDTree
+    hit = np.zeros(len(pts), dtype=bool)
+    for near in cKDTree(pts).query_ball_point(np.asarray(where, dtype=float).reshape(-1, 3),
+                                              0.5 * float(target_edge_mm)):
+        hit[np.asarray(near, dtype=np.int64)] = True
+    zone = _rings(tris, hit, rings)[tris].any(axis=1)
+    if not zone.any():
+        return pts, tris
+    out_pts, out_tris = _meshlib_remesh(pts, tris, zone, 0.5 * float(target_edge_mm))
+    fixed = _kept_vertices(pts, tris, ~zone, out_pts) >= 0
+    if relax_iterations and not fixed.all():
+        # the relaxation runs on the remeshed faces and one ring of kept ones around them
+        free = _rings(out_tris, ~fixed, 1)
+        faces = free[out_tris].any(axis=1)
+        ids = np.unique(out_tris[faces])
+        local = np.full(len(out_pts), -1, dtype=np.int64)
+        local[ids] = np.arange(len(ids))
+        out_pts = out_pts.copy()
+        out_pts[ids] = _relax_on_surface(out_pts[ids], local[out_tris[faces]], fixed[ids],
+                                         reference, relax_iterations, target_edge_mm)
+    return out_pts, out_tris
+
+
 def _relax_on_surface(pts: np.ndarray, tris: np.ndarray, fixed: np.ndarray,
                       reference, iterations: int, edge_mm: float,
                       step: float = 0.5) -> np.ndarray:
@@ -1161,9 +1200,11 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     """Remesh clean surfaces into near-equilateral triangles and keep them clean.
 
     Each round remeshes every surface (:func:`_remesh`), then checks the set exactly
-    (self-intersections, crossings, vertex-to-surface gaps); the input faces within a target
-    edge of each problem go one level finer for the next round: remeshed at half the edge
-    length, then kept as they came. A changed triangle always has a vertex in a remeshed
+    (self-intersections, crossings, vertex-to-surface gaps). A surface with problems is first
+    mended where they are (:func:`_mend_locally`, up to :data:`MAX_LOCAL_MENDS` times: the
+    rest of it stays as it was); then the input faces within a target edge of each problem
+    go one level finer for the next round: remeshed at half the edge length, then kept as
+    they came. A changed triangle always has a vertex in a remeshed
     face, so every problem changes some level; after *max_rounds*, the surfaces still
     failing are given back as they came (clean input), and with them every surface that
     then fails against one of them (the inputs are clean together). *inside*: name -> the
@@ -1193,15 +1234,24 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
             level[x][close[t].any(axis=1)] = np.maximum(level[x][close[t].any(axis=1)], 1)
     current: Dict[str, vtk.vtkPolyData] = {}
     dirty = set(arrays)
+    mend: Dict[str, np.ndarray] = {}         # name -> problem points to mend locally
+    mended = {n: 0 for n in arrays}          # local mends since the last whole remeshing
+    seen: Dict[str, List[np.ndarray]] = {n: [] for n in arrays}    # problems since then
     for rnd in range(max_rounds):
         for n in dirty:
             p, t = arrays[n]
-            if (level[n] == 2).all():
+            if n in mend:
+                q, f = _mend_locally(*polydata_arrays(current[n]), mend.pop(n), meshes[n],
+                                     target_edge_mm, rings=1 + 2 * mended[n])   # wider again
+            elif (level[n] == 2).all():
                 current[n] = surfaces[n]
+                continue
             else:
                 q, f = _remesh(p, t, level[n], target_edge_mm, reference=meshes[n])
-                # float32-exact: the geometry checked is the one written
-                current[n] = polydata_from_arrays(q.astype(np.float32).astype(np.float64), f)
+                mended[n] = 0
+                seen[n] = []
+            # float32-exact: the geometry checked is the one written
+            current[n] = polydata_from_arrays(q.astype(np.float32).astype(np.float64), f)
         # a surface given back whole is its clean input: no self-check, its pairs again
         problems = exact_problems(current, pairs, gap_mm, dirty,
                                   self_check={n for n in dirty if not (level[n] == 2).all()})
@@ -1209,8 +1259,15 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
         for n, where in problems.items():
             if not where or (level[n] == 2).all():
                 continue
+            seen[n].extend(where)
+            if mended[n] < MAX_LOCAL_MENDS:      # first where the problems are, the rest kept
+                mend[n] = np.concatenate(where)
+                mended[n] += 1
+                dirty.add(n)
+                continue
+            # finer near every problem since the surface was last remeshed whole
             reach = (target_edge_mm + gap_mm) * (1.0 + 0.5 * rnd)    # wider when it persists
-            near = centroids[n].query_ball_point(np.concatenate(where), reach)
+            near = centroids[n].query_ball_point(np.concatenate(seen[n]), reach)
             hit = np.unique(np.concatenate([np.asarray(v, dtype=np.int64) for v in near]))
             if len(hit) and not (level[n][hit] == 2).all():
                 level[n][hit] = np.minimum(level[n][hit] + 1, 2)   # finer, then as it came
@@ -1220,7 +1277,7 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
         if not dirty:
             break
         progress(min((rnd + 1) / max_rounds, 0.99), "remeshed finer / kept: " + ", ".join(
-            f"{n} {100 * (level[n] == 1).mean():.1f} / {100 * (level[n] == 2).mean():.1f} % of faces"
+            f"{n} {'mended where the problems are' if n in mend else f'{100 * (level[n] == 1).mean():.1f} / {100 * (level[n] == 2).mean():.1f} % of faces'}"
             for n in sorted(dirty)))
     back = set(dirty)            # out of rounds: back to the clean input
     while back:
