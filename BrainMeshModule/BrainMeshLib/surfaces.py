@@ -1204,8 +1204,8 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     mended where they are (:func:`_mend_locally`, up to :data:`MAX_LOCAL_MENDS` times: the
     rest of it stays as it was); then the input faces within a target edge of each problem
     go one level finer for the next round: remeshed at half the edge length, then kept as
-    they came. A changed triangle always has a vertex in a remeshed
-    face, so every problem changes some level; after *max_rounds*, the surfaces still
+    they came. A changed triangle always has a vertex in a remeshed face, so every problem
+    changes some level; after *max_rounds*, the surfaces still
     failing are given back as they came (clean input), and with them every surface that
     then fails against one of them (the inputs are clean together). *inside*: name -> the
     surface's implicit field as a points -> inside function (:func:`_field_inside`), to find
@@ -1276,9 +1276,11 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
             dirty.add(n)
         if not dirty:
             break
-        progress(min((rnd + 1) / max_rounds, 0.99), "remeshed finer / kept: " + ", ".join(
-            f"{n} {'mended where the problems are' if n in mend else f'{100 * (level[n] == 1).mean():.1f} / {100 * (level[n] == 2).mean():.1f} % of faces'}"
-            for n in sorted(dirty)))
+        progress(min((rnd + 1) / max_rounds, 0.99), "; ".join(filter(None, (
+            "mended where the problems are: " + ", ".join(sorted(mend)) if mend else "",
+            "remeshed finer / kept: " + ", ".join(
+                f"{n} {100 * (level[n] == 1).mean():.1f} / {100 * (level[n] == 2).mean():.1f} % of faces"
+                for n in sorted(dirty - set(mend))) if dirty - set(mend) else ""))))
     back = set(dirty)            # out of rounds: back to the clean input
     while back:
         for n in back:
