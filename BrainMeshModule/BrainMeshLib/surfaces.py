@@ -1172,12 +1172,14 @@ def _pair_problems(pa: vtk.vtkPolyData, pb: vtk.vtkPolyData, gap_mm: float) -> L
 
 
 def exact_problems(current: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[str, str]],
-                   gap_mm: float, changed, self_check=None) -> Dict[str, List[np.ndarray]]:
+                   gap_mm: float, changed, self_check=None,
+                   between: Optional[set] = None) -> Dict[str, List[np.ndarray]]:
     """Points (mm) of every problem the exact checks find, per surface: the triangles that
     cross in each *changed* surface (or each of *self_check*, when given), and, for every pair
     with a changed member, the triangles that cross the other surface and the vertices closer
     to it than *gap_mm* (a pair's points go to both). Surfaces not changed since they passed
-    are not checked again, nor pairs of two of them."""
+    are not checked again, nor pairs of two of them. *between*: a set that receives the names
+    of the surfaces with a problem with another surface."""
     from .surface_checks import self_intersecting_pairs
     problems: Dict[str, List[np.ndarray]] = {n: [] for n in current}
     for n in (changed if self_check is None else self_check):
@@ -1190,6 +1192,8 @@ def exact_problems(current: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[st
             where = _pair_problems(current[a], current[b], gap_mm)
             problems[a].extend(where)
             problems[b].extend(where)
+            if where and between is not None:
+                between.update((a, b))
     return problems
 
 
@@ -1201,8 +1205,9 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
 
     Each round remeshes every surface (:func:`_remesh`), then checks the set exactly
     (self-intersections, crossings, vertex-to-surface gaps). A surface with problems is first
-    mended where they are (:func:`_mend_locally`, up to :data:`MAX_LOCAL_MENDS` times: the
-    rest of it stays as it was); then the input faces within a target edge of each problem
+    mended where they are when they are folds of its own (:func:`_mend_locally`, up to
+    :data:`MAX_LOCAL_MENDS` times: the rest of it stays as it was; a gap or crossing with
+    another surface is not mended so); then the input faces within a target edge of each problem
     go one level finer for the next round: remeshed at half the edge length, then kept as
     they came. A changed triangle always has a vertex in a remeshed face, so every problem
     changes some level; after *max_rounds*, the surfaces still
@@ -1237,7 +1242,9 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     mend: Dict[str, np.ndarray] = {}         # name -> problem points to mend locally
     mended = {n: 0 for n in arrays}          # local mends since the last whole remeshing
     seen: Dict[str, List[np.ndarray]] = {n: [] for n in arrays}    # problems since then
-    for rnd in range(max_rounds):
+    wholes = {n: 0 for n in arrays}          # whole remeshings after the first
+    spent: set = set()                       # out of rounds
+    for _ in range(max_rounds * (1 + MAX_LOCAL_MENDS)):
         for n in dirty:
             p, t = arrays[n]
             if n in mend:
@@ -1253,20 +1260,28 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
             # float32-exact: the geometry checked is the one written
             current[n] = polydata_from_arrays(q.astype(np.float32).astype(np.float64), f)
         # a surface given back whole is its clean input: no self-check, its pairs again
+        between: set = set()
         problems = exact_problems(current, pairs, gap_mm, dirty,
-                                  self_check={n for n in dirty if not (level[n] == 2).all()})
+                                  self_check={n for n in dirty if not (level[n] == 2).all()},
+                                  between=between)
         dirty = set()
         for n, where in problems.items():
             if not where or (level[n] == 2).all():
                 continue
             seen[n].extend(where)
-            if mended[n] < MAX_LOCAL_MENDS:      # first where the problems are, the rest kept
+            # folds of its own (not a gap or crossing with another surface, which the mend,
+            # keeping the other surface, cannot widen) are mended where they are first
+            if n not in between and mended[n] < MAX_LOCAL_MENDS:
                 mend[n] = np.concatenate(where)
                 mended[n] += 1
                 dirty.add(n)
                 continue
+            if wholes[n] >= max_rounds - 1:     # out of rounds: given back below
+                spent.add(n)
+                continue
+            wholes[n] += 1
             # finer near every problem since the surface was last remeshed whole
-            reach = (target_edge_mm + gap_mm) * (1.0 + 0.5 * rnd)    # wider when it persists
+            reach = (target_edge_mm + gap_mm) * (1.0 + 0.5 * (wholes[n] - 1))   # wider when it persists
             near = centroids[n].query_ball_point(np.concatenate(seen[n]), reach)
             hit = np.unique(np.concatenate([np.asarray(v, dtype=np.int64) for v in near]))
             if len(hit) and not (level[n][hit] == 2).all():
@@ -1276,12 +1291,12 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
             dirty.add(n)
         if not dirty:
             break
-        progress(min((rnd + 1) / max_rounds, 0.99), "; ".join(filter(None, (
+        progress(min(max(wholes.values()) / max_rounds, 0.99), "; ".join(filter(None, (
             "mended where the problems are: " + ", ".join(sorted(mend)) if mend else "",
             "remeshed finer / kept: " + ", ".join(
                 f"{n} {100 * (level[n] == 1).mean():.1f} / {100 * (level[n] == 2).mean():.1f} % of faces"
                 for n in sorted(dirty - set(mend))) if dirty - set(mend) else ""))))
-    back = set(dirty)            # out of rounds: back to the clean input
+    back = set(dirty) | spent    # out of rounds: back to the clean input
     while back:
         for n in back:
             current[n] = surfaces[n]
