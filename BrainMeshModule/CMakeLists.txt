@@ -24,6 +24,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/masks.py
   BrainMeshLib/mesh_quality.py
   BrainMeshLib/mrml.py
+  BrainMeshLib/parallel.py
   BrainMeshLib/phantom.py
   BrainMeshLib/phantom_anatomy.py
   BrainMeshLib/phantom_mri.py

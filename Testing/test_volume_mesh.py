@@ -490,3 +490,29 @@ def test_each_surface_piece_knows_the_piece_that_encloses_it():
     got = {name[k]: (name[int(parent[k])] if parent[k] >= 0 else None) for k in range(len(pieces))}
     assert got == {"outer": None, "left": "outer", "right": "outer", "core": "right"}, \
         f"wrong nesting of the surface pieces: {got}"
+
+
+def test_each_region_takes_the_label_holding_most_of_its_tetrahedron_volume():
+    """Volume-weighted vote per region: a small tetrahedron over other tissue does not win,
+    background never wins, a region with no tissue under it stays 0."""
+    from BrainMeshLib.volume_mesh import region_labels
+    arr = np.zeros((10, 10, 10), np.uint8)
+    arr[:, :, :5] = L.GREY_MATTER
+    arr[:, :, 5:] = L.WHITE_MATTER
+    arr[:, :, 8:] = 0                      # background on the far right
+    labels = sitk.GetImageFromArray(arr)
+
+    def tet(x, y, z, s):                   # a right-angled tetrahedron of legs s at (x, y, z)
+        return [[x, y, z], [x + s, y, z], [x, y + s, z], [x, y, z + s]]
+
+    corners = [tet(0.5, 1, 1, 3), tet(0.5, 5, 5, 3),     # region 1: two large ones in grey
+               tet(5.2, 1, 1, 1),                        # region 1: a small one in white
+               tet(5.2, 5, 5, 2),                        # region 2: white only
+               tet(8.2, 1, 1, 1), tet(5.2, 1, 5, 0.5),   # region 3: mostly background, a bit white
+               tet(8.2, 5, 5, 1)]                        # region 4: background only
+    nodes = np.array(corners, dtype=float).reshape(-1, 3)
+    elems = np.arange(len(nodes)).reshape(-1, 4)
+    region = np.array([1, 1, 1, 2, 3, 3, 4])
+    got = region_labels(nodes, elems, region, labels)
+    assert got.dtype == np.uint8
+    assert got.tolist() == [L.GREY_MATTER] * 3 + [L.WHITE_MATTER] * 3 + [0]

@@ -9,6 +9,9 @@ benchmarks/_output/phantom_1mm), or a label map given with --labels.
     .venv/bin/python benchmarks/meshing.py [--labels FILE] [--spacing 1.0] [--mesher gmsh|tetgen] [--improve]
                                            [--surfaces DIR] [--interior-growth G|none]
 
+The per-surface work runs on BRAINMESH_THREADS threads (default: the cores; printed as
+"threads"): ``BRAINMESH_THREADS=1`` runs it one surface at a time, for a side-by-side run.
+
 --surfaces DIR meshes the surfaces saved there (<name>.vtp, e.g. a surfaces engineer's fixtures)
 instead of extracting them, to time the tet step alone. --interior-growth sets the graded
 interior of the Gmsh tetrahedra (mm per mm; ``none``: the surface sizes throughout, as before
@@ -54,6 +57,7 @@ def main() -> None:
     args = ap.parse_args()
     import SimpleITK as sitk
     from BrainMeshLib.mesh_quality import bad_tetrahedra_causes, mesh_quality
+    from BrainMeshLib.parallel import thread_count
     from BrainMeshLib.progress import silent
     from BrainMeshLib.surface_checks import check_surfaces
     from BrainMeshLib.surfaces import extract_surfaces
@@ -93,6 +97,7 @@ def main() -> None:
         "labels_to_tet_mesh_s": round(t2 - t0, 2), "target_s": 40.0,
         "surfaces_cpu_s": round(c1 - c0, 2), "tetrahedra_cpu_s": round(c2 - c1, 2),
         "load_average_1min": [round(load0, 2), round(os.getloadavg()[0], 2)],
+        "threads": thread_count(),
         "improve": bool(args.improve), "mesher": args.mesher, "interior_growth": growth,
         "mesh_notes": mesh_notes(grid),
         "checks_s": round(t3 - t2, 2),

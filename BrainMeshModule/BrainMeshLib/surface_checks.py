@@ -21,13 +21,12 @@ import vtk
 from scipy.spatial import cKDTree
 
 from . import labels as L
-from .surfaces import (MULTI_COMPONENT, SURFACE_TREE, fingerprint, meshlib_mesh, near_distances,
-                       polydata_arrays, signed_volume_mm3, surface_label_sets)
+from .surfaces import (MULTI_COMPONENT, SURFACE_TREE, cached, cached_meshlib_mesh, fingerprint,
+                       near_distances, polydata_arrays, signed_volume_mm3, surface_label_sets)
 
 VESSEL_SURFACES = ("arteries", "veins")
 _SELF_CACHE: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
 _PAIR_CACHE: dict = {}
-_MESH_CACHE: dict = {}
 
 
 def edge_counts(poly: vtk.vtkPolyData) -> Tuple[int, int]:
@@ -56,13 +55,9 @@ def component_count(poly: vtk.vtkPolyData) -> int:
 
 
 def _mesh(pts: np.ndarray, tris: np.ndarray):
-    """The MeshLib mesh of a triangle surface (float32 points), kept by geometry."""
-    key = ("mesh", _key(pts, tris))
-    if key not in _MESH_CACHE:
-        if len(_MESH_CACHE) > 32:
-            _MESH_CACHE.clear()
-        _MESH_CACHE[key] = meshlib_mesh(pts, tris)
-    return _MESH_CACHE[key]
+    """The MeshLib mesh of a triangle surface (float32 points), kept by geometry (one cache
+    with the gap searches of the surface stage)."""
+    return cached_meshlib_mesh(pts, tris)
 
 
 def _face_pairs(pairs) -> Tuple[np.ndarray, np.ndarray]:
@@ -84,15 +79,9 @@ def self_intersecting_pairs(poly: vtk.vtkPolyData) -> Tuple[np.ndarray, np.ndarr
     pts, tris = polydata_arrays(poly)
     if len(tris) < 2:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    key = _key(pts, tris)
-    if key in _SELF_CACHE:            # the same geometry was checked already
-        return _SELF_CACHE[key]
-    found = _face_pairs(mr.findSelfCollidingTriangles(mr.MeshPart(_mesh(pts, tris)),
-                                                      touchIsIntersection=True))
-    if len(_SELF_CACHE) > 64:
-        _SELF_CACHE.clear()
-    _SELF_CACHE[key] = found
-    return found
+    # the same geometry is checked once
+    return cached(_SELF_CACHE, _key(pts, tris), lambda: _face_pairs(mr.findSelfCollidingTriangles(
+        mr.MeshPart(_mesh(pts, tris)), touchIsIntersection=True)), 64)
 
 
 def self_intersections(poly: vtk.vtkPolyData) -> int:
@@ -102,13 +91,6 @@ def self_intersections(poly: vtk.vtkPolyData) -> int:
 
 def _key(pts: np.ndarray, tris: np.ndarray) -> tuple:
     return fingerprint(pts, tris)
-
-
-def _remember(cache: dict, key, value):
-    if len(cache) > 256:
-        cache.clear()
-    cache[key] = value
-    return value
 
 
 def intersecting_pairs(a: vtk.vtkPolyData, b: vtk.vtkPolyData) -> Tuple[np.ndarray, np.ndarray]:
@@ -121,12 +103,9 @@ def intersecting_pairs(a: vtk.vtkPolyData, b: vtk.vtkPolyData) -> Tuple[np.ndarr
     pb, tb = polydata_arrays(b)
     if len(ta) == 0 or len(tb) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    key = ("cross", _key(pa, ta), _key(pb, tb))
-    if key in _PAIR_CACHE:
-        return _PAIR_CACHE[key]
     import meshlib.mrmeshpy as mr
-    found = _face_pairs(mr.findCollidingTriangles(mr.MeshPart(_mesh(pa, ta)), mr.MeshPart(_mesh(pb, tb))))
-    return _remember(_PAIR_CACHE, key, found)
+    return cached(_PAIR_CACHE, ("cross", _key(pa, ta), _key(pb, tb)), lambda: _face_pairs(
+        mr.findCollidingTriangles(mr.MeshPart(_mesh(pa, ta)), mr.MeshPart(_mesh(pb, tb)))), 256)
 
 
 def surface_intersections(a: vtk.vtkPolyData, b: vtk.vtkPolyData) -> int:
@@ -138,16 +117,16 @@ def min_distance_mm(a: vtk.vtkPolyData, b: vtk.vtkPolyData) -> float:
     """Smallest vertex-to-surface distance between two surfaces, both ways (mm)."""
     pa, ta = polydata_arrays(a)
     pb, tb = polydata_arrays(b)
-    key = ("distance", _key(pa, ta), _key(pb, tb))
-    if key in _PAIR_CACHE:
-        return _PAIR_CACHE[key]
-    dv, _ = cKDTree(pb).query(pa, k=1)
-    best = float(dv.min())            # upper bound: nearest pair of vertices
-    for pts, other in ((pa, b), (pb, a)):
-        _, d, _ = near_distances(pts, other, best + 1e-9)
-        if len(d):
-            best = min(best, float(np.abs(d).min()))
-    return _remember(_PAIR_CACHE, key, best)
+
+    def smallest():
+        dv, _ = cKDTree(pb).query(pa, k=1)
+        best = float(dv.min())            # upper bound: nearest pair of vertices
+        for pts, other in ((pa, b), (pb, a)):
+            _, d, _ = near_distances(pts, other, best + 1e-9)
+            if len(d):
+                best = min(best, float(np.abs(d).min()))
+        return best
+    return cached(_PAIR_CACHE, ("distance", _key(pa, ta), _key(pb, tb)), smallest, 256)
 
 
 def structural_pairs(tree: dict) -> List[Tuple[str, str, str]]:

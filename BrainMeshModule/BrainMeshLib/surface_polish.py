@@ -31,6 +31,7 @@ from typing import Dict, Optional, Sequence, Tuple
 import numpy as np
 import vtk
 
+from .parallel import map_items
 from .progress import Progress, silent
 from .surfaces import _rings, exact_problems, polydata_arrays, polydata_from_arrays
 
@@ -51,11 +52,11 @@ def _kernel(func):
     NUMBA_CACHE_DIR when set, or the user's cache directory); where no cache directory is
     writable, compile it anew in each process (about 15 s once)."""
     try:
-        return njit(cache=True)(func)
+        return njit(cache=True, nogil=True)(func)     # nogil: surfaces polished in threads
     except RuntimeError:                                  # numba found no writable cache
         warnings.warn("no writable numba cache directory: the surface polish kernels compile "
                       "in each process (set NUMBA_CACHE_DIR to a writable folder)")
-        return njit(func)
+        return njit(nogil=True)(func)
 
 
 #: most faces one vertex may hold during the polish (a move that would exceed it is not made)
@@ -741,23 +742,25 @@ def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     if patch_cell_mm is None:
         patch_cell_mm = PATCH_CELL_MM
     arrays = {n: polydata_arrays(p) for n, p in surfaces.items()}
-    edits, accepted = {}, {}
+    short = short_edge * target_edge_mm
+    seeds = {}
     for n, (p, t) in arrays.items():
-        short = short_edge * target_edge_mm
-        seeds = np.flatnonzero((triangle_angles_deg(p, t).min(axis=1) < min_angle_deg)
+        found = np.flatnonzero((triangle_angles_deg(p, t).min(axis=1) < min_angle_deg)
                                | (_shortest_edges(p, t) < short)) if len(t) else []
-        if len(seeds):
-            if not kernels_compiled():          # about 10 s with no other message
-                progress(0.0, COMPILING_MESSAGE)
-            edits[n] = _improve_patches(p, t, seeds, min_angle_deg=min_angle_deg,
-                                        max_shift_mm=0.25 * target_edge_mm, short_mm=short,
-                                        rings=1, patch_cell_mm=patch_cell_mm,
-                                        cell_offset=cell_offset)
-            accepted[n] = np.ones(edits[n][5], dtype=bool)
-            frozen = edits[n][6]["frozen"]
-            if frozen:                          # the user learns that part was not polished
-                progress(0.0, f"warning: {n}: {frozen} vertices with {VALENCE_CAP} or more "
-                              "faces around them were left unpolished")
+        if len(found):
+            seeds[n] = found
+    if seeds and not kernels_compiled():        # about 10 s with no other message
+        progress(0.0, COMPILING_MESSAGE)
+    edits = map_items(lambda n: _improve_patches(
+        *arrays[n], seeds[n], min_angle_deg=min_angle_deg, max_shift_mm=0.25 * target_edge_mm,
+        short_mm=short, rings=1, patch_cell_mm=patch_cell_mm, cell_offset=cell_offset),
+        list(seeds), cost=lambda n: len(seeds[n]))
+    accepted = {n: np.ones(edits[n][5], dtype=bool) for n in edits}
+    for n in edits:
+        frozen = edits[n][6]["frozen"]
+        if frozen:                              # the user learns that part was not polished
+            progress(0.0, f"warning: {n}: {frozen} vertices with {VALENCE_CAP} or more "
+                          "faces around them were left unpolished")
     current = dict(surfaces)
     patch_of: Dict[str, np.ndarray] = {}
     dirty = set(edits)

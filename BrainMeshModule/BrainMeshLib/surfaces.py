@@ -58,6 +58,7 @@ tetrahedral cells. IEICE Trans Inf Syst 1991;E74-D(1):214-224.
 """
 
 import math
+import threading
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -68,6 +69,7 @@ from vtk.util import numpy_support as nps
 
 from . import labels as L
 from .masks import bounding_box
+from .parallel import map_items
 from .progress import Progress, silent
 
 #: (surface name, label value, parent surface name): the nesting of the compartments.
@@ -415,6 +417,7 @@ def _vertex_normals(surface: vtk.vtkPolyData):
 
 _GEOMETRY_CACHE: dict = {}
 _TOPOLOGY_CACHE: dict = {}
+_CACHE_LOCK = threading.Lock()        # the per-surface work runs in threads (parallel.py)
 
 
 def fingerprint(*arrays: np.ndarray) -> tuple:
@@ -432,12 +435,28 @@ def _geometry_cached(surface: vtk.vtkPolyData, what: str, make):
     """``make(surface)``, kept by the surface geometry (the exact checks ask the same surfaces
     again and again)."""
     pts, tris = polydata_arrays(surface)
-    key = (what, fingerprint(pts, tris))
-    if key not in _GEOMETRY_CACHE:
-        if len(_GEOMETRY_CACHE) > 48:
-            _GEOMETRY_CACHE.clear()
-        _GEOMETRY_CACHE[key] = make(surface)
-    return _GEOMETRY_CACHE[key]
+    return cached(_GEOMETRY_CACHE, (what, fingerprint(pts, tris)), lambda: make(surface), 48)
+
+
+def cached(cache: dict, key, make, limit: int):
+    """``cache[key]``, made by ``make()`` when missing (the cache is emptied past *limit*
+    entries); safe from several threads (two may make the same entry: the same value)."""
+    with _CACHE_LOCK:
+        if key in cache:
+            return cache[key]
+    value = make()
+    with _CACHE_LOCK:
+        if len(cache) > limit:
+            cache.clear()
+        cache[key] = value
+    return value
+
+
+def cached_meshlib_mesh(points: np.ndarray, tris: np.ndarray):
+    """The MeshLib mesh of a surface, kept by geometry, for searches only (not to be changed):
+    the exact checks and the gap searches ask the same surfaces again and again."""
+    return cached(_GEOMETRY_CACHE, ("meshlib", fingerprint(points, tris)),
+                  lambda: meshlib_mesh(points, tris), 48)
 
 
 def meshlib_mesh(points: np.ndarray, tris: np.ndarray):
@@ -453,12 +472,14 @@ def meshlib_mesh(points: np.ndarray, tris: np.ndarray):
     tris = np.ascontiguousarray(tris, dtype=np.int32)
     verts = np.ascontiguousarray(points, dtype=np.float32)
     key = fingerprint(tris) + ((len(verts),),)
-    base = _TOPOLOGY_CACHE.get(key)
+    with _CACHE_LOCK:
+        base = _TOPOLOGY_CACHE.get(key)
     if base is None:
         base = mn.meshFromFacesVerts(tris, verts)
-        if len(_TOPOLOGY_CACHE) >= 8:
-            _TOPOLOGY_CACHE.pop(next(iter(_TOPOLOGY_CACHE)))
-        _TOPOLOGY_CACHE[key] = base
+        with _CACHE_LOCK:
+            if len(_TOPOLOGY_CACHE) >= 8:
+                _TOPOLOGY_CACHE.pop(next(iter(_TOPOLOGY_CACHE)))
+            _TOPOLOGY_CACHE[key] = base
     if base.points.size() != len(verts):     # MeshLib added vertices (non-manifold input)
         return mn.meshFromFacesVerts(tris, verts)
     mesh = mr.Mesh(base)
@@ -533,8 +554,8 @@ def near_vertices(x: vtk.vtkPolyData, y: vtk.vtkPolyData, within_mm: float) -> n
     px, _ = polydata_arrays(x)
     if len(px) == 0 or y.GetNumberOfPolys() == 0:
         return np.zeros(0, dtype=np.int64)
-    probe = _geometry_cached(x, "meshlib", lambda s: meshlib_mesh(*polydata_arrays(s)))
-    reference = _geometry_cached(y, "meshlib", lambda s: meshlib_mesh(*polydata_arrays(s)))
+    probe = cached_meshlib_mesh(px, polydata_arrays(x)[1])
+    reference = cached_meshlib_mesh(*polydata_arrays(y))
     d = _float_vector(mr.projectAllMeshVertices(reference, probe,
                                                 upDistLimitSq=(2.0 * within_mm) ** 2))[:len(px)]
     return np.flatnonzero(np.abs(d) < within_mm)
@@ -845,30 +866,37 @@ def settle_to_exact(raw: Dict[str, vtk.vtkPolyData], smooth: Dict[str, vtk.vtkPo
     clean_pairs: set = set()
     for rnd in range(max_rounds):
         bad = {n: np.zeros(len(arrays[n][0]), dtype=bool) for n in raw}
-        for n in raw:
-            if n in dirty and keep[n].any():
-                i, j = self_intersecting_pairs(current[n])
-                if len(i):
-                    bad[n][arrays[n][1][np.concatenate([i, j])].ravel()] = True
-        for a, b in pairs:
-            if (a, b) in clean_pairs and a not in dirty and b not in dirty:
-                continue
-            if not (keep[a].any() or keep[b].any()):
-                continue
-            i, j = intersecting_pairs(current[a], current[b])
+        checked = [n for n in raw if n in dirty and keep[n].any()]
+        asked = [(a, b) for a, b in pairs
+                 if not ((a, b) in clean_pairs and a not in dirty and b not in dirty)
+                 and (keep[a].any() or keep[b].any())]
+
+        def check(item):
+            if not isinstance(item, tuple):
+                return self_intersecting_pairs(current[item])
+            a, b = item
+            near = [near_vertices(current[x], current[y], gap_mm * (1 + 1e-3))   # float32: a margin
+                    for x, y in ((a, b), (b, a))]
+            return intersecting_pairs(current[a], current[b]), near
+
+        size = {n: len(arrays[n][1]) for n in raw}
+        found_all = map_items(check, checked + asked, cost=lambda item: (
+            size[item[0]] + size[item[1]] if isinstance(item, tuple) else size[item]))
+        for n in checked:
+            i, j = found_all[n]
+            if len(i):
+                bad[n][arrays[n][1][np.concatenate([i, j])].ravel()] = True
+        for a, b in asked:
+            (i, j), near_ab = found_all[(a, b)]
             if len(i):
                 bad[a][arrays[a][1][i].ravel()] = True
                 bad[b][arrays[b][1][j].ravel()] = True
             found = len(i) > 0
-            for x, y in ((a, b), (b, a)):
-                px = at(x)
-                idx = near_vertices(current[x], current[y], gap_mm * (1 + 1e-3))   # float32 search: a margin
+            for (x, y), idx in zip(((a, b), (b, a)), near_ab):
                 if len(idx):
                     found = True
                     bad[x][idx] = True
-                    py = at(y)
-                    edge = gap_mm + reach[y]
-                    near = cKDTree(py).query_ball_point(px[idx], edge)
+                    near = cKDTree(at(y)).query_ball_point(at(x)[idx], gap_mm + reach[y])
                     bad[y][np.unique(np.concatenate([np.asarray(v, dtype=np.int64) for v in near]))] = True
             if not found:
                 clean_pairs.add((a, b))
@@ -1182,18 +1210,29 @@ def exact_problems(current: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[st
     of the surfaces with a problem with another surface."""
     from .surface_checks import self_intersecting_pairs
     problems: Dict[str, List[np.ndarray]] = {n: [] for n in current}
-    for n in (changed if self_check is None else self_check):
-        i, j = self_intersecting_pairs(current[n])
-        if len(i):
-            p, t = polydata_arrays(current[n])
-            problems[n].append(p[t[np.concatenate([i, j])].ravel()])
-    for a, b in pairs:
-        if a in changed or b in changed:
-            where = _pair_problems(current[a], current[b], gap_mm)
-            problems[a].extend(where)
-            problems[b].extend(where)
-            if where and between is not None:
-                between.update((a, b))
+    checked = [n for n in current if n in (changed if self_check is None else self_check)]
+    asked = [pair for pair in pairs if pair[0] in changed or pair[1] in changed]
+    size = {n: current[n].GetNumberOfPolys() for n in current}
+
+    def check(item):
+        if isinstance(item, tuple):
+            return _pair_problems(current[item[0]], current[item[1]], gap_mm)
+        i, j = self_intersecting_pairs(current[item])
+        if not len(i):
+            return []
+        p, t = polydata_arrays(current[item])
+        return [p[t[np.concatenate([i, j])].ravel()]]
+
+    found = map_items(check, checked + asked, cost=lambda item: (
+        size[item[0]] + size[item[1]] if isinstance(item, tuple) else size[item]))
+    for n in checked:
+        problems[n].extend(found[n])
+    for a, b in asked:
+        where = found[(a, b)]
+        problems[a].extend(where)
+        problems[b].extend(where)
+        if where and between is not None:
+            between.update((a, b))
     return problems
 
 
@@ -1245,20 +1284,21 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     wholes = {n: 0 for n in arrays}          # whole remeshings after the first
     spent: set = set()                       # out of rounds
     for _ in range(max_rounds * (1 + MAX_LOCAL_MENDS)):
-        for n in dirty:
-            p, t = arrays[n]
+        def remeshed(n):
             if n in mend:
-                q, f = _mend_locally(*polydata_arrays(current[n]), mend.pop(n), meshes[n],
+                return _mend_locally(*polydata_arrays(current[n]), mend[n], meshes[n],
                                      target_edge_mm, rings=1 + 2 * mended[n])   # wider again
-            elif (level[n] == 2).all():
-                current[n] = surfaces[n]
-                continue
-            else:
-                q, f = _remesh(p, t, level[n], target_edge_mm, reference=meshes[n])
-                mended[n] = 0
-                seen[n] = []
+            return _remesh(*arrays[n], level[n], target_edge_mm, reference=meshes[n])
+
+        work = [n for n in dirty if n in mend or not (level[n] == 2).all()]
+        for n, (q, f) in map_items(remeshed, work, cost=lambda n: len(arrays[n][1])).items():
             # float32-exact: the geometry checked is the one written
             current[n] = polydata_from_arrays(q.astype(np.float32).astype(np.float64), f)
+            if mend.pop(n, None) is None:
+                mended[n] = 0
+                seen[n] = []
+        for n in dirty - set(work):         # given back whole: its clean input
+            current[n] = surfaces[n]
         # a surface given back whole is its clean input: no self-check, its pairs again
         between: set = set()
         problems = exact_problems(current, pairs, gap_mm, dirty,
@@ -1372,26 +1412,38 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     n_steps = len(names) + 3
     raw_fields: Dict[str, Tuple[np.ndarray, Tuple[slice, ...]]] = {}
     volumes: Dict[str, float] = {}
-    for i, name in enumerate(names):
-        progress(0.5 * i / n_steps, f"field {name}")
+
+    def field(name):
         union = np.isin(tissue, tree[name]["union"])
+        # the label volume (before specks are dropped) is what the surface must enclose
+        volume = float(np.count_nonzero(union)) * voxel_mm3
         mask = clean_mask(union, spacing_zyx)
+        del union
         if not mask.any():
-            continue
+            return None
         box = bounding_box(mask, pad - 1)[0]
         phi = implicit_field(mask[box], spacing_zyx, smoothing_mm)
-        raw_fields[name] = _to_contour_grid(phi, box, steps)
+        thick = None
+        if name in THICKENED and min_thickness_mm > 0:
+            thick = _to_contour_grid(thicken_thin_parts(phi, spacing_zyx, 0.5 * min_thickness_mm),
+                                     box, steps)[0]
+        return _to_contour_grid(phi, box, steps), thick, volume
+
+    finished: List[str] = []
+    made = map_items(field, names, cost=lambda n: len(tree[n]["union"]), done=lambda n: (
+        finished.append(n), progress(0.5 * len(finished) / n_steps, f"field {n}")))
+    for name in names:
+        if made[name] is None:
+            continue
+        raw_fields[name], thick, volumes[name] = made[name]
         parent = tree[name]["parent"]
-        if name in THICKENED and min_thickness_mm > 0 and parent in raw_fields:
+        if thick is not None and parent in raw_fields:
             # thickened only where it stays THICKENING_CLEARANCE_MM inside its parent: closer,
             # the parent's triangles there are remeshed finer and its mends given back
             bare, cbox = raw_fields[name]
-            thick, _ = _to_contour_grid(thicken_thin_parts(phi, spacing_zyx, 0.5 * min_thickness_mm),
-                                        box, steps)
             pphi = _crop(*raw_fields[parent], cbox, fill=np.inf)
             raw_fields[name] = (np.maximum(thick, np.minimum(bare, pphi + THICKENING_CLEARANCE_MM)), cbox)
-        # the label volume (before specks are dropped) is what the surface must enclose
-        volumes[name] = float(union.sum()) * voxel_mm3
+    del made
     # nesting and separation are imposed on the contour-grid fields, top-down: a child stays a
     # field gap inside its parent, siblings a field gap apart (their fields sum to at least
     # the gap). Marching tetrahedra then gives disjoint surfaces at least about that gap apart.
@@ -1428,22 +1480,28 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     raw_surfaces: Dict[str, vtk.vtkPolyData] = {}
     smooth: Dict[str, vtk.vtkPolyData] = {}
     changes: Dict[str, float] = {}
-    for i, name in enumerate(names):
-        if name not in fields:
-            continue
-        progress(0.5 + 0.3 * i / len(names), f"surface {name}")
+
+    def surface(name):
         phi, cbox = fields[name]
         poly = contoured[name]
         if poly is None:
             poly = _tetra_surface(phi, cbox, steps, spacing_zyx, pad, labels)
         poly = drop_small_components(poly, min_volume_mm3)
         if poly.GetNumberOfPolys() == 0:
-            continue
-        raw_surfaces[name] = poly
+            return None
         # windowed sinc takes the staircase off; the tangential relaxation evens out the
         # slivers of the tetrahedra cuts (TetGen keeps every surface vertex)
-        smooth[name] = relax_tangentially(smooth_surface(poly, iterations=smoothing_iterations))
-        v0 = signed_volume_mm3(poly)
+        return poly, relax_tangentially(smooth_surface(poly, iterations=smoothing_iterations))
+
+    made = [n for n in names if n in fields]
+    finished = []
+    built = map_items(surface, made, cost=lambda n: fields[n][0].size, done=lambda n: (
+        finished.append(n), progress(0.5 + 0.3 * len(finished) / len(made), f"surface {n}")))
+    for name in made:
+        if built[name] is None:
+            continue
+        raw_surfaces[name], smooth[name] = built[name]
+        v0 = signed_volume_mm3(raw_surfaces[name])
         changes[name] = (signed_volume_mm3(smooth[name]) - v0) / v0 if v0 else 0.0
     present_tree = surface_label_sets([tree[n]["value"] for n in raw_surfaces])
     pairs = [(a, b) for a, b, _ in structural_pairs(present_tree)]

@@ -879,13 +879,14 @@ def region_labels(nodes: np.ndarray, elems: np.ndarray, region: np.ndarray,
     sampled = np.zeros(len(cent), dtype=np.int64)
     sampled[inside] = tissue[ijk[inside, 2], ijk[inside, 1], ijk[inside, 0]]
     vol = np.abs(tet_volumes(nodes, elems))
-    out = np.zeros(len(elems), dtype=np.uint8)
-    for r in np.unique(region):
-        sel = region == r
-        votes = np.bincount(sampled[sel], weights=vol[sel], minlength=11)
-        votes[0] = 0   # a region inside the scalp surface is tissue
-        out[sel] = int(np.argmax(votes)) if votes.sum() > 0 else 0
-    return out
+    # one table of votes (region x label), summed in one pass over the tetrahedra
+    regions, which = np.unique(region, return_inverse=True)
+    n_labels = max(int(sampled.max(initial=0)) + 1, 11)
+    votes = np.bincount(which * n_labels + sampled, weights=vol,
+                        minlength=len(regions) * n_labels).reshape(len(regions), n_labels)
+    votes[:, 0] = 0    # a region inside the scalp surface is tissue
+    winner = np.where(votes.sum(axis=1) > 0, np.argmax(votes, axis=1), 0)
+    return winner[which].astype(np.uint8)
 
 
 def _continuous_index(image: sitk.Image, points: np.ndarray) -> np.ndarray:
