@@ -493,6 +493,64 @@ def test_a_fold_left_by_the_remeshing_is_mended_where_it_is_and_nowhere_else():
         "vertices far from the fold were moved"
 
 
+def _spied_remeshing(monkeypatch, point, between: bool):
+    """remesh_to_exact on two nested spheres (radius 20 and 17 mm) whose first exact check
+    also reports a problem at *point* on the inner one, a problem with the outer sphere when
+    *between*, else a fold of its own; the levels and face centres of every whole remeshing
+    and the number of local mends are recorded."""
+    from BrainMeshLib import surfaces as S
+    from test_volume_mesh import _icosphere
+    calls = {"remesh": [], "mend": 0, "injected": False}
+    real_problems, real_remesh, real_mend = S.exact_problems, S._remesh, S._mend_locally
+
+    def problems(current, pairs, gap_mm, changed, self_check=None, between_set=None, **k):
+        found = real_problems(current, pairs, gap_mm, changed, self_check=self_check,
+                              between=between_set, **k)
+        if not calls["injected"]:
+            calls["injected"] = True
+            found["inner"].append(np.asarray(point, dtype=float).reshape(1, 3))
+            if between and between_set is not None:
+                between_set.add("inner")
+        return found
+
+    def remesh(points, tris, level, *a, **k):
+        calls["remesh"].append((level.copy(), points[tris].mean(axis=1)))
+        return real_remesh(points, tris, level, *a, **k)
+
+    def mend(*a, **k):
+        calls["mend"] += 1
+        return real_mend(*a, **k)
+
+    monkeypatch.setattr(S, "exact_problems", lambda *a, between=None, **k: problems(
+        *a, between_set=between, **k))
+    monkeypatch.setattr(S, "_remesh", remesh)
+    monkeypatch.setattr(S, "_mend_locally", mend)
+    spheres = {"outer": _icosphere(20.0, 5), "inner": _icosphere(17.0, 5)}
+    out, _ = S.remesh_to_exact(spheres, [("outer", "inner")], GAP_MM, 3.0)
+    inner = [(lv, c) for lv, c in calls["remesh"] if np.linalg.norm(c, axis=1).max() < 18.5]
+    return out, inner, calls["mend"]
+
+
+def test_a_problem_between_two_surfaces_goes_finer_and_is_not_mended_locally(monkeypatch):
+    """A gap or crossing with another surface cannot be widened by a mend that keeps the other
+    surface as it is: the surface goes straight to a whole remeshing, finer near the problem
+    (and nowhere else); a fold of a surface's own is mended where it is, with no remeshing."""
+    point = (0.0, 0.0, 17.0)                     # on the inner sphere
+    out, inner, mends = _spied_remeshing(monkeypatch, point, between=True)
+    assert mends == 0, "a problem between two surfaces was mended locally"
+    assert len(inner) == 2, f"the inner sphere was remeshed {len(inner)} times, not once again"
+    level, centres = inner[1]
+    d = np.linalg.norm(centres - np.asarray(point), axis=1)
+    assert (level[d < 2.0] >= 1).all(), "the faces at the problem did not go finer"
+    assert (level[d > 12.0] == 0).all(), "faces far from the problem went finer"
+    assert check_surfaces(out, GAP_MM)["ok"]
+
+    out, inner, mends = _spied_remeshing(monkeypatch, point, between=False)
+    assert mends == 1, "a fold of the surface's own was not mended where it is"
+    assert len(inner) == 1, "a fold of the surface's own remeshed the whole surface again"
+    assert check_surfaces(out, GAP_MM)["ok"]
+
+
 def _blades_label_map(n: int = 64) -> sitk.Image:
     """1 mm labels: a white-matter core in grey matter with eight one-voxel blades radiating from
     it in oblique directions (the gyral white matter of a 1 mm scan), inside a scalp."""
@@ -573,3 +631,75 @@ def test_thickening_leaves_thick_parts_and_their_surroundings_as_they_were():
     line = out[:, 24, 24]                            # across the sheet
     assert (line[30:39] < 0).sum() >= 2 and (phi[30:39, 24, 24] < 0).sum() <= 1
     assert line[30:39].min() <= -0.95, "the sheet is not as deep as asked"
+
+
+def _bumpy_nested_spheres(seed: int = 3):
+    """Two nested icospheres (radius 20 and 19 mm, 1.3 mm edges: clean, 1 mm apart), and the
+    two with every vertex moved at random (0.3 mm outer, 0.5 mm inner): folds, crossings and
+    gaps under 0.2 mm in many places, as a smoothing that went too far."""
+    from BrainMeshLib.surfaces import polydata_arrays, polydata_from_arrays
+    from test_volume_mesh import _icosphere
+    raw = {"outer": _icosphere(20.0, 4), "inner": _icosphere(19.0, 4)}
+    rng = np.random.default_rng(seed)
+    moved = {}
+    for name, sigma in (("outer", 0.3), ("inner", 0.5)):
+        p, t = polydata_arrays(raw[name])
+        moved[name] = polydata_from_arrays(p + rng.normal(0.0, sigma, p.shape), t)
+    return raw, moved
+
+
+def test_the_searches_restricted_to_a_region_find_what_the_whole_search_finds_there():
+    """The settling asks again only around the vertices it moved: a search in a face region
+    must find exactly the crossings of the whole search with both faces in it, and a probe of a
+    few vertices every near one among them."""
+    from BrainMeshLib.surface_checks import intersecting_pairs, self_intersecting_pairs
+    from BrainMeshLib.surfaces import near_vertices, polydata_arrays
+    _, bumpy = _bumpy_nested_spheres()
+    inner, outer = bumpy["inner"], bumpy["outer"]
+    p, t = polydata_arrays(inner)
+    region_v = p[:, 2] > 5.0                                 # a cap of the sphere
+    region = region_v[t].all(axis=1)
+    i, j = self_intersecting_pairs(inner)
+    assert len(i) > 10, "the test needs folds"
+    whole = {tuple(sorted(ij)) for ij in zip(i, j) if region[ij[0]] and region[ij[1]]}
+    ri, rj = self_intersecting_pairs(inner, region=region)
+    assert {tuple(sorted(ij)) for ij in zip(ri, rj)} == whole and whole
+    a, b = intersecting_pairs(inner, outer)
+    assert len(a) > 0, "the test needs crossings"
+    po, to = polydata_arrays(outer)
+    region_o = (po[:, 2] > 5.0)[to].all(axis=1)
+    whole = {(x, y) for x, y in zip(a, b) if region[x] and region_o[y]}
+    ra, rb = intersecting_pairs(inner, outer, region, region_o)
+    assert set(zip(ra, rb)) == whole and whole
+    near = set(near_vertices(inner, outer, 0.2))
+    probed = set(near_vertices(inner, outer, 0.2, probe=region_v))
+    assert near & set(np.flatnonzero(region_v)) <= probed <= near
+    assert probed, "the test needs near vertices in the cap"
+
+
+def test_settling_asked_only_around_what_moved_gives_what_asking_everything_gives():
+    """After its first round the settling searches only near the vertices it put back; the
+    surfaces must be exactly those of searching both surfaces whole every round, over several
+    rounds, and clean."""
+    from BrainMeshLib.surfaces import polydata_arrays, settle_to_exact
+    raw, smooth = _bumpy_nested_spheres()
+    rounds = []
+
+    class Count:
+        def __call__(self, fraction, message=""):
+            rounds.append(message)
+
+        def sub(self, *a):
+            return self
+    # no rings around the problems: more rounds
+    local, reverted = settle_to_exact(raw, smooth, [("outer", "inner")], GAP_MM, rings=0,
+                                      progress=Count())
+    assert len(rounds) >= 2, "the test needs several rounds"
+    whole, reverted_whole = settle_to_exact(raw, smooth, [("outer", "inner")], GAP_MM, rings=0,
+                                            local=False)
+    assert reverted == reverted_whole
+    for name in raw:
+        assert np.array_equal(polydata_arrays(local[name])[0], polydata_arrays(whole[name])[0]), name
+    assert 0 < reverted["inner"] < polydata_arrays(raw["inner"])[0].shape[0]
+    report = check_surfaces(local, GAP_MM)
+    assert report["ok"], "; ".join(report["problems"])

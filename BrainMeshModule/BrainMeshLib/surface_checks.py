@@ -14,7 +14,7 @@ Si H. TetGen, a Delaunay-based quality tetrahedral mesh generator. ACM TOMS 2015
 doi:10.1145/2629697
 """
 
-from typing import Dict, List, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import vtk
@@ -67,21 +67,52 @@ def _face_pairs(pairs) -> Tuple[np.ndarray, np.ndarray]:
     return ij[:, 0], ij[:, 1]
 
 
-def self_intersecting_pairs(poly: vtk.vtkPolyData) -> Tuple[np.ndarray, np.ndarray]:
+def self_intersecting_pairs(poly: vtk.vtkPolyData, region: Optional[np.ndarray] = None
+                            ) -> Tuple[np.ndarray, np.ndarray]:
     """Indices (i, j) of the pairs of triangles of a surface that cross each other.
 
     Neighbours (a shared edge or vertex) do not count; other triangles that merely touch
     (a vertex on another triangle: TetGen calls it a self-intersection) do. MeshLib's AABB-tree
     collision search on the float32 points (the stage rounds its points to float32, so the
-    geometry checked is the geometry written).
+    geometry checked is the geometry written). *region*: a face mask; only pairs of two faces
+    in it are searched (a caller that changed a few vertices asks only around them).
     """
     import meshlib.mrmeshpy as mr
     pts, tris = polydata_arrays(poly)
-    if len(tris) < 2:
+    if len(tris) < 2 or (region is not None and not region.any()):
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    if region is not None and region.all():
+        region = None
     # the same geometry is checked once
-    return cached(_SELF_CACHE, _key(pts, tris), lambda: _face_pairs(mr.findSelfCollidingTriangles(
-        mr.MeshPart(_mesh(pts, tris)), touchIsIntersection=True)), 64)
+    key = _key(pts, tris) + (() if region is None else fingerprint(region))
+    return cached(_SELF_CACHE, key, lambda: _self_colliding(_mesh(pts, tris), region), 64)
+
+
+def _part(mesh, region: Optional[np.ndarray]):
+    """(MeshLib mesh part, its face bit set): the whole mesh, or the faces of a face mask (the
+    caller keeps the bit set alive while the part is used)."""
+    import meshlib.mrmeshnumpy as mn
+    import meshlib.mrmeshpy as mr
+    if region is None:
+        return mr.MeshPart(mesh), None
+    bits = mn.faceBitSetFromBools(np.ascontiguousarray(region, dtype=bool))
+    return mr.MeshPart(mesh, bits), bits
+
+
+def _self_colliding(mesh, region) -> Tuple[np.ndarray, np.ndarray]:
+    import meshlib.mrmeshpy as mr
+    part, bits = _part(mesh, region)
+    found = _face_pairs(mr.findSelfCollidingTriangles(part, touchIsIntersection=True))
+    del bits
+    return found
+
+
+def _colliding(mesh_a, region_a, mesh_b, region_b) -> Tuple[np.ndarray, np.ndarray]:
+    import meshlib.mrmeshpy as mr
+    (part_a, bits_a), (part_b, bits_b) = _part(mesh_a, region_a), _part(mesh_b, region_b)
+    found = _face_pairs(mr.findCollidingTriangles(part_a, part_b))
+    del bits_a, bits_b
+    return found
 
 
 def self_intersections(poly: vtk.vtkPolyData) -> int:
@@ -93,19 +124,28 @@ def _key(pts: np.ndarray, tris: np.ndarray) -> tuple:
     return fingerprint(pts, tris)
 
 
-def intersecting_pairs(a: vtk.vtkPolyData, b: vtk.vtkPolyData) -> Tuple[np.ndarray, np.ndarray]:
+def intersecting_pairs(a: vtk.vtkPolyData, b: vtk.vtkPolyData, region_a: Optional[np.ndarray] = None,
+                       region_b: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
     """Indices (i in a, j in b) of the triangle pairs of two surfaces that cross each other.
 
     The surfaces stage, the checks of the written surfaces and the check before the
     tetrahedral mesh ask the same pairs of the same surfaces: answers are kept by geometry.
+    *region_a*, *region_b*: face masks; only faces in them are searched.
     """
     pa, ta = polydata_arrays(a)
     pb, tb = polydata_arrays(b)
+    empty = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     if len(ta) == 0 or len(tb) == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        return empty
+    regions = []
+    for region in (region_a, region_b):
+        if region is not None and not region.any():
+            return empty
+        regions.append(None if region is None or region.all() else region)
     import meshlib.mrmeshpy as mr
-    return cached(_PAIR_CACHE, ("cross", _key(pa, ta), _key(pb, tb)), lambda: _face_pairs(
-        mr.findCollidingTriangles(mr.MeshPart(_mesh(pa, ta)), mr.MeshPart(_mesh(pb, tb)))), 256)
+    key = ("cross", _key(pa, ta), _key(pb, tb)) + tuple(() if r is None else fingerprint(r) for r in regions)
+    return cached(_PAIR_CACHE, key, lambda: _colliding(_mesh(pa, ta), regions[0],
+                                                       _mesh(pb, tb), regions[1]), 256)
 
 
 def surface_intersections(a: vtk.vtkPolyData, b: vtk.vtkPolyData) -> int:

@@ -543,22 +543,34 @@ def near_distances(points: np.ndarray, surface: vtk.vtkPolyData, within_mm: floa
     return idx[near], d[near], g[near]
 
 
-def near_vertices(x: vtk.vtkPolyData, y: vtk.vtkPolyData, within_mm: float) -> np.ndarray:
+def near_vertices(x: vtk.vtkPolyData, y: vtk.vtkPolyData, within_mm: float,
+                  probe: Optional[np.ndarray] = None) -> np.ndarray:
     """Indices of the vertices of surface *x* closer than *within_mm* (mm) to surface *y*.
 
     MeshLib's parallel projection onto *y*'s triangles (exact point-to-triangle distance on
     the float32 points, the search cut at twice *within_mm*); both MeshLib meshes are kept by
-    geometry, since the exact checks ask the same surfaces again and again.
+    geometry, since the exact checks ask the same surfaces again and again. *probe*: a vertex
+    mask of *x*; only those vertices (and the others of their faces) are asked.
     """
     import meshlib.mrmeshpy as mr
-    px, _ = polydata_arrays(x)
-    if len(px) == 0 or y.GetNumberOfPolys() == 0:
+    px, tx = polydata_arrays(x)
+    if len(px) == 0 or y.GetNumberOfPolys() == 0 or (probe is not None and not probe.any()):
         return np.zeros(0, dtype=np.int64)
-    probe = cached_meshlib_mesh(px, polydata_arrays(x)[1])
     reference = cached_meshlib_mesh(*polydata_arrays(y))
-    d = _float_vector(mr.projectAllMeshVertices(reference, probe,
-                                                upDistLimitSq=(2.0 * within_mm) ** 2))[:len(px)]
-    return np.flatnonzero(np.abs(d) < within_mm)
+    ids = None
+    if probe is None or probe.all():
+        mesh = cached_meshlib_mesh(px, tx)
+    else:                 # the faces around the probed vertices, numbered on their own
+        faces = tx[probe[tx].any(axis=1)]
+        ids, local = np.unique(faces, return_inverse=True)
+        import meshlib.mrmeshnumpy as mn           # (not in the topology cache: one-off)
+        mesh = mn.meshFromFacesVerts(np.ascontiguousarray(local.reshape(-1, 3), dtype=np.int32),
+                                     np.ascontiguousarray(px[ids], dtype=np.float32))
+    n = len(px) if ids is None else len(ids)
+    d = _float_vector(mr.projectAllMeshVertices(reference, mesh,
+                                                upDistLimitSq=(2.0 * within_mm) ** 2))[:n]
+    near = np.flatnonzero(np.abs(d) < within_mm)
+    return near if ids is None else ids[near]
 
 
 def _surface_from_field(field, spacing_zyx, offset, image, target_edge_mm, smoothing_iterations):
@@ -826,9 +838,29 @@ def _rings(tris: np.ndarray, mask: np.ndarray, rings: int) -> np.ndarray:
     return mask
 
 
+def _near_moves(points: Dict[str, np.ndarray], moved: Dict[str, np.ndarray]):
+    """``near(n, m, radius)``: the vertex mask of surface n within *radius* (mm) of the moved
+    vertices of surface m (*moved*: name -> vertex mask); answers are kept."""
+    from scipy.spatial import cKDTree
+    moves = {m: (cKDTree(points[m][c]), points[m][c].min(axis=0), points[m][c].max(axis=0))
+             for m, c in moved.items() if c is not None and c.any()}
+    asked: dict = {}
+
+    def near(n, m, radius):
+        if (n, m, radius) not in asked:
+            mask = asked[n, m, radius] = np.zeros(len(points[n]), dtype=bool)
+            if m in moves:
+                tree, lo, hi = moves[m]
+                box = np.flatnonzero(((points[n] >= lo - radius) & (points[n] <= hi + radius)).all(axis=1))
+                d, _ = tree.query(points[n][box], k=1, distance_upper_bound=radius)
+                mask[box[np.isfinite(d)]] = True
+        return asked[n, m, radius]
+    return near
+
+
 def settle_to_exact(raw: Dict[str, vtk.vtkPolyData], smooth: Dict[str, vtk.vtkPolyData],
                     pairs: Sequence[Tuple[str, str]], gap_mm: float, rings: int = 2,
-                    max_rounds: int = 50, progress: Optional[Progress] = None):
+                    max_rounds: int = 50, local: bool = True, progress: Optional[Progress] = None):
     """Keep the smoothing wherever the exact checks pass; elsewhere fall back to the raw level.
 
     *raw* surfaces (marching tetrahedra of nested fields) are clean by construction: closed,
@@ -838,7 +870,9 @@ def settle_to_exact(raw: Dict[str, vtk.vtkPolyData], smooth: Dict[str, vtk.vtkPo
     vertices of every offending triangle pair and near point, with *rings* rings around them,
     to their raw position. A problem always involves a moved vertex (the raw set has none), so
     each round returns at least one more vertex, and the loop ends; in the worst case on the
-    raw surfaces themselves.
+    raw surfaces themselves. After the first round only the triangles near the vertices put
+    back are searched again (*local*; False searches every surface whole each round: the
+    same result, slower).
 
     Returns
     -------
@@ -862,7 +896,14 @@ def settle_to_exact(raw: Dict[str, vtk.vtkPolyData], smooth: Dict[str, vtk.vtkPo
         reach[n] = float(np.linalg.norm(p[t] - p[t[:, [1, 2, 0]]], axis=2).max()) if len(t) else 0.0
         p, t = arrays[n]
         reach[n] = max(reach[n], float(np.linalg.norm(p[t] - p[t[:, [1, 2, 0]]], axis=2).max()) if len(t) else 0.0)
+    # after the first round only what moved is asked again: a crossing or a gap that is new
+    # has a triangle with a vertex that moved, so the other triangle has its vertices within
+    # two triangle spans of that vertex (a span: the longest edge, raw or smoothed, plus the
+    # longest smoothing move, which bounds an edge between a raw and a smoothed vertex)
+    span = max(reach.values(), default=0.0) + max(
+        (float(np.linalg.norm(m, axis=1).max()) for m in moved.values() if len(m)), default=0.0)
     dirty = set(raw)                        # surfaces whose geometry changed since last check
+    changed: Optional[Dict[str, np.ndarray]] = None     # vertices moved last round (None: all)
     clean_pairs: set = set()
     for rnd in range(max_rounds):
         bad = {n: np.zeros(len(arrays[n][0]), dtype=bool) for n in raw}
@@ -870,14 +911,28 @@ def settle_to_exact(raw: Dict[str, vtk.vtkPolyData], smooth: Dict[str, vtk.vtkPo
         asked = [(a, b) for a, b in pairs
                  if not ((a, b) in clean_pairs and a not in dirty and b not in dirty)
                  and (keep[a].any() or keep[b].any())]
+        zone: Dict[Tuple[str, str], Optional[np.ndarray]] = {}      # (surface, near whose moves)
+        if changed is not None and local:
+            near_moves = _near_moves({n: at(n) for n in raw}, changed)
+            radius = 2 * span + gap_mm          # (the gap: for the near vertices)
+            for n in checked:
+                zone[n, n] = near_moves(n, n, radius)
+            for a, b in asked:
+                if a in dirty or b in dirty:
+                    for x, y in ((a, b), (b, a)):
+                        zone[x, y] = near_moves(x, x, radius) | near_moves(x, y, radius)
+
+        def faces(n, mask):
+            return None if mask is None else mask[arrays[n][1]].any(axis=1)
 
         def check(item):
             if not isinstance(item, tuple):
-                return self_intersecting_pairs(current[item])
+                return self_intersecting_pairs(current[item], region=faces(item, zone.get((item, item))))
             a, b = item
-            near = [near_vertices(current[x], current[y], gap_mm * (1 + 1e-3))   # float32: a margin
-                    for x, y in ((a, b), (b, a))]
-            return intersecting_pairs(current[a], current[b]), near
+            za, zb = zone.get((a, b)), zone.get((b, a))
+            near = [near_vertices(current[x], current[y], gap_mm * (1 + 1e-3), probe=z)   # float32: a margin
+                    for (x, y), z in (((a, b), za), ((b, a), zb))]
+            return intersecting_pairs(current[a], current[b], faces(a, za), faces(b, zb)), near
 
         size = {n: len(arrays[n][1]) for n in raw}
         found_all = map_items(check, checked + asked, cost=lambda item: (
@@ -901,10 +956,12 @@ def settle_to_exact(raw: Dict[str, vtk.vtkPolyData], smooth: Dict[str, vtk.vtkPo
             if not found:
                 clean_pairs.add((a, b))
         dirty = set()
+        changed = {}
         for n in raw:
             hit = bad[n] & keep[n]
             if hit.any():
                 grown = _rings(arrays[n][1], hit, rings)
+                changed[n] = grown & keep[n]
                 keep[n] &= ~grown
                 dirty.add(n)
                 current[n] = polydata_from_arrays(at(n), arrays[n][1])
@@ -1246,7 +1303,8 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     (self-intersections, crossings, vertex-to-surface gaps). A surface with problems is first
     mended where they are when they are folds of its own (:func:`_mend_locally`, up to
     :data:`MAX_LOCAL_MENDS` times: the rest of it stays as it was; a gap or crossing with
-    another surface is not mended so); then the input faces within a target edge of each problem
+    another surface is not mended so; each mend is wider and finer than the last); then the
+    input faces within a target edge of each problem
     go one level finer for the next round: remeshed at half the edge length, then kept as
     they came. A changed triangle always has a vertex in a remeshed face, so every problem
     changes some level; after *max_rounds*, the surfaces still
@@ -1263,19 +1321,29 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     from scipy.spatial import cKDTree
     progress = progress or silent()
     arrays = {n: polydata_arrays(p) for n, p in surfaces.items()}
-    centroids = {n: cKDTree(p[t].mean(axis=1)) for n, (p, t) in arrays.items()}
     inside = inside or {}
-    level = {n: _thin_faces(surfaces[n], target_edge_mm, inside.get(n)).astype(np.int8) for n in arrays}
+    faces = {n: len(t) for n, (_, t) in arrays.items()}
+    prepared = map_items(lambda n: (
+        cKDTree(arrays[n][0][arrays[n][1]].mean(axis=1)),
+        _thin_faces(surfaces[n], target_edge_mm, inside.get(n)).astype(np.int8),
+        meshlib_mesh(*arrays[n])), list(arrays), cost=faces.get)
+    centroids = {n: prepared[n][0] for n in arrays}
+    level = {n: prepared[n][1] for n in arrays}
+    meshes = {n: prepared[n][2] for n in arrays}
+    del prepared
     # where two surfaces are pressed together (a field gap apart) a coarse chord would cross
     # the gap: half the edge there from the start
-    meshes = {n: meshlib_mesh(*arrays[n]) for n in arrays}
-    for a, b in pairs:
-        for x, y in ((a, b), (b, a)):
-            p, t = arrays[x]
-            reach = gap_mm + 0.3 * target_edge_mm
-            d = np.abs(_signed_distances(meshes[y], p, t, limit_mm=2 * reach))
-            close = d < reach
-            level[x][close[t].any(axis=1)] = np.maximum(level[x][close[t].any(axis=1)], 1)
+    press_mm = gap_mm + 0.3 * target_edge_mm
+
+    def pressed(xy):             # faces of x with a vertex within reach of y
+        x, y = xy
+        p, t = arrays[x]
+        d = np.abs(_signed_distances(meshes[y], p, t, limit_mm=2 * press_mm))
+        return (d < press_mm)[t].any(axis=1)
+
+    directed = [xy for a, b in pairs for xy in ((a, b), (b, a))]
+    for (x, _), close in map_items(pressed, directed, cost=lambda xy: faces[xy[0]]).items():
+        level[x][close] = np.maximum(level[x][close], 1)
     current: Dict[str, vtk.vtkPolyData] = {}
     dirty = set(arrays)
     mend: Dict[str, np.ndarray] = {}         # name -> problem points to mend locally
@@ -1286,8 +1354,10 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     for _ in range(max_rounds * (1 + MAX_LOCAL_MENDS)):
         def remeshed(n):
             if n in mend:
+                # each mend wider and finer than the last: a fold at a tight bend of the 1 mm
+                # phantom's white matter came back twice at half the edge, not at a quarter
                 return _mend_locally(*polydata_arrays(current[n]), mend[n], meshes[n],
-                                     target_edge_mm, rings=1 + 2 * mended[n])   # wider again
+                                     target_edge_mm / mended[n], rings=1 + 2 * mended[n])
             return _remesh(*arrays[n], level[n], target_edge_mm, reference=meshes[n])
 
         work = [n for n in dirty if n in mend or not (level[n] == 2).all()]
@@ -1555,9 +1625,13 @@ def calibrate_volume(field_at, volume_mm3: float, cbox, steps, spacing_zyx, pad,
     """The field ``field_at(shift)`` whose surface encloses the label's voxel volume.
 
     Smoothing and contouring lose volume on thin parts (a one-voxel sheet of white
-    matter, a slit ventricle), and the gap takes some where surfaces touch; lowering the
-    level by ``shift = dV / area`` (first order, repeated) restores the voxel volume within
-    *tolerance* (relative). *field_at* maps a level shift (mm) to the field.
+    matter, a slit ventricle), and the gap takes some where surfaces touch; raising the
+    level by *shift* (mm) restores the voxel volume within *tolerance* (relative). Newton
+    steps on the enclosed volume: its slope dV/dshift is first read off the field (the grid
+    nodes within a band of the level: the field is no distance where it was smoothed across a
+    thin blade, and there the surface area, the slope of a distance, is too small: on the 1 mm
+    phantom's white matter 70 % of the slope, which overshot and took four contourings), then
+    from the last two contourings (secant). *field_at* maps a level shift (mm) to the field.
 
     Returns
     -------
@@ -1566,6 +1640,9 @@ def calibrate_volume(field_at, volume_mm3: float, cbox, steps, spacing_zyx, pad,
     """
     shift = 0.0
     limit = float(np.max(spacing_zyx))
+    step_mm = np.asarray(steps, dtype=float) * np.asarray(spacing_zyx, dtype=float)
+    band = 0.25 * float(step_mm.min())
+    last = None
     for _ in range(iterations):
         phi = field_at(shift)
         poly = _tetra_surface(phi, cbox, steps, spacing_zyx, pad, image)
@@ -1574,8 +1651,16 @@ def calibrate_volume(field_at, volume_mm3: float, cbox, steps, spacing_zyx, pad,
         vol = abs(signed_volume_mm3(poly))
         if abs(vol - volume_mm3) <= tolerance * volume_mm3:
             return phi, poly
-        shift = float(np.clip(shift - (vol - volume_mm3) / max(surface_area_mm2(poly), 1e-9),
-                              -limit, limit))
+        slope = 0.0
+        if last is not None and last[0] != shift:
+            slope = (vol - last[1]) / (shift - last[0])          # secant
+        if slope <= 0:
+            nodes = int(np.count_nonzero(np.abs(phi) < band))
+            slope = nodes * float(np.prod(step_mm)) / (2 * band) if nodes >= 100 else 0.0
+        if slope <= 0:
+            slope = max(surface_area_mm2(poly), 1e-9)          # the slope for a distance field
+        last = (shift, vol)
+        shift = float(np.clip(shift - (vol - volume_mm3) / slope, -limit, limit))
     return field_at(shift), None
 
 
