@@ -443,6 +443,9 @@ def test_surfaces_that_are_not_clean_are_refused_naming_the_failed_check(csf_cen
     assert "\n" not in message, f"the error is not one line: {message!r}"
     for name, pts in before.items():
         assert np.array_equal(polydata_arrays(surfaces[name])[0], pts), f"the {name} surface was modified"
+    # the surfaces are checked while Gmsh works in its child: a failed check stops the child
+    import multiprocessing
+    assert not multiprocessing.active_children(), "the mesher's child process outlived the refusal"
 
 
 def test_clean_nested_surfaces_are_meshed_as_they_are():

@@ -53,7 +53,7 @@ light-transport models (brain2mesh). Neurophotonics 2020;7(1):015008. doi:10.111
 
 import os
 import tempfile
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import SimpleITK as sitk
@@ -150,19 +150,31 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
         raise ValueError("no compartment surface to mesh")
     notes: List[str] = []
     surfaces = {n: surfaces[n] for n in names}
-    require_clean(surfaces, gap_mm)
     if mesher not in ("gmsh", "tetgen"):
         raise ValueError(f"mesher must be 'gmsh' or 'tetgen', not {mesher!r}")
+    checked: List[bool] = []
+
+    def check() -> None:         # refused before any mesh is used (never repaired)
+        if not checked:
+            require_clean(surfaces, gap_mm)
+            checked.append(True)
     n_tri = sum(s.GetNumberOfPolys() for s in surfaces.values())
     nodes = None
     if mesher == "gmsh" and not improve and max_volume_mm3 is None:
         progress(0.05, f"Gmsh (HXT) on {n_tri} surface triangles")
         try:
+            # the surfaces are checked while Gmsh meshes them in its child process (3.7 s
+            # of the tetrahedra step on the 1 mm phantom); a failed check stops Gmsh
             nodes, elems, region = gmsh_tetrahedra([surfaces[n] for n in names],
-                                                   interior_growth=interior_growth)
+                                                   interior_growth=interior_growth, meanwhile=check)
         except (ImportError, RuntimeError) as exc:
+            check()              # unclean surfaces: that is the error, not the mesher's
             notes.append(f"Gmsh failed ({str(exc).strip().splitlines()[0]}); meshed with TetGen")
             nodes = None
+        except Exception:
+            check()
+            raise
+    check()
     if nodes is None:
         progress(0.05, f"TetGen on {n_tri} surface triangles")
         nodes, elems, region = _tetgen_with_fallbacks(surfaces, names, notes, radius_edge,
@@ -340,7 +352,8 @@ def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
                     grade_short_edges: bool = True,
                     interior_growth: Optional[float] = INTERIOR_GROWTH,
                     interior_max_mm: float = INTERIOR_MAX_MM,
-                    threads: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    threads: Optional[int] = None,
+                    meanwhile: Optional[Callable[[], None]] = None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Gmsh (HXT, parallel Delaunay) tetrahedra of the regions the closed surfaces bound.
 
     Every connected piece of a surface is a discrete Gmsh surface whose triangles are kept
@@ -378,6 +391,7 @@ def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
         under 99.9 % on the phantom.
     interior_max_mm : largest interior size (mm) of the graded interior.
     threads : threads of the Delaunay and optimisation passes (default: all cores).
+    meanwhile : called while Gmsh works in its child process (:func:`_in_child`).
 
     Returns
     -------
@@ -389,7 +403,8 @@ def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
     sizes = short_edge_sizes(pieces) if grade_short_edges else []
     interior = interior_extension(pieces, interior_growth, interior_max_mm) if interior_growth else None
     nodes, elems, region = _in_child(_gmsh_worker, pieces, parent, optimize, float(optimize_threshold),
-                                     sizes, interior, int(threads), crashed="Gmsh crashed")
+                                     sizes, interior, int(threads), crashed="Gmsh crashed",
+                                     meanwhile=meanwhile)
     if len(elems) == 0:
         raise RuntimeError("Gmsh made no tetrahedra")
     # the size points are Gmsh nodes of no tetrahedron (a mask: np.unique of the 4 m node
@@ -624,8 +639,11 @@ def _gmsh_worker(pieces, parent, optimize, optimize_threshold, sizes, interior, 
         gmsh.finalize()
 
 
-def _in_child(worker, *args, crashed: str):
+def _in_child(worker, *args, crashed: str, meanwhile: Optional[Callable[[], None]] = None):
     """``worker(*args)`` run in one child process; its result, or RuntimeError if the child dies.
+
+    *meanwhile*: called here while the child works (the checks of the surfaces it meshes);
+    an exception from it stops the child and is raised.
 
     The meshers are C/C++ libraries that can abort the whole process (TetGen corrupts its
     heap on crossing surfaces and glibc aborts it; Gmsh and MMG3D may crash on bad input).
@@ -643,7 +661,15 @@ def _in_child(worker, *args, crashed: str):
         try:
             with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context(method),
                                      initializer=_quiet_child, initargs=(tmp, log)) as pool:
-                return pool.submit(worker, *args).result()
+                future = pool.submit(worker, *args)      # (the child is forked here)
+                if meanwhile is not None:
+                    try:
+                        meanwhile()
+                    except BaseException:
+                        for child in list((getattr(pool, "_processes", None) or {}).values()):
+                            child.terminate()
+                        raise
+                return future.result()
         except BrokenProcessPool:
             last = ""
             if os.path.exists(log):
