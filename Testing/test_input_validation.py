@@ -158,6 +158,18 @@ def test_a_volume_over_the_voxel_limit_is_refused(tmp_path, capsys, monkeypatch)
     assert read_image(p).GetSize() == (20, 20, 20), "a volume at the limit must be accepted"
 
 
+def test_a_thread_count_that_is_no_number_is_refused_before_any_work(tmp_path, capsys, monkeypatch):
+    """BRAINMESH_THREADS sets the threads of the surfaces stage; a typo must not surface as an
+    internal error minutes into a run, and nothing may be written."""
+    labels = tmp_path / "labels.nii.gz"
+    write_image(_volume(), labels)
+    monkeypatch.setenv("BRAINMESH_THREADS", "two")
+    out = tmp_path / "out"
+    _assert_one_line_exit_2(["surfaces", "--labels", str(labels), "--out", str(out)], capsys,
+                            "BRAINMESH_THREADS must be a whole number")
+    assert not out.exists(), "a refused run wrote its output folder"
+
+
 # ------------------------------------------------------------------ what must be accepted
 
 @pytest.mark.parametrize("ext", [".nii.gz", ".nii", ".nrrd", ".mha", ".mhd"])

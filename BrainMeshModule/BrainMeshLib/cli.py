@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import List, Optional
 
 from .errors import Cancelled, InputError
+from .parallel import thread_count
 from .progress import Progress
 
 
@@ -306,6 +307,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         if args.max_voxels is not None:
             os.environ["BRAINMESH_MAX_VOXELS"] = str(args.max_voxels)
+        try:                    # a bad thread count is refused before any work
+            thread_count()
+        except ValueError as exc:
+            raise InputError(str(exc)) from None
         args.func(args, progress)
     except InputError as exc:
         print(f"brainmesh {args.command}: error: {exc}", file=sys.stderr)
