@@ -54,12 +54,6 @@ def component_count(poly: vtk.vtkPolyData) -> int:
     return int(f.GetNumberOfExtractedRegions())
 
 
-def _mesh(pts: np.ndarray, tris: np.ndarray):
-    """The MeshLib mesh of a triangle surface (float32 points), kept by geometry (one cache
-    with the gap searches of the surface stage)."""
-    return cached_meshlib_mesh(pts, tris)
-
-
 def _face_pairs(pairs) -> Tuple[np.ndarray, np.ndarray]:
     if len(pairs) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
@@ -85,7 +79,7 @@ def self_intersecting_pairs(poly: vtk.vtkPolyData, region: Optional[np.ndarray] 
         region = None
     # the same geometry is checked once
     key = _key(pts, tris) + (() if region is None else fingerprint(region))
-    return cached(_SELF_CACHE, key, lambda: _self_colliding(_mesh(pts, tris), region), 64)
+    return cached(_SELF_CACHE, key, lambda: _self_colliding(cached_meshlib_mesh(pts, tris), region), 64)
 
 
 def _part(mesh, region: Optional[np.ndarray]):
@@ -144,8 +138,8 @@ def intersecting_pairs(a: vtk.vtkPolyData, b: vtk.vtkPolyData, region_a: Optiona
         regions.append(None if region is None or region.all() else region)
     import meshlib.mrmeshpy as mr
     key = ("cross", _key(pa, ta), _key(pb, tb)) + tuple(() if r is None else fingerprint(r) for r in regions)
-    return cached(_PAIR_CACHE, key, lambda: _colliding(_mesh(pa, ta), regions[0],
-                                                       _mesh(pb, tb), regions[1]), 256)
+    return cached(_PAIR_CACHE, key, lambda: _colliding(cached_meshlib_mesh(pa, ta), regions[0],
+                                                       cached_meshlib_mesh(pb, tb), regions[1]), 256)
 
 
 def surface_intersections(a: vtk.vtkPolyData, b: vtk.vtkPolyData) -> int:

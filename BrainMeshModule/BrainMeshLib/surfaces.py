@@ -838,12 +838,18 @@ def _rings(tris: np.ndarray, mask: np.ndarray, rings: int) -> np.ndarray:
     return mask
 
 
+def _check_cost(faces: Dict[str, int]):
+    """The cost of an exact-check item for :func:`map_items`: the faces of a surface (its
+    self-check) or of both surfaces of a pair."""
+    return lambda item: sum(faces[n] for n in item) if isinstance(item, tuple) else faces[item]
+
+
 def _near_moves(points: Dict[str, np.ndarray], moved: Dict[str, np.ndarray]):
     """``near(n, m, radius)``: the vertex mask of surface n within *radius* (mm) of the moved
     vertices of surface m (*moved*: name -> vertex mask); answers are kept."""
     from scipy.spatial import cKDTree
     moves = {m: (cKDTree(points[m][c]), points[m][c].min(axis=0), points[m][c].max(axis=0))
-             for m, c in moved.items() if c is not None and c.any()}
+             for m, c in moved.items() if c.any()}
     asked: dict = {}
 
     def near(n, m, radius):
@@ -934,9 +940,8 @@ def settle_to_exact(raw: Dict[str, vtk.vtkPolyData], smooth: Dict[str, vtk.vtkPo
                     for (x, y), z in (((a, b), za), ((b, a), zb))]
             return intersecting_pairs(current[a], current[b], faces(a, za), faces(b, zb)), near
 
-        size = {n: len(arrays[n][1]) for n in raw}
-        found_all = map_items(check, checked + asked, cost=lambda item: (
-            size[item[0]] + size[item[1]] if isinstance(item, tuple) else size[item]))
+        found_all = map_items(check, checked + asked,
+                              cost=_check_cost({n: len(arrays[n][1]) for n in raw}))
         for n in checked:
             i, j = found_all[n]
             if len(i):
@@ -1269,7 +1274,6 @@ def exact_problems(current: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[st
     problems: Dict[str, List[np.ndarray]] = {n: [] for n in current}
     checked = [n for n in current if n in (changed if self_check is None else self_check)]
     asked = [pair for pair in pairs if pair[0] in changed or pair[1] in changed]
-    size = {n: current[n].GetNumberOfPolys() for n in current}
 
     def check(item):
         if isinstance(item, tuple):
@@ -1280,8 +1284,8 @@ def exact_problems(current: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[st
         p, t = polydata_arrays(current[item])
         return [p[t[np.concatenate([i, j])].ravel()]]
 
-    found = map_items(check, checked + asked, cost=lambda item: (
-        size[item[0]] + size[item[1]] if isinstance(item, tuple) else size[item]))
+    found = map_items(check, checked + asked,
+                      cost=_check_cost({n: current[n].GetNumberOfPolys() for n in current}))
     for n in checked:
         problems[n].extend(found[n])
     for a, b in asked:
