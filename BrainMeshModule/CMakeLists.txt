@@ -22,6 +22,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/labels.py
   BrainMeshLib/markups.py
   BrainMeshLib/masks.py
+  BrainMeshLib/kernels.py
   BrainMeshLib/mesh_quality.py
   BrainMeshLib/mrml.py
   BrainMeshLib/parallel.py

@@ -500,6 +500,9 @@ def _spied_remeshing(monkeypatch, point, between: bool):
     and the number of local mends are recorded."""
     from BrainMeshLib import surfaces as S
     from test_volume_mesh import _icosphere
+    # one thread: the remeshings run in this process (on more, in child processes, where the
+    # spies' records stay)
+    monkeypatch.setenv("BRAINMESH_THREADS", "1")
     calls = {"remesh": [], "mend": 0, "injected": False}
     real_problems, real_remesh, real_mend = S.exact_problems, S._remesh, S._mend_locally
 

@@ -25,38 +25,18 @@ doi:10.1145/2833157.2833162
 """
 
 import math
-import warnings
 from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import vtk
 
+from .kernels import compiled
 from .parallel import map_items
 from .progress import Progress, silent
 from .surfaces import _rings, exact_problems, polydata_arrays, polydata_from_arrays
 
-try:
-    from numba import njit
-except ImportError:                                         # pragma: no cover - numba is a dependency
-    warnings.warn("numba is not installed: the surface polish runs as plain Python (slow)")
-
-    def njit(*args, **kwargs):
-        if len(args) == 1 and callable(args[0]) and not kwargs:
-            return args[0]
-        return lambda f: f
-
-
-
-def _kernel(func):
-    """Compile *func* with numba, its machine code cached on disk (next to this file, in
-    NUMBA_CACHE_DIR when set, or the user's cache directory); where no cache directory is
-    writable, compile it anew in each process (about 15 s once)."""
-    try:
-        return njit(cache=True, nogil=True)(func)     # nogil: surfaces polished in threads
-    except RuntimeError:                                  # numba found no writable cache
-        warnings.warn("no writable numba cache directory: the surface polish kernels compile "
-                      "in each process (set NUMBA_CACHE_DIR to a writable folder)")
-        return njit(nogil=True)(func)
+#: the kernels compile once per machine (numba's disk cache); plain Python without numba
+_kernel = compiled
 
 
 #: most faces one vertex may hold during the polish (a move that would exceed it is not made)

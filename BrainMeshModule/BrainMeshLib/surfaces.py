@@ -69,7 +69,7 @@ from vtk.util import numpy_support as nps
 
 from . import labels as L
 from .masks import bounding_box
-from .parallel import map_items
+from .parallel import Background, map_items
 from .progress import Progress, silent
 
 #: (surface name, label value, parent surface name): the nesting of the compartments.
@@ -596,61 +596,36 @@ def relax_tangentially(poly: vtk.vtkPolyData, iterations: int = 10, step: float 
     pts, tris = polydata_arrays(poly)
     if len(tris) == 0:
         return poly
-    pts = pts.copy()
-    n = len(pts)
-    mean_of_neighbours, vertex_faces = _neighbour_operators(tris, n)
+    from .kernels import edge_neighbours, tangential_step
+    neighbours = edge_neighbours(tris, len(pts))
     for _ in range(iterations):
-        a, b, c = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
-        normals = vertex_faces @ np.cross(b - a, c - a)
-        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        d = mean_of_neighbours @ pts - pts
-        d -= np.einsum("ij,ij->i", d, normals)[:, None] * normals
-        pts += step * d
+        pts, _ = tangential_step(pts, tris, neighbours, step)
     return polydata_from_arrays(pts, tris)
 
 
-def _neighbour_operators(tris: np.ndarray, n: int):
-    """Sparse matrices of a triangle surface of *n* vertices: (the mean over each vertex's
-    edge neighbours, n x n; the sum over each vertex's faces, n x faces). A sparse product is
-    about five times faster than the same sums with ``numpy.bincount``."""
-    from scipy import sparse
-    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
-    edges = np.concatenate([edges, edges[:, ::-1]])
-    adjacency = sparse.csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
-    adjacency.data[:] = 1.0          # an edge shared by two faces counts once
-    deg = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
-    mean = sparse.diags(1.0 / deg) @ adjacency
-    faces = np.repeat(np.arange(len(tris)), 3)
-    vertex_faces = sparse.csr_matrix((np.ones(3 * len(tris)), (tris.ravel(), faces)), shape=(n, len(tris)))
-    return mean.tocsr(), vertex_faces
-
-
 def drop_small_components(poly: vtk.vtkPolyData, min_volume_mm3: float) -> vtk.vtkPolyData:
-    """Remove closed pieces (specks, or tiny cavities) enclosing less than min_volume_mm3."""
+    """Remove closed pieces (specks, or tiny cavities) enclosing less than min_volume_mm3.
+
+    The pieces are the connected components of the vertex graph (SciPy; VTK's connectivity
+    filter took 1.3 s on the 0.8 M triangles of the 1 mm phantom's white matter)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
     pts, tris = polydata_arrays(poly)
-    conn = vtk.vtkPolyDataConnectivityFilter()
-    conn.SetInputData(poly)
-    conn.SetExtractionModeToAllRegions()
-    conn.ColorRegionsOn()
-    conn.Update()
-    n = conn.GetNumberOfExtractedRegions()
+    if len(tris) == 0:
+        return poly
+    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]]])
+    graph = coo_matrix((np.ones(len(edges), dtype=np.int8), (edges[:, 0], edges[:, 1])),
+                       shape=(len(pts), len(pts)))
+    n, vertex_region = connected_components(graph, directed=False)
     if n <= 1:
         return poly
-    out_pts, out_tris = polydata_arrays(conn.GetOutput())
-    region = _cell_regions(conn.GetOutput(), out_tris)
-    a, b, c = (out_pts[out_tris[:, k]] for k in range(3))
+    region = vertex_region[tris[:, 0]]
+    a, b, c = (pts[tris[:, k]] for k in range(3))
     vol = np.bincount(region, weights=np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0, minlength=n)
     keep = np.abs(vol) >= min_volume_mm3
     if keep.all():
         return poly
-    return clean_triangles(polydata_from_arrays(out_pts, out_tris[keep[region]]))
-
-
-def _cell_regions(poly: vtk.vtkPolyData, tris: np.ndarray) -> np.ndarray:
-    """RegionId (vtkPolyDataConnectivityFilter, point data) of every triangle."""
-    arr = poly.GetCellData().GetArray("RegionId") or poly.GetPointData().GetArray("RegionId")
-    region = nps.vtk_to_numpy(arr).astype(np.int64)
-    return region if len(region) == len(tris) else region[tris[:, 0]]
+    return clean_triangles(polydata_from_arrays(pts, tris[keep[region]]))
 
 
 def marching_tetrahedra(field: np.ndarray, min_abs: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
@@ -814,8 +789,7 @@ def _to_contour_grid(phi: np.ndarray, box: Tuple[slice, ...], steps: np.ndarray)
 def _tetra_surface(field: np.ndarray, cbox, steps, spacing_zyx, pad: int,
                    image: sitk.Image) -> vtk.vtkPolyData:
     """Marching-tetrahedra zero level of a contour-grid field, in LPS physical mm, outward."""
-    h_mm = float(np.min(steps * np.asarray(spacing_zyx, dtype=float)))
-    pts, tris = marching_tetrahedra(field, min_abs=0.03 * h_mm)
+    pts, tris = marching_tetrahedra(field, min_abs=_min_abs(steps, spacing_zyx))
     if len(tris) == 0:
         return vtk.vtkPolyData()
     fine = (pts + np.array([b.start for b in cbox])) * steps - pad       # label-grid index (z, y, x)
@@ -825,6 +799,11 @@ def _tetra_surface(field: np.ndarray, cbox, steps, spacing_zyx, pad: int,
     if signed_volume_mm3(poly) < 0:
         poly = polydata_from_arrays(phys, tris[:, ::-1])
     return poly
+
+
+def _min_abs(steps, spacing_zyx) -> float:
+    """The *min_abs* of :func:`marching_tetrahedra` on a contouring grid: 3 % of its step (mm)."""
+    return 0.03 * float(np.min(np.asarray(steps, dtype=float) * np.asarray(spacing_zyx, dtype=float)))
 
 
 def _rings(tris: np.ndarray, mask: np.ndarray, rings: int) -> np.ndarray:
@@ -1025,7 +1004,7 @@ def _kept_vertices(points: np.ndarray, tris: np.ndarray, kept_faces: np.ndarray,
 
 
 def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge_mm: float,
-            relax_iterations: int = 5, reference=None) -> Tuple[np.ndarray, np.ndarray]:
+            relax_iterations: int = 5, reference=None, centroids=None) -> Tuple[np.ndarray, np.ndarray]:
     """Isotropic remeshing of a surface, face by face at the level asked, then relaxation.
 
     *level* per input face: 0 remesh to *target_edge_mm*, 1 to half of it (where a coarse
@@ -1035,7 +1014,8 @@ def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge
     their neighbours' centroid in the tangent plane and back onto the input surface along
     their normal (Botsch and Kobbelt's isotropic remeshing): near-equilateral triangles
     without moving the surface. Faces of level 2 and their vertices are those of the input.
-    *reference*: the input as a MeshLib mesh, when the caller has it already.
+    *reference*: the input as a MeshLib mesh, and *centroids*: a k-d tree of the input's
+    triangle centroids, when the caller has them already.
     """
     pts, out_tris = _meshlib_remesh(points, tris, level == 0, target_edge_mm)
     if (level == 1).any():
@@ -1050,8 +1030,10 @@ def _remesh(points: np.ndarray, tris: np.ndarray, level: np.ndarray, target_edge
     fixed = np.zeros(len(pts), dtype=bool)
     if (level == 2).any():
         fixed = _kept_vertices(points, tris, level == 2, pts) >= 0
-    from scipy.spatial import cKDTree
-    _, nearest = cKDTree(points[tris].mean(axis=1)).query(pts, k=1)
+    if centroids is None:
+        from scipy.spatial import cKDTree
+        centroids = cKDTree(points[tris].mean(axis=1))
+    _, nearest = centroids.query(pts, k=1)
     movable = ~fixed & (level[nearest] == 0)      # the volume shift stays away from tight places
     if relax_iterations:
         if reference is None:
@@ -1115,18 +1097,13 @@ def _relax_on_surface(pts: np.ndarray, tris: np.ndarray, fixed: np.ndarray,
                       step: float = 0.5) -> np.ndarray:
     """Tangential relaxation of the free vertices, each step projected back onto *reference*
     (a MeshLib mesh of the surface they came from); the crossings it makes are undone."""
-    pts = pts.copy()
-    mean_of_neighbours, vertex_faces = _neighbour_operators(tris, len(pts))
+    from .kernels import edge_neighbours, tangential_step
+    neighbours = edge_neighbours(tris, len(pts))
     free = ~fixed
     start = pts.copy()
     probe = meshlib_mesh(pts, tris)
     for it in range(iterations):
-        a, b, c = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
-        normals = vertex_faces @ np.cross(b - a, c - a)
-        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        d = mean_of_neighbours @ pts - pts
-        d -= np.einsum("ij,ij->i", d, normals)[:, None] * normals
-        pts[free] += step * d[free]
+        pts, normals = tangential_step(pts, tris, neighbours, step, free)
         # back onto the input surface along the normal (exact signed distance)
         dist = _signed_distances(reference, pts, tris, limit_mm=0.5 * float(edge_mm), probe=probe)
         pts[free] -= dist[free, None] * normals[free]
@@ -1362,10 +1339,13 @@ def remesh_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
                 # phantom's white matter came back twice at half the edge, not at a quarter
                 return _mend_locally(*polydata_arrays(current[n]), mend[n], meshes[n],
                                      target_edge_mm / mended[n], rings=1 + 2 * mended[n])
-            return _remesh(*arrays[n], level[n], target_edge_mm, reference=meshes[n])
+            return _remesh(*arrays[n], level[n], target_edge_mm, reference=meshes[n],
+                           centroids=centroids[n])
 
         work = [n for n in dirty if n in mend or not (level[n] == 2).all()]
-        for n, (q, f) in map_items(remeshed, work, cost=lambda n: len(arrays[n][1])).items():
+        # in child processes: MeshLib holds the interpreter lock through a remeshing
+        for n, (q, f) in map_items(remeshed, work, cost=lambda n: len(arrays[n][1]),
+                                   processes=True).items():
             # float32-exact: the geometry checked is the one written
             current[n] = polydata_from_arrays(q.astype(np.float32).astype(np.float64), f)
             if mend.pop(n, None) is None:
@@ -1523,54 +1503,53 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     # the gap). Marching tetrahedra then gives disjoint surfaces at least about that gap apart.
     field_gap = gap_mm + smoothing_margin_mm
     fields: Dict[str, Tuple[np.ndarray, Tuple[slice, ...]]] = {}
-    contoured: Dict[str, Optional[vtk.vtkPolyData]] = {}
-    for name in names:
-        if name not in raw_fields:
-            continue
-        raw, cbox = raw_fields[name]
-        parent = tree[name]["parent"]
-        siblings = [s for s in names if s != name and s in raw_fields and parent is not None
-                    and tree[s]["parent"] == parent]
-
-        def nested(shift, raw=raw, cbox=cbox, parent=parent, siblings=siblings):
-            phi = raw - shift
-            if parent in fields:
-                pphi, pbox = fields[parent]
-                phi = np.maximum(phi, _crop(pphi, pbox, cbox, fill=np.inf) + field_gap)
-            for s in siblings:
-                if s in fields:     # settled sibling: the two fields sum to the gap at least
-                    sphi, sbox = fields[s]
-                    phi = np.maximum(phi, field_gap - _crop(sphi, sbox, cbox, fill=np.inf))
-                else:               # the bisector with the raw sibling shares the gap between them
-                    sphi, sbox = raw_fields[s]
-                    other = _crop(sphi, sbox, cbox, fill=np.inf)
-                    phi = np.maximum(phi, 0.5 * (phi - other + field_gap))
-            return phi
-
-        phi, contoured[name] = calibrate_volume(nested, volumes[name], cbox, steps, spacing_zyx,
-                                                pad, labels)
-        fields[name] = (phi, cbox)
     min_volume_mm3 = 8.0 * voxel_mm3
     raw_surfaces: Dict[str, vtk.vtkPolyData] = {}
     smooth: Dict[str, vtk.vtkPolyData] = {}
     changes: Dict[str, float] = {}
 
     def surface(name):
-        phi, cbox = fields[name]
-        poly = contoured[name]
-        if poly is None:
-            poly = _tetra_surface(phi, cbox, steps, spacing_zyx, pad, labels)
-        poly = drop_small_components(poly, min_volume_mm3)
+        poly = drop_small_components(_tetra_surface(*fields[name], steps, spacing_zyx, pad, labels),
+                                     min_volume_mm3)
         if poly.GetNumberOfPolys() == 0:
             return None
         # windowed sinc takes the staircase off; the tangential relaxation evens out the
         # slivers of the tetrahedra cuts (TetGen keeps every surface vertex)
         return poly, relax_tangentially(smooth_surface(poly, iterations=smoothing_iterations))
 
-    made = [n for n in names if n in fields]
-    finished = []
-    built = map_items(surface, made, cost=lambda n: fields[n][0].size, done=lambda n: (
-        finished.append(n), progress(0.5 + 0.3 * len(finished) / len(made), f"surface {n}")))
+    # each surface is smoothed on another thread as soon as its level is settled, while the
+    # next, nested in it, is settled here
+    with Background() as smoothing:
+        for name in names:
+            if name not in raw_fields:
+                continue
+            raw, cbox = raw_fields[name]
+            parent = tree[name]["parent"]
+            siblings = [s for s in names if s != name and s in raw_fields and parent is not None
+                        and tree[s]["parent"] == parent]
+
+            def nested(shift, raw=raw, cbox=cbox, parent=parent, siblings=siblings):
+                phi = raw - shift
+                if parent in fields:
+                    pphi, pbox = fields[parent]
+                    phi = np.maximum(phi, _crop(pphi, pbox, cbox, fill=np.inf) + field_gap)
+                for s in siblings:
+                    if s in fields:     # settled sibling: the two fields sum to the gap at least
+                        sphi, sbox = fields[s]
+                        phi = np.maximum(phi, field_gap - _crop(sphi, sbox, cbox, fill=np.inf))
+                    else:               # the bisector with the raw sibling shares the gap between them
+                        sphi, sbox = raw_fields[s]
+                        other = _crop(sphi, sbox, cbox, fill=np.inf)
+                        phi = np.maximum(phi, 0.5 * (phi - other + field_gap))
+                return phi
+
+            fields[name] = (calibrate_volume(nested, volumes[name], cbox, steps, spacing_zyx,
+                                             pad, labels), cbox)
+            smoothing.submit(name, surface, name)
+        made = list(fields)
+        finished: List[str] = []
+        built = smoothing.results(done=lambda n: (
+            finished.append(n), progress(0.5 + 0.3 * len(finished) / len(made), f"surface {n}")))
     for name in made:
         if built[name] is None:
             continue
@@ -1625,7 +1604,7 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
 
 
 def calibrate_volume(field_at, volume_mm3: float, cbox, steps, spacing_zyx, pad, image,
-                     tolerance: float = 0.004, iterations: int = 4):
+                     tolerance: float = 0.004, iterations: int = 4) -> np.ndarray:
     """The field ``field_at(shift)`` whose surface encloses the label's voxel volume.
 
     Smoothing and contouring lose volume on thin parts (a one-voxel sheet of white
@@ -1635,37 +1614,34 @@ def calibrate_volume(field_at, volume_mm3: float, cbox, steps, spacing_zyx, pad,
     nodes within a band of the level: the field is no distance where it was smoothed across a
     thin blade, and there the surface area, the slope of a distance, is too small: on the 1 mm
     phantom's white matter 70 % of the slope, which overshot and took four contourings), then
-    from the last two contourings (secant). *field_at* maps a level shift (mm) to the field.
-
-    Returns
-    -------
-    (field, surface): the surface (:func:`_tetra_surface`) of the field when it was
-    contoured here, else None.
+    from the last two levels (secant). *field_at* maps a level shift (mm) to the field. The
+    volume of each level is that of its marching-tetrahedra surface, summed without making
+    the surface (:func:`BrainMeshLib.kernels.kuhn_volume`: 0.09 s for the white matter of
+    the 1 mm phantom, where contouring took 0.8 s).
     """
+    from .kernels import kuhn_volume
     shift = 0.0
     limit = float(np.max(spacing_zyx))
     step_mm = np.asarray(steps, dtype=float) * np.asarray(spacing_zyx, dtype=float)
+    cell_mm3 = float(np.prod(step_mm))
     band = 0.25 * float(step_mm.min())
     last = None
     for _ in range(iterations):
         phi = field_at(shift)
-        poly = _tetra_surface(phi, cbox, steps, spacing_zyx, pad, image)
-        if poly.GetNumberOfPoints() == 0:
-            return phi, poly
-        vol = abs(signed_volume_mm3(poly))
-        if abs(vol - volume_mm3) <= tolerance * volume_mm3:
-            return phi, poly
+        vol = kuhn_volume(phi, min_abs=_min_abs(steps, spacing_zyx)) * cell_mm3
+        if vol == 0 or abs(vol - volume_mm3) <= tolerance * volume_mm3:
+            return phi
         slope = 0.0
         if last is not None and last[0] != shift:
             slope = (vol - last[1]) / (shift - last[0])          # secant
         if slope <= 0:
             nodes = int(np.count_nonzero(np.abs(phi) < band))
-            slope = nodes * float(np.prod(step_mm)) / (2 * band) if nodes >= 100 else 0.0
-        if slope <= 0:
-            slope = max(surface_area_mm2(poly), 1e-9)          # the slope for a distance field
+            slope = nodes * cell_mm3 / (2 * band) if nodes >= 100 else 0.0
+        if slope <= 0:       # the slope of a distance field: the surface area
+            slope = max(surface_area_mm2(_tetra_surface(phi, cbox, steps, spacing_zyx, pad, image)), 1e-9)
         last = (shift, vol)
         shift = float(np.clip(shift - (vol - volume_mm3) / slope, -limit, limit))
-    return field_at(shift), None
+    return field_at(shift)
 
 
 def _crop(field: np.ndarray, box: Tuple[slice, ...], target: Tuple[slice, ...], fill: float) -> np.ndarray:

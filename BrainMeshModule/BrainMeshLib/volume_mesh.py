@@ -53,6 +53,7 @@ light-transport models (brain2mesh). Neurophotonics 2020;7(1):015008. doi:10.111
 
 import os
 import tempfile
+import warnings
 from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -661,7 +662,11 @@ def _in_child(worker, *args, crashed: str, meanwhile: Optional[Callable[[], None
         try:
             with ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context(method),
                                      initializer=_quiet_child, initargs=(tmp, log)) as pool:
-                future = pool.submit(worker, *args)      # (the child is forked here)
+                with warnings.catch_warnings():
+                    # the libraries' idle worker threads make Python warn of fork in a
+                    # multi-threaded process; the child runs only the mesher and exits
+                    warnings.simplefilter("ignore", DeprecationWarning)
+                    future = pool.submit(worker, *args)      # (the child is forked here)
                 if meanwhile is not None:
                     try:
                         meanwhile()

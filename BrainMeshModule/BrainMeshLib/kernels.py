@@ -1,0 +1,192 @@
+"""Compiled loops of the surfaces stage (numba), for what NumPy can only do with large temporaries.
+
+:func:`compiled` compiles a function once per machine (numba's disk cache) and releases the
+interpreter lock while it runs (the surfaces are worked on in threads); without numba the
+functions run as plain Python (slow, but the same results).
+"""
+
+import warnings
+
+import numpy as np
+
+try:
+    from numba import njit
+except ImportError:                                         # pragma: no cover - numba is a dependency
+    warnings.warn("numba is not installed: the surface kernels run as plain Python (slow)")
+
+    def njit(*args, **kwargs):
+        if len(args) == 1 and callable(args[0]) and not kwargs:
+            return args[0]
+        return lambda f: f
+
+
+def compiled(func):
+    """Compile *func* with numba, its machine code cached on disk (next to this file, in
+    NUMBA_CACHE_DIR when set, or the user's cache directory); where no cache directory is
+    writable, compile it anew in each process."""
+    try:
+        return njit(cache=True, nogil=True)(func)     # nogil: surfaces worked on in threads
+    except RuntimeError:                                  # numba found no writable cache
+        warnings.warn("no writable numba cache directory: the surface kernels compile "
+                      "in each process (set NUMBA_CACHE_DIR to a writable folder)")
+        return njit(nogil=True)(func)
+
+
+@compiled
+def _kuhn_volume(f):
+    """Volume (grid units) inside the zero level of the piecewise-linear interpolant of *f*
+    on the six Kuhn tetrahedra of every cube: the divergence theorem over the triangles that
+    :func:`BrainMeshLib.surfaces.marching_tetrahedra` makes, each oriented away from an inside
+    node, without building the mesh. *f*: float32 (z, y, x), no node exactly zero."""
+    nz, ny, nx = f.shape
+    cz, cy, cx = 0.5 * (nz - 1), 0.5 * (ny - 1), 0.5 * (nx - 1)   # origin: the grid centre
+    perms = ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))
+    node = np.zeros((4, 3), dtype=np.int64)
+    val = np.zeros(4)
+    pts = np.zeros((4, 3))
+    total = 0.0
+    for z in range(nz - 1):
+        for y in range(ny - 1):
+            for x in range(nx - 1):
+                n_in = 0
+                for dz in range(2):
+                    for dy in range(2):
+                        for dx in range(2):
+                            if f[z + dz, y + dy, x + dx] < 0:
+                                n_in += 1
+                if n_in == 0 or n_in == 8:
+                    continue
+                for perm in perms:
+                    node[0, 0], node[0, 1], node[0, 2] = z, y, x
+                    for k in range(3):
+                        for a in range(3):
+                            node[k + 1, a] = node[k, a]
+                        node[k + 1, perm[k]] += 1
+                    cnt = 0
+                    for k in range(4):
+                        val[k] = f[node[k, 0], node[k, 1], node[k, 2]]
+                        if val[k] < 0:
+                            cnt += 1
+                    if cnt == 0 or cnt == 4:
+                        continue
+                    if cnt == 2:
+                        # inside nodes i1, i2 and outside o1, o2: the planar quad
+                        # (i1 o1) (i1 o2) (i2 o2) (i2 o1), as two triangles
+                        i1 = i2 = o1 = o2 = -1
+                        for k in range(4):
+                            if val[k] < 0:
+                                if i1 < 0:
+                                    i1 = k
+                                else:
+                                    i2 = k
+                            elif o1 < 0:
+                                o1 = k
+                            else:
+                                o2 = k
+                        ends = ((i1, o1), (i1, o2), (i2, o2), (i2, o1))
+                        ref = i1
+                        m = 4
+                    else:
+                        lone = -1
+                        for k in range(4):
+                            if (val[k] < 0) == (cnt == 1):
+                                lone = k
+                        o = [k for k in range(4) if k != lone]
+                        ends = ((lone, o[0]), (lone, o[1]), (lone, o[2]), (lone, o[2]))
+                        ref = lone if cnt == 1 else o[0]
+                        m = 3
+                    for k in range(m):
+                        p, q = ends[k]
+                        t = val[p] / (val[p] - val[q])
+                        for a in range(3):
+                            pts[k, a] = node[p, a] + t * (node[q, a] - node[p, a])
+                    r = (node[ref, 0] - cz, node[ref, 1] - cy, node[ref, 2] - cx)
+                    for tri in range(m - 2):
+                        i, j, k = (0, 1, 2) if tri == 0 else (0, 2, 3)
+                        ax, ay, az = pts[i, 0] - cz, pts[i, 1] - cy, pts[i, 2] - cx
+                        bx, by, bz = pts[j, 0] - cz, pts[j, 1] - cy, pts[j, 2] - cx
+                        qx, qy, qz = pts[k, 0] - cz, pts[k, 1] - cy, pts[k, 2] - cx
+                        # normal (b - a) x (c - a), against the inside node
+                        ux, uy, uz = bx - ax, by - ay, bz - az
+                        vx, vy, vz = qx - ax, qy - ay, qz - az
+                        nx_, ny_, nz_ = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+                        side = nx_ * (ax - r[0]) + ny_ * (ay - r[1]) + nz_ * (az - r[2])
+                        det = ax * (by * qz - bz * qy) - ay * (bx * qz - bz * qx) + az * (bx * qy - by * qx)
+                        total += det if side >= 0 else -det
+    return abs(total) / 6.0
+
+
+def kuhn_volume(field: np.ndarray, min_abs: float = 0.0) -> float:
+    """Volume (in grid cells) that :func:`BrainMeshLib.surfaces.marching_tetrahedra` of *field*
+    (with the same *min_abs*) encloses: the calibration of a level needs the volume only."""
+    f = np.ascontiguousarray(field, dtype=np.float32).copy()
+    if min(f.shape) < 2:
+        return 0.0
+    eps = np.float32(max(float(min_abs), 1e-6))
+    near = np.abs(f) < eps
+    f[near] = np.where(f[near] < 0, -eps, eps)
+    return float(_kuhn_volume(f))
+
+
+@compiled
+def _tangential_step(pts, tris, indptr, indices, step, free):
+    """One Jacobi step of tangential relaxation: each free vertex moves *step* of the way to its
+    edge neighbours' mean, less the move along its (area-weighted) normal. Returns the new
+    points and the vertex normals (unit) of *pts*."""
+    n = pts.shape[0]
+    normals = np.zeros((n, 3))
+    for f in range(tris.shape[0]):
+        a, b, c = tris[f, 0], tris[f, 1], tris[f, 2]
+        ux, uy, uz = pts[b, 0] - pts[a, 0], pts[b, 1] - pts[a, 1], pts[b, 2] - pts[a, 2]
+        vx, vy, vz = pts[c, 0] - pts[a, 0], pts[c, 1] - pts[a, 1], pts[c, 2] - pts[a, 2]
+        nx, ny, nz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+        for v in (a, b, c):
+            normals[v, 0] += nx
+            normals[v, 1] += ny
+            normals[v, 2] += nz
+    out = pts.copy()
+    for v in range(n):
+        length = np.sqrt(normals[v, 0] ** 2 + normals[v, 1] ** 2 + normals[v, 2] ** 2)
+        length = max(length, 1e-12)
+        for a in range(3):
+            normals[v, a] /= length
+        if not free[v]:
+            continue
+        k0, k1 = indptr[v], indptr[v + 1]
+        if k1 == k0:
+            continue
+        dx = dy = dz = 0.0
+        for k in range(k0, k1):
+            u = indices[k]
+            dx += pts[u, 0]
+            dy += pts[u, 1]
+            dz += pts[u, 2]
+        m = k1 - k0
+        dx, dy, dz = dx / m - pts[v, 0], dy / m - pts[v, 1], dz / m - pts[v, 2]
+        along = dx * normals[v, 0] + dy * normals[v, 1] + dz * normals[v, 2]
+        out[v, 0] += step * (dx - along * normals[v, 0])
+        out[v, 1] += step * (dy - along * normals[v, 1])
+        out[v, 2] += step * (dz - along * normals[v, 2])
+    return out, normals
+
+
+def edge_neighbours(tris: np.ndarray, n: int):
+    """CSR (indptr, indices) of each vertex's edge neighbours (each once) on a triangle surface
+    of *n* vertices."""
+    from scipy import sparse
+    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    edges = np.concatenate([edges, edges[:, ::-1]])
+    adjacency = sparse.csr_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    adjacency.sum_duplicates()
+    return adjacency.indptr.astype(np.int64), adjacency.indices.astype(np.int64)
+
+
+def tangential_step(pts: np.ndarray, tris: np.ndarray, neighbours, step: float,
+                    free: np.ndarray = None):
+    """(new points, unit vertex normals): one step of :func:`_tangential_step`; *neighbours*
+    from :func:`edge_neighbours`; *free*: vertex mask of those that move (default all)."""
+    if free is None:
+        free = np.ones(len(pts), dtype=np.bool_)
+    return _tangential_step(np.ascontiguousarray(pts, dtype=np.float64),
+                            np.ascontiguousarray(tris, dtype=np.int64), neighbours[0],
+                            neighbours[1], float(step), np.ascontiguousarray(free, dtype=np.bool_))
