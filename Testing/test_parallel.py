@@ -96,3 +96,103 @@ def test_the_surfaces_are_the_same_on_one_thread_and_on_two(monkeypatch):
         assert np.array_equal(p1, p2), f"{name}: other points on two threads"
     report = check_surfaces(runs["2"])
     assert report["ok"], "; ".join(report["problems"])
+
+
+# --- work in child processes (MeshLib holds the interpreter lock: threads do not share it out)
+
+def test_work_in_processes_runs_in_children_and_comes_back_in_the_items_order():
+    import os
+    if not __import__("BrainMeshLib.parallel", fromlist=["can_fork"]).can_fork():
+        pytest.skip("no fork on this platform: threads are used")
+    parent = os.getpid()
+    seen = []
+
+    def work(k):
+        seen.append(k)                          # the child's copy of the list
+        return k * k, os.getpid()
+
+    done = []
+    out = map_items(work, [5, 1, 4, 2, 3], cost=lambda k: k, threads=2, processes=True,
+                    done=done.append)
+    assert list(out) == [5, 1, 4, 2, 3]
+    assert {k: v for k, (v, _) in out.items()} == {5: 25, 1: 1, 4: 16, 2: 4, 3: 9}
+    assert all(pid != parent for _, pid in out.values()), "an item ran in the caller's process"
+    assert seen == [], "what the work changed in memory came back"
+    assert sorted(done) == [1, 2, 3, 4, 5]
+
+
+def test_work_in_processes_uses_no_cpu_of_the_caller():
+    """Work that holds the interpreter lock (a Python loop here, a MeshLib remeshing in the
+    stage) runs beside the caller, not in its time."""
+    import os
+    cpu = time.process_time()
+
+    def spin(k):
+        t = time.process_time()
+        while time.process_time() - t < 0.3:
+            pass
+        return os.getpid()
+
+    map_items(spin, [1, 2], threads=2, processes=True)
+    assert time.process_time() - cpu < 0.2, "the work ran in the caller's process"
+
+
+def test_an_error_or_a_crash_in_a_child_is_raised_and_no_child_is_left():
+    import multiprocessing as mp
+    import os
+
+    def work(k):
+        if k == 3:
+            raise ValueError("item 3 failed")
+        if k == 4:
+            os._exit(7)                         # a crash in a C library: no answer
+        time.sleep(0.05)
+        return k
+    with pytest.raises(ValueError, match="item 3 failed"):
+        map_items(work, [1, 2, 3], threads=2, processes=True)
+    with pytest.raises(RuntimeError, match=r"worker process for 4 died \(exit code 7\)"):
+        map_items(work, [4, 1], threads=2, processes=True)
+    assert not mp.active_children()
+
+
+def test_a_cancel_from_progress_stops_the_other_children():
+    import multiprocessing as mp
+    from BrainMeshLib.errors import Cancelled
+
+    def work(k):
+        time.sleep(0.05 if k == 1 else 30)
+        return k
+
+    def done(k):
+        raise Cancelled("cancelled")
+
+    t = time.perf_counter()
+    with pytest.raises(Cancelled):
+        map_items(work, [1, 2, 3], threads=2, processes=True, done=done)
+    assert time.perf_counter() - t < 10, "the cancel waited for the children"
+    assert not mp.active_children()
+
+
+def test_one_thread_runs_work_in_processes_in_the_callers_process(monkeypatch):
+    import os
+    monkeypatch.setenv("BRAINMESH_THREADS", "1")
+    out = map_items(lambda k: os.getpid(), [1, 2], processes=True)
+    assert set(out.values()) == {os.getpid()}
+
+
+def test_background_work_comes_back_in_submission_order_and_raises_errors(monkeypatch):
+    from BrainMeshLib.parallel import Background
+    for threads in ("1", "2"):
+        monkeypatch.setenv("BRAINMESH_THREADS", threads)
+        names = []
+        with Background() as bg:
+            for k in (3, 1, 2):
+                bg.submit(k, lambda k: (time.sleep(0.01 * k), threading.current_thread().name)[1], k)
+            got = bg.results(done=names.append)
+        assert list(got) == [3, 1, 2] and names == [3, 1, 2]
+        if threads == "1":
+            assert set(got.values()) == {threading.current_thread().name}
+        with pytest.raises(ZeroDivisionError):
+            with Background() as bg:
+                bg.submit("x", lambda: 1 / 0)
+                bg.results()

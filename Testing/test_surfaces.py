@@ -607,7 +607,9 @@ def test_one_voxel_white_matter_blades_keep_a_thickness_the_contouring_grid_reso
     bare = extract_surfaces(image, gap_mm=GAP_MM, min_thickness_mm=0.0)
     report = check_surfaces(thick, gap_mm=GAP_MM)
     assert report["ok"], "; ".join(report["problems"])
-    assert _share_thinner_than(bare["white_matter"], 1.0) > 0.08, "the fixture has no thin blades"
+    # measured: 7.9 % of the faces unthickened, 4.4 % thickened (8.2 / 4.7 % before the
+    # compiled marching tetrahedra numbered the vertices in another order)
+    assert _share_thinner_than(bare["white_matter"], 1.0) > 0.07, "the fixture has no thin blades"
     share = _share_thinner_than(thick["white_matter"], 1.0)
     assert share < 0.05, f"{100 * share:.1f} % of the white-matter faces lie on parts under 1 mm thick"
     truth = float((arr == L.WHITE_MATTER).sum())

@@ -190,3 +190,165 @@ def tangential_step(pts: np.ndarray, tris: np.ndarray, neighbours, step: float,
     return _tangential_step(np.ascontiguousarray(pts, dtype=np.float64),
                             np.ascontiguousarray(tris, dtype=np.int64), neighbours[0],
                             neighbours[1], float(step), np.ascontiguousarray(free, dtype=np.bool_))
+
+
+@compiled
+def _kuhn_surface(f):
+    """Marching tetrahedra of *f* (float32 (z, y, x), no node exactly zero) on the six Kuhn
+    tetrahedra of every cube: (points (n, 3) grid index, triangles (m, 3)), oriented away from
+    an inside node of their tetrahedron. Each vertex is on one grid edge (lower node, one of
+    the 7 directions of the Kuhn edges), numbered as first met; two rolling layers of edge
+    numbers share the vertices between cubes."""
+    nz, ny, nx = f.shape
+    active = 0
+    for z in range(nz - 1):
+        for y in range(ny - 1):
+            for x in range(nx - 1):
+                n_in = 0
+                for d in range(8):
+                    if f[z + (d >> 2), y + ((d >> 1) & 1), x + (d & 1)] < 0:
+                        n_in += 1
+                if 0 < n_in < 8:
+                    active += 1
+    points = np.zeros((7 * active + 16, 3))
+    tris = np.zeros((12 * active + 16, 3), dtype=np.int64)
+    layer = np.full((2, ny, nx, 7), -1, dtype=np.int64)      # edge -> vertex, layers z and z + 1
+    perms = ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))
+    node = np.zeros((4, 3), dtype=np.int64)
+    val = np.zeros(4)
+    ids = np.zeros(4, dtype=np.int64)
+    n_pts = 0
+    n_tris = 0
+    for z in range(nz - 1):
+        cur = z & 1
+        for y in range(ny - 1):
+            for x in range(nx - 1):
+                n_in = 0
+                for d in range(8):
+                    if f[z + (d >> 2), y + ((d >> 1) & 1), x + (d & 1)] < 0:
+                        n_in += 1
+                if n_in == 0 or n_in == 8:
+                    continue
+                for perm in perms:
+                    node[0, 0], node[0, 1], node[0, 2] = z, y, x
+                    for k in range(3):
+                        for a in range(3):
+                            node[k + 1, a] = node[k, a]
+                        node[k + 1, perm[k]] += 1
+                    cnt = 0
+                    for k in range(4):
+                        val[k] = f[node[k, 0], node[k, 1], node[k, 2]]
+                        if val[k] < 0:
+                            cnt += 1
+                    if cnt == 0 or cnt == 4:
+                        continue
+                    if cnt == 2:
+                        i1 = i2 = o1 = o2 = -1
+                        for k in range(4):
+                            if val[k] < 0:
+                                if i1 < 0:
+                                    i1 = k
+                                else:
+                                    i2 = k
+                            elif o1 < 0:
+                                o1 = k
+                            else:
+                                o2 = k
+                        ends = ((i1, o1), (i1, o2), (i2, o2), (i2, o1))
+                        ref = i1
+                        m = 4
+                    else:
+                        lone = -1
+                        for k in range(4):
+                            if (val[k] < 0) == (cnt == 1):
+                                lone = k
+                        o = [k for k in range(4) if k != lone]
+                        ends = ((lone, o[0]), (lone, o[1]), (lone, o[2]), (lone, o[2]))
+                        ref = lone if cnt == 1 else o[0]
+                        m = 3
+                    for k in range(m):
+                        p, q = ends[k]
+                        lo, hi = (p, q) if p < q else (q, p)      # the lower node comes first on the path
+                        code = ((node[hi, 0] - node[lo, 0]) * 4 + (node[hi, 1] - node[lo, 1]) * 2
+                                + (node[hi, 2] - node[lo, 2]) - 1)
+                        which = cur if node[lo, 0] == z else 1 - cur
+                        v = layer[which, node[lo, 1], node[lo, 2], code]
+                        if v < 0:
+                            v = n_pts
+                            fa, fb = val[lo], val[hi]
+                            t = fa / (fa - fb)
+                            for a in range(3):
+                                points[v, a] = node[lo, a] + t * (node[hi, a] - node[lo, a])
+                            layer[which, node[lo, 1], node[lo, 2], code] = v
+                            n_pts += 1
+                        ids[k] = v
+                    for tri in range(m - 2):
+                        i, j, k = (0, 1, 2) if tri == 0 else (0, 2, 3)
+                        a, b, c = ids[i], ids[j], ids[k]
+                        ux, uy, uz = (points[b, 0] - points[a, 0], points[b, 1] - points[a, 1],
+                                      points[b, 2] - points[a, 2])
+                        vx, vy, vz = (points[c, 0] - points[a, 0], points[c, 1] - points[a, 1],
+                                      points[c, 2] - points[a, 2])
+                        side = ((uy * vz - uz * vy) * (points[a, 0] - node[ref, 0])
+                                + (uz * vx - ux * vz) * (points[a, 1] - node[ref, 1])
+                                + (ux * vy - uy * vx) * (points[a, 2] - node[ref, 2]))
+                        tris[n_tris, 0] = a
+                        if side < 0:
+                            tris[n_tris, 1], tris[n_tris, 2] = c, b
+                        else:
+                            tris[n_tris, 1], tris[n_tris, 2] = b, c
+                        n_tris += 1
+        # the layer z + 1 becomes the current one: forget the edges of layer z
+        layer[cur, :, :, :] = -1
+    return points[:n_pts].copy(), tris[:n_tris].copy()
+
+
+def kuhn_surface(field: np.ndarray, min_abs: float = 0.0):
+    """:func:`_kuhn_surface` of *field* with the node values nearer zero than *min_abs* set to
+    -min_abs or +min_abs (same side; at least 1e-6): (points, triangles)."""
+    f = np.ascontiguousarray(field, dtype=np.float32).copy()
+    if min(f.shape) < 2:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    eps = np.float32(max(float(min_abs), 1e-6))
+    near = np.abs(f) < eps
+    f[near] = np.where(f[near] < 0, -eps, eps)
+    return _kuhn_surface(f)
+
+
+@compiled
+def _vertex_components(tris, n):
+    """Connected component (0..k-1, in order of first vertex) of every vertex of a triangle
+    surface of *n* vertices (union-find over the triangles' edges)."""
+    parent = np.arange(n)
+
+    def find(v):
+        while parent[v] != v:
+            parent[v] = parent[parent[v]]
+            v = parent[v]
+        return v
+
+    for f in range(tris.shape[0]):
+        a = find(tris[f, 0])
+        for k in (1, 2):
+            b = find(tris[f, k])
+            if a != b:
+                if a < b:
+                    parent[b] = a
+                else:
+                    parent[a] = b
+                    a = b
+    label = np.full(n, -1, dtype=np.int64)
+    count = 0
+    for v in range(n):
+        r = find(v)
+        if label[r] < 0:
+            label[r] = count
+            count += 1
+        label[v] = label[r]
+    return count, label
+
+
+def vertex_components(tris: np.ndarray, n: int):
+    """(number of components, component of each vertex) of a triangle surface of *n* vertices;
+    a vertex of no triangle is a component of its own."""
+    return _vertex_components(np.ascontiguousarray(tris, dtype=np.int64), int(n))

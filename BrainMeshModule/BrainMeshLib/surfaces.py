@@ -606,17 +606,14 @@ def relax_tangentially(poly: vtk.vtkPolyData, iterations: int = 10, step: float 
 def drop_small_components(poly: vtk.vtkPolyData, min_volume_mm3: float) -> vtk.vtkPolyData:
     """Remove closed pieces (specks, or tiny cavities) enclosing less than min_volume_mm3.
 
-    The pieces are the connected components of the vertex graph (SciPy; VTK's connectivity
-    filter took 1.3 s on the 0.8 M triangles of the 1 mm phantom's white matter)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    The pieces are the connected components of the vertex graph (a compiled union-find,
+    :func:`BrainMeshLib.kernels.vertex_components`; VTK's connectivity filter took 1.3 s on
+    the 0.8 M triangles of the 1 mm phantom's white matter)."""
+    from .kernels import vertex_components
     pts, tris = polydata_arrays(poly)
     if len(tris) == 0:
         return poly
-    edges = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]]])
-    graph = coo_matrix((np.ones(len(edges), dtype=np.int8), (edges[:, 0], edges[:, 1])),
-                       shape=(len(pts), len(pts)))
-    n, vertex_region = connected_components(graph, directed=False)
+    n, vertex_region = vertex_components(tris, len(pts))
     if n <= 1:
         return poly
     region = vertex_region[tris[:, 0]]
@@ -653,7 +650,10 @@ def marching_tetrahedra(field: np.ndarray, min_abs: float = 0.0) -> Tuple[np.nda
     Returns
     -------
     (points (n, 3) in continuous grid index (z, y, x), triangles (m, 3) int64), triangles
-    oriented so that their normals point to positive field values (outward).
+    oriented so that their normals point to positive field values (outward) in the (z, y, x)
+    index space (a mirror of (x, y, z): the caller flips them there). The loops are compiled
+    (:func:`BrainMeshLib.kernels.kuhn_surface`: 0.2 s for the 0.8 M triangles of the 1 mm
+    phantom's white matter; NumPy took 0.6-1.3 s).
 
     References
     ----------
@@ -662,86 +662,8 @@ def marching_tetrahedra(field: np.ndarray, min_abs: float = 0.0) -> Tuple[np.nda
     Freudenthal H. Simplizialzerlegungen von beschraenkter Flachheit. Ann Math 1942;43(3):580-582.
     doi:10.2307/1968813
     """
-    f = np.ascontiguousarray(field, dtype=np.float32).copy()
-    eps = np.float32(max(float(min_abs), 1e-6))
-    near = np.abs(f) < eps                # no node on the level: a manifold, no degenerate triangle
-    f[near] = np.where(f[near] < 0, -eps, eps)
-    nz, ny, nx = f.shape
-    if min(f.shape) < 2:
-        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
-    inside = f < 0
-    # cubes with corners on both sides of the level
-    corners = [inside[dz:nz - 1 + dz, dy:ny - 1 + dy, dx:nx - 1 + dx]
-               for dz in (0, 1) for dy in (0, 1) for dx in (0, 1)]
-    n_in = np.zeros((nz - 1, ny - 1, nx - 1), dtype=np.int8)
-    for c in corners:
-        n_in += c
-    cz, cy, cx = np.nonzero((n_in > 0) & (n_in < 8))
-    if len(cz) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
-    base = (cz.astype(np.int64) * ny + cy) * nx + cx
-    step = np.array([ny * nx, nx, 1], dtype=np.int64)          # node id step along z, y, x
-    flat = f.ravel()
-    tri_keys, ref_nodes = [], []
-    import itertools
-    for perm in itertools.permutations(range(3)):
-        # Kuhn tetrahedron: corner 0 -> + e_a -> + e_b -> + e_c (the far corner)
-        n0 = base
-        n1 = n0 + step[perm[0]]
-        n2 = n1 + step[perm[1]]
-        n3 = n2 + step[perm[2]]
-        nodes = np.stack([n0, n1, n2, n3], axis=1)
-        ins = flat[nodes] < 0
-        cnt = ins.sum(axis=1)
-        # one corner apart (1 or 3 inside): a triangle around that corner
-        one = (cnt == 1) | (cnt == 3)
-        if one.any():
-            nd, iv = nodes[one], ins[one]
-            lone_is_in = cnt[one] == 1
-            lone = np.where(lone_is_in, np.argmax(iv, axis=1), np.argmax(~iv, axis=1))
-            others = np.stack([np.flatnonzero(np.arange(4) != k) for k in range(4)])[lone]
-            rows = np.arange(len(nd))
-            L_ = nd[rows, lone]
-            e = [np.sort(np.stack([L_, nd[rows, others[:, k]]], axis=1), axis=1) for k in range(3)]
-            tri_keys.append(np.stack(e, axis=1))                         # (m, 3 edges, 2 nodes)
-            # an inside node of the tetrahedron, to orient the triangle
-            ref_nodes.append(np.where(lone_is_in, L_, nd[rows, others[:, 0]]))
-        two = cnt == 2
-        if two.any():
-            nd, iv = nodes[two], ins[two]
-            order = np.argsort(~iv, axis=1, kind="stable")                # inside first
-            i1, i2, o1, o2 = (nd[np.arange(len(nd)), order[:, k]] for k in range(4))
-            q = [np.sort(np.stack(p, axis=1), axis=1) for p in ((i1, o1), (i1, o2), (i2, o2), (i2, o1))]
-            # the quad is planar (a level of a linear function): split on either diagonal
-            tri_keys.append(np.stack([q[0], q[1], q[2]], axis=1))
-            tri_keys.append(np.stack([q[0], q[2], q[3]], axis=1))
-            ref_nodes.append(i1)
-            ref_nodes.append(i1)
-    edges = np.concatenate(tri_keys)                                       # (m, 3, 2)
-    ref = np.concatenate(ref_nodes)
-    n_nodes = np.int64(f.size)
-    ekey = edges[..., 0] * n_nodes + edges[..., 1]
-    uniq, inv = np.unique(ekey.ravel(), return_inverse=True)
-    a, b = uniq // n_nodes, uniq % n_nodes
-    fa, fb = flat[a].astype(np.float64), flat[b].astype(np.float64)
-    t = fa / (fa - fb)
-
-    def coords(ids):
-        z = ids // (ny * nx)
-        y = (ids // nx) % ny
-        x = ids % nx
-        return np.stack([z, y, x], axis=1).astype(np.float64)
-
-    pa, pb = coords(a), coords(b)
-    points = pa + t[:, None] * (pb - pa)
-    tris = inv.reshape(-1, 3).astype(np.int64)
-    # orient: the normal points away from an inside node of the tetrahedron
-    p0, p1, p2 = points[tris[:, 0]], points[tris[:, 1]], points[tris[:, 2]]
-    normal = np.cross(p1 - p0, p2 - p0)
-    flip = np.einsum("ij,ij->i", normal, p0 - coords(ref)) < 0
-    tris[flip] = tris[flip][:, [0, 2, 1]]
-    # the index space is (z, y, x): a mirror of (x, y, z), so the orientation flips there
-    return points, tris
+    from .kernels import kuhn_surface
+    return kuhn_surface(field, min_abs)
 
 
 def contour_spacing_for(spacing_zyx, target_edge_mm: float) -> float:
@@ -866,21 +788,27 @@ def settle_to_exact(raw: Dict[str, vtk.vtkPolyData], smooth: Dict[str, vtk.vtkPo
     from scipy.spatial import cKDTree
     from .surface_checks import intersecting_pairs, self_intersecting_pairs
     progress = progress or silent()
-    arrays = {n: polydata_arrays(raw[n]) for n in raw}
-    moved = {n: polydata_arrays(smooth[n])[0] - arrays[n][0] for n in raw}
 
     def at(n):   # current points, float32-exact: the geometry checked is the one written
         return (arrays[n][0] + moved[n] * keep[n][:, None]).astype(np.float32).astype(np.float64)
 
+    def longest_edge(p, t):
+        return float(np.sqrt(max(float(np.einsum("ij,ij->i", d, d).max())
+                                 for d in (p[t[:, k]] - p[t[:, (k + 1) % 3]] for k in range(3))))) if len(t) else 0.0
+
+    def prepare(n):
+        p, t = polydata_arrays(raw[n])
+        q = polydata_arrays(smooth[n])[0]
+        # how far a point of a triangle can be from its nearest vertex, at most (mm)
+        return (p, t), q - p, max(longest_edge(p, t), longest_edge(q, t))
+
+    prepared = map_items(prepare, list(raw), cost=lambda n: raw[n].GetNumberOfPolys())
+    arrays = {n: prepared[n][0] for n in raw}
+    moved = {n: prepared[n][1] for n in raw}
+    reach = {n: prepared[n][2] for n in raw}
+    del prepared
     keep = {n: np.ones(len(arrays[n][0]), dtype=bool) for n in raw}
     current = {n: polydata_from_arrays(at(n), arrays[n][1]) for n in raw}
-    # how far a point of a triangle can be from its nearest vertex, at most (mm)
-    reach = {}
-    for n in raw:
-        p, t = polydata_arrays(smooth[n])
-        reach[n] = float(np.linalg.norm(p[t] - p[t[:, [1, 2, 0]]], axis=2).max()) if len(t) else 0.0
-        p, t = arrays[n]
-        reach[n] = max(reach[n], float(np.linalg.norm(p[t] - p[t[:, [1, 2, 0]]], axis=2).max()) if len(t) else 0.0)
     # after the first round only what moved is asked again: a crossing or a gap that is new
     # has a triangle with a vertex that moved, so the other triangle has its vertices within
     # two triangle spans of that vertex (a span: the longest edge, raw or smoothed, plus the
