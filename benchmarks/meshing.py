@@ -10,7 +10,8 @@ benchmarks/_output/phantom_1mm), or a label map given with --labels.
                                            [--surfaces DIR] [--interior-growth G|none]
 
 The per-surface work runs on BRAINMESH_THREADS threads (default: the cores; printed as
-"threads"): ``BRAINMESH_THREADS=1`` runs it one surface at a time, for a side-by-side run.
+"threads"; the remeshing in as many child processes, whose CPU time is in surfaces_cpu_s):
+``BRAINMESH_THREADS=1`` runs it one surface at a time in this process, for a side-by-side run.
 
 --surfaces DIR meshes the surfaces saved there (<name>.vtp, e.g. a surfaces engineer's fixtures)
 instead of extracting them, to time the tet step alone. --interior-growth sets the graded

@@ -88,7 +88,13 @@ def can_fork() -> bool:
 
 
 def _run_in_child(work: Callable, item, conn) -> None:
-    """The child's side of :func:`_map_in_children`: ``("ok", result)`` or ``("error", exc)``."""
+    """The child's side of :func:`_map_in_children`: ``("ok", result)`` or ``("error", exc)``.
+
+    The child writes to the process's own streams, not to the ones Python may have been given
+    (Slicer's console is a Qt object, not to be touched from a forked copy of the application)."""
+    for name in ("stdout", "stderr"):
+        stream = getattr(sys, f"__{name}__", None)
+        setattr(sys, name, stream if stream is not None else open(os.devnull, "w"))
     try:
         message = ("ok", work(item))
     except BaseException as exc:  # noqa: BLE001 - every failure goes back to the caller
