@@ -32,15 +32,68 @@ def compiled(func):
         return njit(nogil=True)(func)
 
 
+#: the six Kuhn tetrahedra of a cube: corner 0 -> + e_a -> + e_b -> + e_c (the far corner)
+_KUHN = ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))
+
+
+@compiled
+def _mixed_cube(f, z, y, x):
+    """Whether the cube at node (z, y, x) has corners on both sides of the level."""
+    n_in = 0
+    for d in range(8):
+        if f[z + (d >> 2), y + ((d >> 1) & 1), x + (d & 1)] < 0:
+            n_in += 1
+    return 0 < n_in < 8
+
+
+@compiled
+def _tet_crossing(f, z, y, x, perm, node, val):
+    """The level's crossing of one Kuhn tetrahedron of the cube at (z, y, x): fills *node*
+    (4, 3) and *val* (4,) and returns (corners m: 0 none, 3 a triangle, 4 a planar quad; the
+    m edges (tetrahedron corner pairs) the corners are on, in order; an inside corner)."""
+    node[0, 0], node[0, 1], node[0, 2] = z, y, x
+    for k in range(3):
+        for a in range(3):
+            node[k + 1, a] = node[k, a]
+        node[k + 1, perm[k]] += 1
+    cnt = 0
+    for k in range(4):
+        val[k] = f[node[k, 0], node[k, 1], node[k, 2]]
+        if val[k] < 0:
+            cnt += 1
+    if cnt == 0 or cnt == 4:
+        return 0, ((0, 0), (0, 0), (0, 0), (0, 0)), 0
+    if cnt == 2:
+        # inside corners i1, i2 and outside o1, o2: the quad (i1 o1) (i1 o2) (i2 o2) (i2 o1)
+        i1 = i2 = o1 = o2 = -1
+        for k in range(4):
+            if val[k] < 0:
+                if i1 < 0:
+                    i1 = k
+                else:
+                    i2 = k
+            elif o1 < 0:
+                o1 = k
+            else:
+                o2 = k
+        return 4, ((i1, o1), (i1, o2), (i2, o2), (i2, o1)), i1
+    # one corner apart (1 or 3 inside): a triangle around it
+    lone = -1
+    for k in range(4):
+        if (val[k] < 0) == (cnt == 1):
+            lone = k
+    o0, o1, o2 = (1, 2, 3) if lone == 0 else (0, 2, 3) if lone == 1 else (0, 1, 3) if lone == 2 else (0, 1, 2)
+    return 3, ((lone, o0), (lone, o1), (lone, o2), (lone, o2)), lone if cnt == 1 else o0
+
+
 @compiled
 def _kuhn_volume(f):
     """Volume (grid units) inside the zero level of the piecewise-linear interpolant of *f*
     on the six Kuhn tetrahedra of every cube: the divergence theorem over the triangles that
-    :func:`BrainMeshLib.surfaces.marching_tetrahedra` makes, each oriented away from an inside
-    node, without building the mesh. *f*: float32 (z, y, x), no node exactly zero."""
+    :func:`_kuhn_surface` makes, each oriented away from an inside node, without building the
+    mesh. *f*: float32 (z, y, x), no node exactly zero."""
     nz, ny, nx = f.shape
     cz, cy, cx = 0.5 * (nz - 1), 0.5 * (ny - 1), 0.5 * (nx - 1)   # origin: the grid centre
-    perms = ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))
     node = np.zeros((4, 3), dtype=np.int64)
     val = np.zeros(4)
     pts = np.zeros((4, 3))
@@ -48,72 +101,33 @@ def _kuhn_volume(f):
     for z in range(nz - 1):
         for y in range(ny - 1):
             for x in range(nx - 1):
-                n_in = 0
-                for dz in range(2):
-                    for dy in range(2):
-                        for dx in range(2):
-                            if f[z + dz, y + dy, x + dx] < 0:
-                                n_in += 1
-                if n_in == 0 or n_in == 8:
+                if not _mixed_cube(f, z, y, x):
                     continue
-                for perm in perms:
-                    node[0, 0], node[0, 1], node[0, 2] = z, y, x
-                    for k in range(3):
-                        for a in range(3):
-                            node[k + 1, a] = node[k, a]
-                        node[k + 1, perm[k]] += 1
-                    cnt = 0
-                    for k in range(4):
-                        val[k] = f[node[k, 0], node[k, 1], node[k, 2]]
-                        if val[k] < 0:
-                            cnt += 1
-                    if cnt == 0 or cnt == 4:
-                        continue
-                    if cnt == 2:
-                        # inside nodes i1, i2 and outside o1, o2: the planar quad
-                        # (i1 o1) (i1 o2) (i2 o2) (i2 o1), as two triangles
-                        i1 = i2 = o1 = o2 = -1
-                        for k in range(4):
-                            if val[k] < 0:
-                                if i1 < 0:
-                                    i1 = k
-                                else:
-                                    i2 = k
-                            elif o1 < 0:
-                                o1 = k
-                            else:
-                                o2 = k
-                        ends = ((i1, o1), (i1, o2), (i2, o2), (i2, o1))
-                        ref = i1
-                        m = 4
-                    else:
-                        lone = -1
-                        for k in range(4):
-                            if (val[k] < 0) == (cnt == 1):
-                                lone = k
-                        o = [k for k in range(4) if k != lone]
-                        ends = ((lone, o[0]), (lone, o[1]), (lone, o[2]), (lone, o[2]))
-                        ref = lone if cnt == 1 else o[0]
-                        m = 3
+                for perm in _KUHN:
+                    m, ends, ref = _tet_crossing(f, z, y, x, perm, node, val)
                     for k in range(m):
                         p, q = ends[k]
                         t = val[p] / (val[p] - val[q])
-                        for a in range(3):
-                            pts[k, a] = node[p, a] + t * (node[q, a] - node[p, a])
-                    r = (node[ref, 0] - cz, node[ref, 1] - cy, node[ref, 2] - cx)
+                        pts[k, 0] = node[p, 0] + t * (node[q, 0] - node[p, 0]) - cz
+                        pts[k, 1] = node[p, 1] + t * (node[q, 1] - node[p, 1]) - cy
+                        pts[k, 2] = node[p, 2] + t * (node[q, 2] - node[p, 2]) - cx
                     for tri in range(m - 2):
                         i, j, k = (0, 1, 2) if tri == 0 else (0, 2, 3)
-                        ax, ay, az = pts[i, 0] - cz, pts[i, 1] - cy, pts[i, 2] - cx
-                        bx, by, bz = pts[j, 0] - cz, pts[j, 1] - cy, pts[j, 2] - cx
-                        qx, qy, qz = pts[k, 0] - cz, pts[k, 1] - cy, pts[k, 2] - cx
-                        # normal (b - a) x (c - a), against the inside node
-                        ux, uy, uz = bx - ax, by - ay, bz - az
-                        vx, vy, vz = qx - ax, qy - ay, qz - az
-                        nx_, ny_, nz_ = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
-                        side = nx_ * (ax - r[0]) + ny_ * (ay - r[1]) + nz_ * (az - r[2])
-                        det = ax * (by * qz - bz * qy) - ay * (bx * qz - bz * qx) + az * (bx * qy - by * qx)
-                        total += det if side >= 0 else -det
+                        total += _oriented_det(pts[i], pts[j], pts[k], node[ref, 0] - cz,
+                                               node[ref, 1] - cy, node[ref, 2] - cx)
     return abs(total) / 6.0
+
+
+@compiled
+def _oriented_det(a, b, c, rz, ry, rx):
+    """det(a, b, c), with the sign of the triangle oriented away from the point r."""
+    ux, uy, uz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+    vx, vy, vz = c[0] - a[0], c[1] - a[1], c[2] - a[2]
+    side = ((uy * vz - uz * vy) * (a[0] - rz) + (uz * vx - ux * vz) * (a[1] - ry)
+            + (ux * vy - uy * vx) * (a[2] - rx))
+    det = (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
+           + a[2] * (b[0] * c[1] - b[1] * c[0]))
+    return det if side >= 0 else -det
 
 
 def kuhn_volume(field: np.ndarray, min_abs: float = 0.0) -> float:
@@ -204,16 +218,11 @@ def _kuhn_surface(f):
     for z in range(nz - 1):
         for y in range(ny - 1):
             for x in range(nx - 1):
-                n_in = 0
-                for d in range(8):
-                    if f[z + (d >> 2), y + ((d >> 1) & 1), x + (d & 1)] < 0:
-                        n_in += 1
-                if 0 < n_in < 8:
+                if _mixed_cube(f, z, y, x):
                     active += 1
     points = np.zeros((7 * active + 16, 3))
     tris = np.zeros((12 * active + 16, 3), dtype=np.int64)
     layer = np.full((2, ny, nx, 7), -1, dtype=np.int64)      # edge -> vertex, layers z and z + 1
-    perms = ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))
     node = np.zeros((4, 3), dtype=np.int64)
     val = np.zeros(4)
     ids = np.zeros(4, dtype=np.int64)
@@ -223,49 +232,10 @@ def _kuhn_surface(f):
         cur = z & 1
         for y in range(ny - 1):
             for x in range(nx - 1):
-                n_in = 0
-                for d in range(8):
-                    if f[z + (d >> 2), y + ((d >> 1) & 1), x + (d & 1)] < 0:
-                        n_in += 1
-                if n_in == 0 or n_in == 8:
+                if not _mixed_cube(f, z, y, x):
                     continue
-                for perm in perms:
-                    node[0, 0], node[0, 1], node[0, 2] = z, y, x
-                    for k in range(3):
-                        for a in range(3):
-                            node[k + 1, a] = node[k, a]
-                        node[k + 1, perm[k]] += 1
-                    cnt = 0
-                    for k in range(4):
-                        val[k] = f[node[k, 0], node[k, 1], node[k, 2]]
-                        if val[k] < 0:
-                            cnt += 1
-                    if cnt == 0 or cnt == 4:
-                        continue
-                    if cnt == 2:
-                        i1 = i2 = o1 = o2 = -1
-                        for k in range(4):
-                            if val[k] < 0:
-                                if i1 < 0:
-                                    i1 = k
-                                else:
-                                    i2 = k
-                            elif o1 < 0:
-                                o1 = k
-                            else:
-                                o2 = k
-                        ends = ((i1, o1), (i1, o2), (i2, o2), (i2, o1))
-                        ref = i1
-                        m = 4
-                    else:
-                        lone = -1
-                        for k in range(4):
-                            if (val[k] < 0) == (cnt == 1):
-                                lone = k
-                        o = [k for k in range(4) if k != lone]
-                        ends = ((lone, o[0]), (lone, o[1]), (lone, o[2]), (lone, o[2]))
-                        ref = lone if cnt == 1 else o[0]
-                        m = 3
+                for perm in _KUHN:
+                    m, ends, ref = _tet_crossing(f, z, y, x, perm, node, val)
                     for k in range(m):
                         p, q = ends[k]
                         lo, hi = (p, q) if p < q else (q, p)      # the lower node comes first on the path
@@ -275,8 +245,7 @@ def _kuhn_surface(f):
                         v = layer[which, node[lo, 1], node[lo, 2], code]
                         if v < 0:
                             v = n_pts
-                            fa, fb = val[lo], val[hi]
-                            t = fa / (fa - fb)
+                            t = val[lo] / (val[lo] - val[hi])
                             for a in range(3):
                                 points[v, a] = node[lo, a] + t * (node[hi, a] - node[lo, a])
                             layer[which, node[lo, 1], node[lo, 2], code] = v
