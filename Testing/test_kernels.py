@@ -183,3 +183,40 @@ def test_the_components_are_scipys():
     assert count == ref_count and count >= 3 + n_extra
     # the same partition (numbered in the same first-vertex order)
     assert np.array_equal(label, ref)
+
+
+def _numpy_ray_votes(point, triangles, lo=None, hi=None):
+    """The NumPy ray parity of BrainMesh before the compiled kernel (volume_mesh, sessions 5-10):
+    the number of axes whose ray from *point* crosses *triangles* an odd number of times."""
+    if lo is None or hi is None:
+        lo, hi = triangles.min(axis=1).T, triangles.max(axis=1).T
+    votes = 0
+    for axis in range(3):
+        u, v = [k for k in range(3) if k != axis]
+        near = np.nonzero((lo[u] <= point[u]) & (hi[u] >= point[u]) & (lo[v] <= point[v])
+                          & (hi[v] >= point[v]) & (hi[axis] > point[axis]))[0]
+        tri = triangles[near]
+        du, dv = tri[:, :, u] - point[u], tri[:, :, v] - point[v]
+        # signed areas of the point with each edge, in the plane across the ray
+        w = np.stack([du[:, k] * dv[:, (k + 1) % 3] - dv[:, k] * du[:, (k + 1) % 3] for k in range(3)], axis=1)
+        hit = np.all(w > 0, axis=1) | np.all(w < 0, axis=1)
+        bary = w[hit][:, [1, 2, 0]] / w[hit].sum(axis=1, keepdims=True)   # weight of corner k
+        crossing = np.einsum("ij,ij->i", bary, tri[hit][:, :, axis])
+        votes += int(np.count_nonzero(crossing > point[axis]) % 2)
+    return votes
+
+
+def test_the_ray_votes_are_those_of_the_numpy_code():
+    from BrainMeshLib.kernels import ray_votes
+    points, tris = marching_tetrahedra(_fields()[1], min_abs=0.05)
+    tri = points[tris]
+    lo, hi = tri.min(axis=1).T, tri.max(axis=1).T
+    rng = np.random.default_rng(11)
+    probes = rng.uniform(points.min(axis=0) - 1, points.max(axis=0) + 1, (300, 3))
+    probes[:20] = points[:20]                                  # on the surface: grazing rays
+    probes[20:40] = np.round(probes[20:40])                    # on grid planes: rays along edges
+    got = [ray_votes(p, tri, lo, hi) for p in probes]            # one point at a time
+    want = [_numpy_ray_votes(p, tri) for p in probes]
+    assert got == want
+    assert ray_votes(probes, tri, lo, hi).tolist() == want        # all at once (binned)
+    assert 0 < sum(v >= 2 for v in got) < len(got), "the probes must fall inside and outside"

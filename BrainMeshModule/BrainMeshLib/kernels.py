@@ -321,3 +321,73 @@ def vertex_components(tris: np.ndarray, n: int):
     """(number of components, component of each vertex) of a triangle surface of *n* vertices;
     a vertex of no triangle is a component of its own."""
     return _vertex_components(np.ascontiguousarray(tris, dtype=np.int64), int(n))
+
+
+@compiled
+def _ray_votes(points, tri, lo, hi):
+    """For each of *points* (k, 3): the axes (of 3) along which a ray from it crosses the
+    triangles *tri* (m, 3, 3) an odd number of times; *lo*, *hi* (3, m): each triangle's
+    smallest and largest coordinates. Per axis the points are binned on the plane across the
+    rays, so that each triangle meets only the points in the bins its box covers."""
+    k = points.shape[0]
+    votes = np.zeros(k, dtype=np.int64)
+    if k == 0:
+        return votes
+    side = max(1, int(np.sqrt(k)))
+    for axis in range(3):
+        u = 1 if axis == 0 else 0
+        v = 1 if axis == 2 else 2
+        u0, u1 = points[:, u].min(), points[:, u].max()
+        v0, v1 = points[:, v].min(), points[:, v].max()
+        cell = max(u1 - u0, v1 - v0) / side + 1e-9
+        bin_of = np.empty(k, dtype=np.int64)
+        for p in range(k):
+            bin_of[p] = (min(int((points[p, u] - u0) / cell), side - 1) * side
+                         + min(int((points[p, v] - v0) / cell), side - 1))
+        order = np.argsort(bin_of)
+        start = np.zeros(side * side + 1, dtype=np.int64)
+        for p in range(k):
+            start[bin_of[p] + 1] += 1
+        for b in range(side * side):
+            start[b + 1] += start[b]
+        count = np.zeros(k, dtype=np.int64)
+        for f in range(tri.shape[0]):
+            if lo[u, f] > u1 or hi[u, f] < u0 or lo[v, f] > v1 or hi[v, f] < v0:
+                continue
+            bu0 = max(int((lo[u, f] - u0) / cell), 0)
+            bu1 = min(int((hi[u, f] - u0) / cell), side - 1)
+            bv0 = max(int((lo[v, f] - v0) / cell), 0)
+            bv1 = min(int((hi[v, f] - v0) / cell), side - 1)
+            for bu in range(bu0, bu1 + 1):
+                for bv in range(bv0, bv1 + 1):
+                    b = bu * side + bv
+                    for o in range(start[b], start[b + 1]):
+                        p = order[o]
+                        pu, pv, pa = points[p, u], points[p, v], points[p, axis]
+                        if not (lo[u, f] <= pu and hi[u, f] >= pu and lo[v, f] <= pv
+                                and hi[v, f] >= pv and hi[axis, f] > pa):
+                            continue
+                        du0, du1, du2 = tri[f, 0, u] - pu, tri[f, 1, u] - pu, tri[f, 2, u] - pu
+                        dv0, dv1, dv2 = tri[f, 0, v] - pv, tri[f, 1, v] - pv, tri[f, 2, v] - pv
+                        # signed areas of the point with each edge, in the plane across the ray
+                        w0 = du0 * dv1 - dv0 * du1
+                        w1 = du1 * dv2 - dv1 * du2
+                        w2 = du2 * dv0 - dv2 * du0
+                        if not ((w0 > 0 and w1 > 0 and w2 > 0) or (w0 < 0 and w1 < 0 and w2 < 0)):
+                            continue
+                        s = w0 + w1 + w2               # corner k weighs the area opposite it
+                        crossing = ((w1 / s) * tri[f, 0, axis] + (w2 / s) * tri[f, 1, axis]
+                                    + (w0 / s) * tri[f, 2, axis])
+                        if crossing > pa:
+                            count[p] += 1
+        for p in range(k):
+            votes[p] += count[p] % 2
+    return votes
+
+
+def ray_votes(points: np.ndarray, triangles: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """:func:`_ray_votes` of points (k, 3) (or one point (3,): an int) against triangles
+    (m, 3, 3) with their boxes *lo*, *hi* (3, m), any strides."""
+    pts = np.asarray(points, dtype=np.float64)
+    out = _ray_votes(np.atleast_2d(pts), *(np.asarray(a, dtype=np.float64) for a in (triangles, lo, hi)))
+    return int(out[0]) if pts.ndim == 1 else out

@@ -285,6 +285,7 @@ def surface_components(polys: Sequence[vtk.vtkPolyData]) -> Tuple[List[Tuple[np.
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
+    from .kernels import ray_votes
     pieces = []
     for poly in polys:
         pts, tris = polydata_arrays(poly)
@@ -304,15 +305,14 @@ def surface_components(polys: Sequence[vtk.vtkPolyData]) -> Tuple[List[Tuple[np.
     # rays along three fixed oblique directions: surfaces with vertices on a plane of the
     # grid (a meridian at y = 0) would put the ray exactly on their edges
     turn, _ = np.linalg.qr(np.array([[0.87, 0.31, -0.38], [0.12, 0.93, 0.35], [0.47, -0.19, 0.86]]))
-    corners = [None] * len(pieces)
     inside = np.zeros((len(pieces), len(pieces)), dtype=bool)
-    for i, (pts, _) in enumerate(pieces):
-        for j in np.nonzero(np.all(lo <= lo[i], axis=1) & np.all(hi >= hi[i], axis=1))[0]:
-            if j != i:
-                if corners[j] is None:
-                    tri = (pieces[j][0] @ turn)[pieces[j][1]]
-                    corners[j] = (tri, tri.min(axis=1).T.copy(), tri.max(axis=1).T.copy())
-                inside[i, j] = ray_parity_inside(pts[0] @ turn, *corners[j])
+    probes = np.array([pts[0] for pts, _ in pieces]) @ turn
+    for j in range(len(pieces)):       # every piece whose box is in j's box, in one pass over j
+        around = np.all(lo >= lo[j], axis=1) & np.all(hi <= hi[j], axis=1)
+        around[j] = False
+        if around.any():
+            tri = (pieces[j][0] @ turn)[pieces[j][1]]
+            inside[around, j] = ray_votes(probes[around], tri, tri.min(axis=1).T, tri.max(axis=1).T) >= 2
     depth = inside.sum(axis=1)
     parent = np.full(len(pieces), -1, dtype=np.int64)
     for i in range(len(pieces)):
@@ -330,22 +330,10 @@ def ray_parity_inside(point: np.ndarray, triangles: np.ndarray, lo: Optional[np.
     vote, so a ray that grazes an edge cannot decide alone. *lo*, *hi*: (3, m) smallest and
     largest corner coordinate of each triangle, when the caller keeps them.
     """
+    from .kernels import ray_votes
     if lo is None or hi is None:
         lo, hi = triangles.min(axis=1).T, triangles.max(axis=1).T
-    votes = 0
-    for axis in range(3):
-        u, v = [k for k in range(3) if k != axis]
-        near = np.nonzero((lo[u] <= point[u]) & (hi[u] >= point[u]) & (lo[v] <= point[v])
-                          & (hi[v] >= point[v]) & (hi[axis] > point[axis]))[0]
-        tri = triangles[near]
-        du, dv = tri[:, :, u] - point[u], tri[:, :, v] - point[v]
-        # signed areas of the point with each edge, in the plane across the ray
-        w = np.stack([du[:, k] * dv[:, (k + 1) % 3] - dv[:, k] * du[:, (k + 1) % 3] for k in range(3)], axis=1)
-        hit = np.all(w > 0, axis=1) | np.all(w < 0, axis=1)
-        bary = w[hit][:, [1, 2, 0]] / w[hit].sum(axis=1, keepdims=True)   # weight of corner k
-        crossing = np.einsum("ij,ij->i", bary, tri[hit][:, :, axis])
-        votes += int(np.count_nonzero(crossing > point[axis]) % 2)
-    return votes >= 2
+    return ray_votes(point, triangles, lo, hi) >= 2
 
 
 def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
