@@ -154,11 +154,16 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
     if mesher not in ("gmsh", "tetgen"):
         raise ValueError(f"mesher must be 'gmsh' or 'tetgen', not {mesher!r}")
     checked: List[bool] = []
+    tissue: List[np.ndarray] = []
 
     def check() -> None:         # refused before any mesh is used (never repaired)
         if not checked:
             require_clean(surfaces, gap_mm)
             checked.append(True)
+
+    def meanwhile() -> None:     # while Gmsh works: the checks, and the labels to name regions
+        check()
+        tissue.append(label_tissue(labels))
     n_tri = sum(s.GetNumberOfPolys() for s in surfaces.values())
     nodes = None
     if mesher == "gmsh" and not improve and max_volume_mm3 is None:
@@ -167,7 +172,7 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
             # the surfaces are checked while Gmsh meshes them in its child process (3.7 s
             # of the tetrahedra step on the 1 mm phantom); a failed check stops Gmsh
             nodes, elems, region = gmsh_tetrahedra([surfaces[n] for n in names],
-                                                   interior_growth=interior_growth, meanwhile=check)
+                                                   interior_growth=interior_growth, meanwhile=meanwhile)
         except (ImportError, RuntimeError) as exc:
             check()              # unclean surfaces: that is the error, not the mesher's
             notes.append(f"Gmsh failed ({str(exc).strip().splitlines()[0]}); meshed with TetGen")
@@ -186,7 +191,7 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
             nodes, elems, region, radius_edge=radius_edge, min_dihedral_deg=min_dihedral_deg)
         notes.extend(improve_notes)
     progress(0.85, f"{len(elems)} tetrahedra; naming regions")
-    tet_label = region_labels(nodes, elems, region, labels)
+    tet_label = region_labels(nodes, elems, region, labels, tissue=tissue[0] if tissue else None)
     grid = tet_grid(nodes, elems, tet_label)
     _set_notes(grid, notes)
     for note in notes:
@@ -881,15 +886,22 @@ def mesh_notes(grid: vtk.vtkUnstructuredGrid) -> List[str]:
     return [arr.GetValue(i) for i in range(arr.GetNumberOfValues())] if arr is not None else []
 
 
+def label_tissue(labels: sitk.Image) -> np.ndarray:
+    """The label array (z, y, x) with the vessels given to the tissue around them
+    (:func:`BrainMeshLib.surfaces.tissue_map`)."""
+    return tissue_map(np.asarray(sitk.GetArrayViewFromImage(labels)), np.asarray(labels.GetSpacing())[::-1])
+
+
 def region_labels(nodes: np.ndarray, elems: np.ndarray, region: np.ndarray,
-                  labels: sitk.Image) -> np.ndarray:
+                  labels: sitk.Image, tissue: Optional[np.ndarray] = None) -> np.ndarray:
     """Label of each tetrahedron: the volume-weighted majority label of its TetGen region.
 
-    The label map (vessels given to the tissue around them) is sampled at the centroids.
+    The label map (vessels given to the tissue around them: *tissue*, :func:`label_tissue`
+    of *labels*, when the caller has it) is sampled at the centroids.
     """
-    arr = sitk.GetArrayViewFromImage(labels)
-    tissue = tissue_map(np.asarray(arr), np.asarray(labels.GetSpacing())[::-1])
-    cent = nodes[elems].mean(axis=1)
+    if tissue is None:
+        tissue = label_tissue(labels)
+    cent = 0.25 * (nodes[elems[:, 0]] + nodes[elems[:, 1]] + nodes[elems[:, 2]] + nodes[elems[:, 3]])
     idx = np.array([labels.TransformPhysicalPointToContinuousIndex(tuple(map(float, c))) for c in cent]) \
         if len(cent) < 1000 else _continuous_index(labels, cent)
     ijk = np.rint(idx).astype(np.int64)
