@@ -119,27 +119,39 @@ def _kuhn_volume(f):
 
 
 @compiled
-def _oriented_det(a, b, c, rz, ry, rx):
-    """det(a, b, c), with the sign of the triangle oriented away from the point r."""
+def _faces_away(a, b, c, rz, ry, rx):
+    """Whether the triangle (a, b, c) (its normal (b - a) x (c - a)) faces away from the point r."""
     ux, uy, uz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
     vx, vy, vz = c[0] - a[0], c[1] - a[1], c[2] - a[2]
-    side = ((uy * vz - uz * vy) * (a[0] - rz) + (uz * vx - ux * vz) * (a[1] - ry)
-            + (ux * vy - uy * vx) * (a[2] - rx))
+    return ((uy * vz - uz * vy) * (a[0] - rz) + (uz * vx - ux * vz) * (a[1] - ry)
+            + (ux * vy - uy * vx) * (a[2] - rx)) >= 0
+
+
+@compiled
+def _oriented_det(a, b, c, rz, ry, rx):
+    """det(a, b, c), with the sign of the triangle oriented away from the point r."""
     det = (a[0] * (b[1] * c[2] - b[2] * c[1]) - a[1] * (b[0] * c[2] - b[2] * c[0])
            + a[2] * (b[0] * c[1] - b[1] * c[0]))
-    return det if side >= 0 else -det
+    return det if _faces_away(a, b, c, rz, ry, rx) else -det
+
+
+def _nudged(field: np.ndarray, min_abs: float):
+    """*field* as float32 with the node values nearer zero than *min_abs* (at least 1e-6) set to
+    -min_abs or +min_abs (same side), or None for a grid too thin to hold a cube."""
+    f = np.ascontiguousarray(field, dtype=np.float32).copy()
+    if min(f.shape) < 2:
+        return None
+    eps = np.float32(max(float(min_abs), 1e-6))
+    near = np.abs(f) < eps
+    f[near] = np.where(f[near] < 0, -eps, eps)
+    return f
 
 
 def kuhn_volume(field: np.ndarray, min_abs: float = 0.0) -> float:
     """Volume (in grid cells) that :func:`BrainMeshLib.surfaces.marching_tetrahedra` of *field*
     (with the same *min_abs*) encloses: the calibration of a level needs the volume only."""
-    f = np.ascontiguousarray(field, dtype=np.float32).copy()
-    if min(f.shape) < 2:
-        return 0.0
-    eps = np.float32(max(float(min_abs), 1e-6))
-    near = np.abs(f) < eps
-    f[near] = np.where(f[near] < 0, -eps, eps)
-    return float(_kuhn_volume(f))
+    f = _nudged(field, min_abs)
+    return 0.0 if f is None else float(_kuhn_volume(f))
 
 
 @compiled
@@ -254,18 +266,12 @@ def _kuhn_surface(f):
                     for tri in range(m - 2):
                         i, j, k = (0, 1, 2) if tri == 0 else (0, 2, 3)
                         a, b, c = ids[i], ids[j], ids[k]
-                        ux, uy, uz = (points[b, 0] - points[a, 0], points[b, 1] - points[a, 1],
-                                      points[b, 2] - points[a, 2])
-                        vx, vy, vz = (points[c, 0] - points[a, 0], points[c, 1] - points[a, 1],
-                                      points[c, 2] - points[a, 2])
-                        side = ((uy * vz - uz * vy) * (points[a, 0] - node[ref, 0])
-                                + (uz * vx - ux * vz) * (points[a, 1] - node[ref, 1])
-                                + (ux * vy - uy * vx) * (points[a, 2] - node[ref, 2]))
                         tris[n_tris, 0] = a
-                        if side < 0:
-                            tris[n_tris, 1], tris[n_tris, 2] = c, b
-                        else:
+                        if _faces_away(points[a], points[b], points[c],
+                                       node[ref, 0], node[ref, 1], node[ref, 2]):
                             tris[n_tris, 1], tris[n_tris, 2] = b, c
+                        else:
+                            tris[n_tris, 1], tris[n_tris, 2] = c, b
                         n_tris += 1
         # the layer z + 1 becomes the current one: forget the edges of layer z
         layer[cur, :, :, :] = -1
@@ -275,13 +281,8 @@ def _kuhn_surface(f):
 def kuhn_surface(field: np.ndarray, min_abs: float = 0.0):
     """:func:`_kuhn_surface` of *field* with the node values nearer zero than *min_abs* set to
     -min_abs or +min_abs (same side; at least 1e-6): (points, triangles)."""
-    f = np.ascontiguousarray(field, dtype=np.float32).copy()
-    if min(f.shape) < 2:
-        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
-    eps = np.float32(max(float(min_abs), 1e-6))
-    near = np.abs(f) < eps
-    f[near] = np.where(f[near] < 0, -eps, eps)
-    return _kuhn_surface(f)
+    f = _nudged(field, min_abs)
+    return (np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)) if f is None else _kuhn_surface(f)
 
 
 @compiled

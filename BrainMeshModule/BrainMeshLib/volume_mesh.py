@@ -285,7 +285,7 @@ def surface_components(polys: Sequence[vtk.vtkPolyData]) -> Tuple[List[Tuple[np.
     -------
     (pieces, parent): pieces is a list of (points (n, 3) mm, triangles (m, 3)); parent[i] is
     the index of the innermost piece that encloses piece i (-1 for the outermost). Enclosure
-    is decided by the parity of the crossings of rays from one vertex (:func:`ray_parity_inside`,
+    is decided by the parity of the crossings of rays from one vertex (:func:`BrainMeshLib.kernels.ray_votes`,
     three axes, majority), tried only where the bounding boxes nest.
     """
     from scipy.sparse import coo_matrix
@@ -325,20 +325,6 @@ def surface_components(polys: Sequence[vtk.vtkPolyData]) -> Tuple[List[Tuple[np.
         if len(around):
             parent[i] = around[np.argmax(depth[around])]
     return pieces, parent
-
-
-def ray_parity_inside(point: np.ndarray, triangles: np.ndarray, lo: Optional[np.ndarray] = None,
-                      hi: Optional[np.ndarray] = None) -> bool:
-    """Whether *point* is inside the closed surface of *triangles* ((m, 3, 3) corners, mm).
-
-    A ray along each axis counts the triangles it crosses (odd: inside); the three answers
-    vote, so a ray that grazes an edge cannot decide alone. *lo*, *hi*: (3, m) smallest and
-    largest corner coordinate of each triangle, when the caller keeps them.
-    """
-    from .kernels import ray_votes
-    if lo is None or hi is None:
-        lo, hi = triangles.min(axis=1).T, triangles.max(axis=1).T
-    return ray_votes(point, triangles, lo, hi) >= 2
 
 
 def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
