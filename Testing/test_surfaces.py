@@ -596,20 +596,49 @@ def _share_thinner_than(poly, thickness_mm: float) -> float:
     return 1.0 - nps.vtk_to_numpy(sel.GetOutput().GetPointData().GetArray("SelectedPoints")).mean()
 
 
+def _share_of_blade_voxels_inside(image: sitk.Image, poly) -> float:
+    """Share of the blade voxels of :func:`_blades_label_map` (white matter outside the core)
+    whose centres lie inside *poly*."""
+    import vtk
+    from vtk.util import numpy_support as nps
+    arr = sitk.GetArrayFromImage(image)
+    n = arr.shape[0]
+    z, y, x = np.mgrid[:n, :n, :n].astype(float)
+    c = (n - 1) / 2
+    r = np.sqrt((x - c) ** 2 + (y - c) ** 2 + (z - c) ** 2)
+    idx = np.argwhere((arr == L.WHITE_MATTER) & (r > 14))[:, ::-1].astype(float)
+    pts = np.array([image.TransformContinuousIndexToPhysicalPoint(tuple(v)) for v in idx])
+    vp = vtk.vtkPoints()
+    vp.SetData(nps.numpy_to_vtk(pts, deep=True))
+    cloud = vtk.vtkPolyData()
+    cloud.SetPoints(vp)
+    sel = vtk.vtkSelectEnclosedPoints()
+    sel.SetInputData(cloud)
+    sel.SetSurfaceData(poly)
+    sel.SetTolerance(1e-6)
+    sel.Update()
+    return float(nps.vtk_to_numpy(sel.GetOutput().GetPointData().GetArray("SelectedPoints")).mean())
+
+
 def test_one_voxel_white_matter_blades_keep_a_thickness_the_contouring_grid_resolves():
-    """1 mm labels are contoured on a 1.5 mm grid: a one-voxel blade falls between its nodes
-    and comes out as slivers under half a millimetre, whose needle triangles make tetrahedra
-    over the quality bounds. The white-matter field is thickened where it is thin
+    """1 mm labels are contoured on a 1.75 mm grid: a one-voxel blade falls between its nodes
+    and comes out in pieces or as slivers under half a millimetre, whose needle triangles make
+    tetrahedra over the quality bounds. The white-matter field is thickened where it is thin
     (thicken_thin_parts), so the blades keep 2 mm and the volume stays the label volume."""
+    from BrainMeshLib.surfaces import contour_spacing_for
     image = _blades_label_map()
     arr = sitk.GetArrayFromImage(image)
+    assert contour_spacing_for(np.ones(3), 2.0) > 1.0, "1 mm labels are no longer contoured coarser"
     thick = extract_surfaces(image, gap_mm=GAP_MM)
     bare = extract_surfaces(image, gap_mm=GAP_MM, min_thickness_mm=0.0)
     report = check_surfaces(thick, gap_mm=GAP_MM)
     assert report["ok"], "; ".join(report["problems"])
-    # measured: 7.9 % of the faces unthickened, 4.4 % thickened (8.2 / 4.7 % before the
-    # compiled marching tetrahedra numbered the vertices in another order)
-    assert _share_thinner_than(bare["white_matter"], 1.0) > 0.07, "the fixture has no thin blades"
+    # measured (1.75 mm grid): 47 % of the blade voxels inside the bare surface, 67 % inside
+    # the thickened one (1.5 mm grid: 52 / 74 %); 4.0 % of the thickened faces on parts under 1 mm
+    kept_bare = _share_of_blade_voxels_inside(image, bare["white_matter"])
+    assert kept_bare < 0.55, f"the fixture's blades survive the grid unthickened ({100 * kept_bare:.0f} % inside)"
+    kept = _share_of_blade_voxels_inside(image, thick["white_matter"])
+    assert kept > 0.62, f"only {100 * kept:.0f} % of the blade voxels are inside the thickened white matter"
     share = _share_thinner_than(thick["white_matter"], 1.0)
     assert share < 0.05, f"{100 * share:.1f} % of the white-matter faces lie on parts under 1 mm thick"
     truth = float((arr == L.WHITE_MATTER).sum())

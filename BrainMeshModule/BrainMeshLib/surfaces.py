@@ -100,10 +100,20 @@ THICKENED = ("white_matter",)
 #: mends fail (stroke head, bad tetrahedra: 1371 unthickened, 2213 thickened with no clearance,
 #: 1636 with 1 mm, 1020 with 2 mm; with the cube patches of the polish, 775 unthickened)
 THICKENING_CLEARANCE_MM = 2.0
-#: the thinnest part of a :data:`THICKENED` compartment, in contouring-grid steps: a part
-#: thinner than about 1.3 steps can fall between the grid's nodes (at 1.5 mm, 1.5 mm left 261
-#: triangles under 14.5 degrees on the 1 mm phantom's white matter, 2 mm 43, none 368)
-MIN_THICKNESS_STEPS = 4.0 / 3.0
+#: the thinnest part of a :data:`THICKENED` compartment, in target edges: a part thinner than
+#: about 1.3 contouring steps can fall between the grid's nodes (1 mm phantom on a 1.5 mm grid:
+#: 1.5 mm thickness left 261 triangles under 14.5 degrees on the white matter, 2 mm 43, none
+#: 368). One target edge is 4/3 of the 1.5 mm grid's step and 8/7 of the 1.75 mm grid that 1 mm
+#: labels now get (:func:`contour_spacing_for`): at 1.75 mm, thickening to 2 mm kept the white
+#: matter 0.41 mm from the truth and 99.96 % of the tetrahedra within both bounds, thickening
+#: to 4/3 steps (2.33 mm) put it 0.46 mm away
+MIN_THICKNESS_EDGES = 1.0
+#: contouring step (in target edges) of labels finer than 0.75 target edge. 1 mm phantom, target
+#: 2 mm, labels to tetrahedra (two runs each, this machine): 1.5 mm grid 42-45 s, white matter
+#: 0.38 mm and grey matter 0.32 mm from the truth, 99.92 % of 1.73 M tetrahedra within both
+#: bounds, CSF volume -1.9 %; 1.75 mm grid 38.5-39.3 s, 0.41 and 0.35 mm, 99.96 % of 1.68 M,
+#: CSF +0.3 %; 2 mm grid 42-46 s (more mends), 0.44 and 0.37 mm, 99.92 %
+FINE_LABELS_CONTOUR_EDGES = 0.875
 
 #: times the remeshing mends a surface where its problems are (:func:`_mend_locally`) before
 #: it remeshes the whole surface again, finer there
@@ -669,15 +679,19 @@ def marching_tetrahedra(field: np.ndarray, min_abs: float = 0.0) -> Tuple[np.nda
 def contour_spacing_for(spacing_zyx, target_edge_mm: float) -> float:
     """Spacing (mm) of the contouring grid for a label grid and a target triangle edge.
 
-    The label grid's own spacing, kept between 0.75 and 1 target edge: a contouring grid
-    coarser than the labels rounds off what is thinner than its step (a gyral white-matter
-    blade, a one-voxel sulcus: on the 1.5 mm phantom a 2 mm grid put the white-matter
-    surface 0.54 mm from the voxel truth on average, the 1.5 mm label grid 0.25 mm), and a
-    coarse label grid (4 mm) is contoured finer than its voxels so that the surfaces of a
-    cortex thinner than a voxel keep their volumes through smoothing; below 0.75 edge the
-    triangles only multiply for the remeshing to merge.
+    The label grid's own spacing when it lies between 0.75 and 1 target edge; finer labels
+    are contoured at :data:`FINE_LABELS_CONTOUR_EDGES` target edge, coarser ones at one target
+    edge. A contouring grid coarser than the labels rounds off what is thinner than its step
+    (a gyral white-matter blade, a one-voxel sulcus: on the 1.5 mm phantom a 2 mm grid put the
+    white-matter surface 0.54 mm from the voxel truth on average, the 1.5 mm label grid 0.25 mm),
+    and a coarse label grid (4 mm) is contoured finer than its voxels so that the surfaces of a
+    cortex thinner than a voxel keep their volumes through smoothing. Finer grids only multiply
+    the triangles for the remeshing to merge, and every step before it works on them.
     """
-    return float(np.clip(float(np.max(spacing_zyx)), 0.75 * target_edge_mm, target_edge_mm))
+    largest = float(np.max(spacing_zyx))
+    if largest < 0.75 * target_edge_mm:
+        return FINE_LABELS_CONTOUR_EDGES * target_edge_mm
+    return float(min(largest, target_edge_mm))
 
 
 def _coarse_steps(spacing_zyx, contour_spacing_mm: float) -> np.ndarray:
@@ -1352,10 +1366,11 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     smoothing_margin_mm : field gap beyond *gap_mm* kept for the smoothing to move vertices in
         (mm): the larger, the fewer vertices go back to their raw position.
     contour_spacing_mm : spacing of the one contouring grid of all fields (mm); default
-        :func:`contour_spacing_for` (the label spacing within 0.75-1 target edge).
+        :func:`contour_spacing_for` (the label spacing within 0.75-1 target edge, 0.875
+        target edge for finer labels).
     min_thickness_mm : the parts of the :data:`THICKENED` compartments thinner than this (mm)
-        are thickened to it (:func:`thicken_thin_parts`); default :data:`MIN_THICKNESS_STEPS`
-        contouring steps when the contouring grid is coarser than the labels, else 0 (none:
+        are thickened to it (:func:`thicken_thin_parts`); default :data:`MIN_THICKNESS_EDGES`
+        target edges when the contouring grid is coarser than the labels, else 0 (none:
         on the 1.5 mm demo labels, contoured on their own grid, thickening left 1367
         tetrahedra over the bounds instead of 1116).
     include_vessels : also return stand-alone "arteries" / "veins" surfaces when labelled.
@@ -1382,7 +1397,7 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
         contour_spacing_mm = contour_spacing_for(spacing_zyx, target_edge_mm)
     steps = _coarse_steps(spacing_zyx, contour_spacing_mm)
     if min_thickness_mm is None:       # only a grid coarser than the labels loses thin parts
-        min_thickness_mm = MIN_THICKNESS_STEPS * contour_spacing_mm if steps.max() > 1 else 0.0
+        min_thickness_mm = MIN_THICKNESS_EDGES * target_edge_mm if steps.max() > 1 else 0.0
     pad = _PAD + int(math.ceil(3 * smoothing_mm / spacing_zyx.min())) + int(math.ceil(steps.max()))
     present = [int(v) for v in np.unique(arr) if v]
     tissue = tissue_map(arr, spacing_zyx)
