@@ -698,6 +698,12 @@ def test_the_searches_restricted_to_a_region_find_what_the_whole_search_finds_th
     whole = {tuple(sorted(ij)) for ij in zip(i, j) if region[ij[0]] and region[ij[1]]}
     ri, rj = self_intersecting_pairs(inner, region=region)
     assert {tuple(sorted(ij)) for ij in zip(ri, rj)} == whole and whole
+    # a region of scattered faces (searched on a mesh of its own faces and their ring): faces
+    # that share only a vertex there are still neighbours, which do not count
+    scattered = np.random.default_rng(5).random(len(t)) < 0.3
+    ri, rj = self_intersecting_pairs(inner, region=scattered)
+    assert {tuple(sorted(ij)) for ij in zip(ri, rj)} == {
+        tuple(sorted(ij)) for ij in zip(i, j) if scattered[ij[0]] and scattered[ij[1]]}
     a, b = intersecting_pairs(inner, outer)
     assert len(a) > 0, "the test needs crossings"
     po, to = polydata_arrays(outer)
@@ -705,6 +711,8 @@ def test_the_searches_restricted_to_a_region_find_what_the_whole_search_finds_th
     whole = {(x, y) for x, y in zip(a, b) if region[x] and region_o[y]}
     ra, rb = intersecting_pairs(inner, outer, region, region_o)
     assert set(zip(ra, rb)) == whole and whole
+    ra, rb = intersecting_pairs(inner, outer, scattered, None)
+    assert set(zip(ra, rb)) == {(x, y) for x, y in zip(a, b) if scattered[x]}
     near = set(near_vertices(inner, outer, 0.2))
     probed = set(near_vertices(inner, outer, 0.2, probe=region_v))
     assert near & set(np.flatnonzero(region_v)) <= probed <= near

@@ -27,6 +27,8 @@ from .surfaces import (MULTI_COMPONENT, SURFACE_TREE, cached, cached_meshlib_mes
 VESSEL_SURFACES = ("arteries", "veins")
 _SELF_CACHE: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
 _PAIR_CACHE: dict = {}
+# a face mask under this share of a surface is searched on a mesh of its own faces
+SUB_MESH_SHARE = 0.5
 
 
 def edge_counts(poly: vtk.vtkPolyData) -> Tuple[int, int]:
@@ -79,7 +81,53 @@ def self_intersecting_pairs(poly: vtk.vtkPolyData, region: Optional[np.ndarray] 
         region = None
     # the same geometry is checked once
     key = _key(pts, tris) + (() if region is None else fingerprint(region))
+    if region is not None and region.mean() < SUB_MESH_SHARE:
+        return cached(_SELF_CACHE, key, lambda: _self_colliding_in(pts, tris, region), 64)
     return cached(_SELF_CACHE, key, lambda: _self_colliding(cached_meshlib_mesh(pts, tris), region), 64)
+
+
+def _sub_mesh(pts: np.ndarray, tris: np.ndarray, faces: np.ndarray):
+    """The MeshLib mesh of the faces *faces* (indices) of a surface, its vertices renumbered;
+    None when MeshLib did not keep one face per input face in order."""
+    import meshlib.mrmeshnumpy as mn
+    sub = tris[faces]
+    used, renumbered = np.unique(sub, return_inverse=True)
+    mesh = mn.meshFromFacesVerts(np.ascontiguousarray(renumbered.reshape(-1, 3), dtype=np.int32),
+                                 np.ascontiguousarray(pts[used], dtype=np.float32))
+    if mesh.topology.faceSize() != len(faces) or mesh.topology.numValidFaces() != len(faces):
+        return None
+    return mesh
+
+
+def _self_colliding_in(pts: np.ndarray, tris: np.ndarray, region: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """:func:`_self_colliding` of a face mask on a mesh of those faces and the ring of faces
+    around them: the search and its tree span the region, not the whole surface (a settling
+    round asks a few thousand faces of a million: 14 ms against 0.5 s), and every vertex of
+    the region keeps its whole fan of faces, so neighbours (which do not count) are the same."""
+    at_region = np.zeros(len(pts), dtype=bool)
+    at_region[tris[region]] = True
+    ring = np.flatnonzero(at_region[tris].any(axis=1))
+    mesh = _sub_mesh(pts, tris, ring)
+    if mesh is None:
+        return _self_colliding(cached_meshlib_mesh(pts, tris), region)
+    i, j = _self_colliding(mesh, region[ring])
+    return ring[i], ring[j]
+
+
+def _colliding_in(pa, ta, region_a, pb, tb, region_b) -> Tuple[np.ndarray, np.ndarray]:
+    """:func:`_colliding` of two face masks (None: the whole surface) on meshes of their faces."""
+    meshes, faces = [], []
+    for p, t, region in ((pa, ta, region_a), (pb, tb, region_b)):
+        if region is None or region.mean() >= SUB_MESH_SHARE:
+            meshes.append((cached_meshlib_mesh(p, t), region))
+            faces.append(None)
+            continue
+        idx = np.flatnonzero(region)
+        mesh = _sub_mesh(p, t, idx)
+        meshes.append((cached_meshlib_mesh(p, t), region) if mesh is None else (mesh, None))
+        faces.append(None if mesh is None else idx)
+    i, j = _colliding(meshes[0][0], meshes[0][1], meshes[1][0], meshes[1][1])
+    return (i if faces[0] is None else faces[0][i]), (j if faces[1] is None else faces[1][j])
 
 
 def _part(mesh, region: Optional[np.ndarray]):
@@ -138,8 +186,7 @@ def intersecting_pairs(a: vtk.vtkPolyData, b: vtk.vtkPolyData, region_a: Optiona
         regions.append(None if region is None or region.all() else region)
     import meshlib.mrmeshpy as mr
     key = ("cross", _key(pa, ta), _key(pb, tb)) + tuple(() if r is None else fingerprint(r) for r in regions)
-    return cached(_PAIR_CACHE, key, lambda: _colliding(cached_meshlib_mesh(pa, ta), regions[0],
-                                                       cached_meshlib_mesh(pb, tb), regions[1]), 256)
+    return cached(_PAIR_CACHE, key, lambda: _colliding_in(pa, ta, regions[0], pb, tb, regions[1]), 256)
 
 
 def surface_intersections(a: vtk.vtkPolyData, b: vtk.vtkPolyData) -> int:
