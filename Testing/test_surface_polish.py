@@ -349,3 +349,64 @@ def test_the_plain_python_fallback_polishes_exactly_as_the_compiled_kernels(monk
     for name, a, b in zip(("points", "faces", "alive", "face patches", "vertex patches"),
                           compiled[:5], plain[:5]):
         assert np.array_equal(a, b), f"the {name} differ between plain Python and compiled"
+
+
+_AFTER_SETUP = """
+import json, sys
+sys.path.insert(0, {module!r})
+import numpy as np, SimpleITK as sitk
+from BrainMeshLib import kernels, surface_polish
+from BrainMeshLib.surfaces import compile_kernels, extract_surfaces
+if sys.argv[1] == "setup":
+    compile_kernels()
+else:       # another label map than the set-up's: a head of three shells at 1.2 mm
+    z, y, x = np.mgrid[:40, :44, :40] - np.array([19.5, 21.5, 19.5])[:, None, None, None]
+    r = np.sqrt(x ** 2 + y ** 2 + 1.3 * z ** 2)
+    lab = np.zeros(r.shape, dtype=np.uint8)
+    for radius, value in ((19, 1), (17, 2), (15, 3), (13, 4), (9, 5)):
+        lab[r < radius] = value
+    lab[(r < 6) & (np.abs(y) > 1.2)] = 6
+    image = sitk.GetImageFromArray(lab)
+    image.SetSpacing((1.2, 1.2, 1.2))
+    extract_surfaces(image)
+kernels_of = [o for m in (kernels, surface_polish) for o in vars(m).values()
+              if hasattr(o, "signatures") and hasattr(o, "stats")]
+print(json.dumps({{"kernels": len(kernels_of),
+                  "run": sum(bool(k.signatures) for k in kernels_of),
+                  "compiled": sum(sum(k.stats.cache_misses.values()) for k in kernels_of),
+                  "loaded": sum(sum(k.stats.cache_hits.values()) for k in kernels_of)}}))
+"""
+
+
+def test_the_set_up_compiles_every_kernel_a_later_run_uses():
+    """scripts/venv.sh calls surfaces.compile_kernels once, so that a user's first surfaces do
+    not spend 15 s compiling: a later process on another label map must load the kernels it
+    runs from numba's cache and compile none (numba writes every compile to its cache: the
+    cache, children's included, must be left as the set-up wrote it)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+    code = _AFTER_SETUP.format(module=str(Path(__file__).resolve().parents[1] / "BrainMeshModule"))
+
+    def cache_files(root):
+        return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns)
+                for p in Path(root).rglob("*") if p.is_file()}
+
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        res, files = {}, {}
+        for step in ("setup", "later"):
+            out = subprocess.run([sys.executable, "-c", code, step], env=env, capture_output=True,
+                                 text=True, timeout=600)
+            assert out.returncode == 0, out.stderr[-2000:]
+            res[step] = json.loads(out.stdout.strip().splitlines()[-1])
+            files[step] = cache_files(cache)
+    assert res["setup"]["compiled"] >= res["setup"]["run"] > 0.8 * res["setup"]["kernels"], res
+    assert sum(name.endswith(".nbc") for name in files["setup"]) >= res["setup"]["run"], files["setup"]
+    assert res["later"]["run"] > 0 and res["later"]["loaded"] >= res["later"]["run"], res
+    assert res["later"]["compiled"] == 0 and files["later"] == files["setup"], \
+        f"the later run compiled kernels the set-up did not: {res}, " \
+        f"new in the cache: {sorted(set(files['later'].items()) - set(files['setup'].items()))}"

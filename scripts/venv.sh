@@ -41,5 +41,8 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
     echo "[setup] installing BrainMesh and its dependencies into $VENV" >&2
     "$VENV/bin/python" -m pip install -q --upgrade pip >&2
     "$VENV/bin/python" -m pip install -q -e "$ROOT[test]" >&2
+    # numba's machine code of the surface kernels, once per machine (else the first run does it)
+    echo "[setup] compiling the surface kernels (numba, about 15 s, once)" >&2
+    "$VENV/bin/python" -c "from BrainMeshLib.surfaces import compile_kernels; compile_kernels()" >&2
     echo "$WANT" > "$STAMP"
 fi

@@ -1546,6 +1546,28 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
     return out
 
 
+def compile_kernels(progress: Optional[Progress] = None) -> float:
+    """Compile the stage's numba kernels into numba's disk cache now (the set-up does it once
+    per machine): the first surfaces of a fresh install would otherwise spend about 15 s
+    compiling (1 mm phantom, labels to surfaces: 39 s instead of 25 s). Runs the stage on a
+    small label map of nested ellipsoids (1.5 mm voxels, 48 per side), which calls every kernel
+    with the argument types of a real run. Returns the seconds it took."""
+    import time
+    t0 = time.perf_counter()
+    n = 48
+    z, y, x = np.mgrid[:n, :n, :n] - (n - 1) / 2.0
+    r = np.sqrt(x ** 2 + 1.2 * y ** 2 + z ** 2)
+    lab = np.zeros((n, n, n), dtype=np.uint8)
+    for radius, value in ((22, L.SCALP), (20, L.SKULL), (18, L.CSF), (16, L.GREY_MATTER),
+                          (12, L.WHITE_MATTER)):
+        lab[r < radius] = value
+    lab[(r < 8) & (np.abs(x) > 1.5)] = L.LATERAL_VENTRICLES
+    image = sitk.GetImageFromArray(lab)
+    image.SetSpacing((1.5, 1.5, 1.5))
+    extract_surfaces(image, progress=progress)
+    return time.perf_counter() - t0
+
+
 def calibrate_volume(field_at, volume_mm3: float, cbox, steps, spacing_zyx, pad, image,
                      tolerance: float = 0.004, iterations: int = 4) -> np.ndarray:
     """The field ``field_at(shift)`` whose surface encloses the label's voxel volume.
