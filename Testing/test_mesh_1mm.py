@@ -66,22 +66,15 @@ def test_each_1mm_surface_encloses_its_truth_volume_within_3_percent(run_1mm):
 def test_the_1mm_surfaces_lie_within_half_a_millimetre_of_the_truth_surface(run_1mm):
     """Measured on the 1.75 mm contouring grid: scalp, skull, CSF 0.12, grey matter 0.35, white
     matter 0.41 (0.46 with the blades thickened to 4/3 of the grid step, 0.38 on a 1.5 mm grid),
-    third ventricle 0.38, fourth 0.16 mm."""
+    lateral ventricles 0.31 (0.52 when they kept the whole field gap inside the white-matter
+    surface where it runs along their wall), third ventricle 0.30, fourth 0.16 mm."""
     far = {}
-    for name in ("scalp", "skull", "csf", "grey_matter", "white_matter", "third_ventricle", "fourth_ventricle"):
+    for name in ("scalp", "skull", "csf", "grey_matter", "white_matter", "lateral_ventricles",
+                 "third_ventricle", "fourth_ventricle"):
         d = _mean_distance_mm(run_1mm["surfaces"][name], _truth(run_1mm, name)[1])
         if d > 0.5:
             far[name] = round(d, 3)
     assert not far, f"mean distance to the truth surface above 0.5 mm: {far}"
-
-
-@pytest.mark.xfail(strict=True, reason="known: the lateral ventricles of the 1 mm phantom lie 0.52 mm "
-                   "from their truth surface on average (bound 0.5): where they touch grey matter the "
-                   "white-matter surface runs along their wall and the nesting keeps them a field gap "
-                   "inside it; the calibration gives the volume back elsewhere")
-def test_the_1mm_lateral_ventricles_lie_within_half_a_millimetre_of_the_truth_surface(run_1mm):
-    d = _mean_distance_mm(run_1mm["surfaces"]["lateral_ventricles"], _truth(run_1mm, "lateral_ventricles")[1])
-    assert d <= 0.5, f"lateral ventricles {d:.3f} mm from their truth surface"
 
 
 def test_the_1mm_tetrahedra_meet_the_quality_bounds_and_keep_the_label_volumes(run_1mm):

@@ -95,6 +95,12 @@ MULTI_COMPONENT = ("lateral_ventricles", "arteries", "veins")
 #: slivers (thickening the slit ventricles too moved their surfaces 0.36 -> 0.54 mm from the
 #: truth on the 1 mm phantom, and their triangles were fine without)
 THICKENED = ("white_matter",)
+#: children that share the field gap with their parent where their wall runs along the parent's
+#: (the ventricles against the deep grey matter: the white-matter surface runs along their
+#: wall there, and the nesting kept them the whole gap inside it, their calibration giving the
+#: volume back elsewhere; 1 mm phantom, mean distance to the truth: lateral ventricles 0.52 ->
+#: 0.31 mm, third 0.38 -> 0.30; sharing at every level moved no other surface nearer)
+SHARE_GAP_WITH_PARENT = ("lateral_ventricles", "third_ventricle", "fourth_ventricle")
 #: how far (mm, in the parent's raw field) a thickened part stays inside its parent's surface:
 #: a thickened blade near the pial surface makes the grey-matter triangles there finer and its
 #: mends fail (stroke head, bad tetrahedra: 1371 unthickened, 2213 thickened with no clearance,
@@ -1471,8 +1477,16 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
             siblings = [s for s in names if s != name and s in raw_fields and parent is not None
                         and tree[s]["parent"] == parent]
 
-            def nested(shift, raw=raw, cbox=cbox, parent=parent, siblings=siblings):
+            # where a child's wall runs along this surface (a ventricle against the deep grey
+            # matter), this surface stands off half the field gap outside it and the child the
+            # other half inside: the two share the error the nesting makes there
+            walls = [_crop(*raw_fields[c], cbox, fill=np.inf) - 0.5 * field_gap for c in names
+                     if c in raw_fields and tree[c]["parent"] == name and c in SHARE_GAP_WITH_PARENT]
+
+            def nested(shift, raw=raw, cbox=cbox, parent=parent, siblings=siblings, walls=walls):
                 phi = raw - shift
+                for wall in walls:
+                    phi = np.minimum(phi, wall)
                 if parent in fields:
                     pphi, pbox = fields[parent]
                     phi = np.maximum(phi, _crop(pphi, pbox, cbox, fill=np.inf) + field_gap)
