@@ -372,6 +372,7 @@ else:       # another label map than the set-up's: a head of three shells at 1.2
 kernels_of = [o for m in (kernels, surface_polish) for o in vars(m).values()
               if hasattr(o, "signatures") and hasattr(o, "stats")]
 print(json.dumps({{"kernels": len(kernels_of),
+                  "names": [k.py_func.__module__.split(".")[-1] + "." + k.__name__ for k in kernels_of],
                   "run": sum(bool(k.signatures) for k in kernels_of),
                   "compiled": sum(sum(k.stats.cache_misses.values()) for k in kernels_of),
                   "loaded": sum(sum(k.stats.cache_hits.values()) for k in kernels_of)}}))
@@ -404,8 +405,11 @@ def test_the_set_up_compiles_every_kernel_a_later_run_uses():
             assert out.returncode == 0, out.stderr[-2000:]
             res[step] = json.loads(out.stdout.strip().splitlines()[-1])
             files[step] = cache_files(cache)
-    assert res["setup"]["compiled"] >= res["setup"]["run"] > 0.8 * res["setup"]["kernels"], res
-    assert sum(name.endswith(".nbc") for name in files["setup"]) >= res["setup"]["run"], files["setup"]
+    assert res["setup"]["compiled"] >= res["setup"]["run"] > 0, res
+    # every kernel has machine code in the cache (the remeshing's run in child processes)
+    cached_kernels = {Path(name).name.split("-")[0] for name in files["setup"] if name.endswith(".nbc")}
+    missing = sorted(set(res["setup"]["names"]) - cached_kernels)
+    assert not missing, f"the set-up left these kernels to compile on first use: {missing}"
     assert res["later"]["run"] > 0 and res["later"]["loaded"] >= res["later"]["run"], res
     assert res["later"]["compiled"] == 0 and files["later"] == files["setup"], \
         f"the later run compiled kernels the set-up did not: {res}, " \

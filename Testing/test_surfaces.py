@@ -682,12 +682,25 @@ def _bumpy_nested_spheres(seed: int = 3):
     return raw, moved
 
 
-def test_the_searches_restricted_to_a_region_find_what_the_whole_search_finds_there():
+@pytest.mark.parametrize("sub_mesh", [True, False], ids=["region-mesh", "whole-mesh-fallback"])
+def test_the_searches_restricted_to_a_region_find_what_the_whole_search_finds_there(sub_mesh, monkeypatch):
     """The settling asks again only around the vertices it moved: a search in a face region
     must find exactly the crossings of the whole search with both faces in it, and a probe of a
-    few vertices every near one among them."""
+    few vertices every near one among them; on a mesh of the region's faces, and on the whole
+    surface's mesh when MeshLib did not keep the region's faces as given."""
+    from BrainMeshLib import surface_checks
     from BrainMeshLib.surface_checks import intersecting_pairs, self_intersecting_pairs
     from BrainMeshLib.surfaces import near_vertices, polydata_arrays
+    made = []            # whether each region mesh asked for was made (None: fall back)
+    sub_mesh_of = surface_checks._sub_mesh
+
+    def region_mesh(*args):
+        mesh = sub_mesh_of(*args) if sub_mesh else None
+        made.append(mesh is not None)
+        return mesh
+    monkeypatch.setattr(surface_checks, "_sub_mesh", region_mesh)
+    surface_checks._SELF_CACHE.clear()
+    surface_checks._PAIR_CACHE.clear()
     _, bumpy = _bumpy_nested_spheres()
     inner, outer = bumpy["inner"], bumpy["outer"]
     p, t = polydata_arrays(inner)
@@ -698,9 +711,9 @@ def test_the_searches_restricted_to_a_region_find_what_the_whole_search_finds_th
     whole = {tuple(sorted(ij)) for ij in zip(i, j) if region[ij[0]] and region[ij[1]]}
     ri, rj = self_intersecting_pairs(inner, region=region)
     assert {tuple(sorted(ij)) for ij in zip(ri, rj)} == whole and whole
-    # a region of scattered faces (searched on a mesh of its own faces and their ring): faces
-    # that share only a vertex there are still neighbours, which do not count
-    scattered = np.random.default_rng(5).random(len(t)) < 0.3
+    # a region of scattered faces in a cap (searched on a mesh of its own faces and their
+    # ring): faces that share only a vertex there are still neighbours, which do not count
+    scattered = (p[:, 2] > 10.0)[t].all(axis=1) & (np.random.default_rng(5).random(len(t)) < 0.5)
     ri, rj = self_intersecting_pairs(inner, region=scattered)
     assert {tuple(sorted(ij)) for ij in zip(ri, rj)} == {
         tuple(sorted(ij)) for ij in zip(i, j) if scattered[ij[0]] and scattered[ij[1]]}
@@ -713,6 +726,7 @@ def test_the_searches_restricted_to_a_region_find_what_the_whole_search_finds_th
     assert set(zip(ra, rb)) == whole and whole
     ra, rb = intersecting_pairs(inner, outer, scattered, None)
     assert set(zip(ra, rb)) == {(x, y) for x, y in zip(a, b) if scattered[x]}
+    assert len(made) >= 4 and all(made) == sub_mesh, f"region meshes made: {made}"
     near = set(near_vertices(inner, outer, 0.2))
     probed = set(near_vertices(inner, outer, 0.2, probe=region_v))
     assert near & set(np.flatnonzero(region_v)) <= probed <= near

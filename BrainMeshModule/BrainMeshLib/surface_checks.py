@@ -67,13 +67,13 @@ def self_intersecting_pairs(poly: vtk.vtkPolyData, region: Optional[np.ndarray] 
                             ) -> Tuple[np.ndarray, np.ndarray]:
     """Indices (i, j) of the pairs of triangles of a surface that cross each other.
 
-    Neighbours (a shared edge or vertex) do not count; other triangles that merely touch
-    (a vertex on another triangle: TetGen calls it a self-intersection) do. MeshLib's AABB-tree
+    Neighbours (a shared edge or vertex) do not count unless they fold onto each other; other
+    triangles that merely touch (a vertex on another triangle: TetGen calls it a
+    self-intersection) do. MeshLib's AABB-tree
     collision search on the float32 points (the stage rounds its points to float32, so the
     geometry checked is the geometry written). *region*: a face mask; only pairs of two faces
     in it are searched (a caller that changed a few vertices asks only around them).
     """
-    import meshlib.mrmeshpy as mr
     pts, tris = polydata_arrays(poly)
     if len(tris) < 2 or (region is not None and not region.any()):
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
@@ -81,9 +81,7 @@ def self_intersecting_pairs(poly: vtk.vtkPolyData, region: Optional[np.ndarray] 
         region = None
     # the same geometry is checked once
     key = _key(pts, tris) + (() if region is None else fingerprint(region))
-    if region is not None and region.mean() < SUB_MESH_SHARE:
-        return cached(_SELF_CACHE, key, lambda: _self_colliding_in(pts, tris, region), 64)
-    return cached(_SELF_CACHE, key, lambda: _self_colliding(cached_meshlib_mesh(pts, tris), region), 64)
+    return cached(_SELF_CACHE, key, lambda: _self_colliding_in(pts, tris, region), 64)
 
 
 def _sub_mesh(pts: np.ndarray, tris: np.ndarray, faces: np.ndarray):
@@ -99,35 +97,41 @@ def _sub_mesh(pts: np.ndarray, tris: np.ndarray, faces: np.ndarray):
     return mesh
 
 
+def _region_mesh(pts: np.ndarray, tris: np.ndarray, region: Optional[np.ndarray]):
+    """(MeshLib mesh, face mask of the region on it, face indices of the mesh in the surface)
+    for a search of a face mask (None: the whole surface).
+
+    A region under :data:`SUB_MESH_SHARE` of the surface with its ring of faces (the faces
+    with a vertex in it) is made into a mesh of its own: the search and its tree span the
+    region, not the whole surface (a settling round asks a few thousand faces of a million:
+    14 ms against 0.5 s); every vertex of the region keeps its whole fan of faces, so MeshLib
+    builds the same topology there (a mesh of scattered faces alone gets vertices split or
+    faces dropped) and neighbours, which do not count, are the same. Otherwise (or when MeshLib
+    did not keep the ring's faces as given) the whole surface's cached mesh and the mask.
+    """
+    if region is not None and region.mean() < SUB_MESH_SHARE:
+        at_region = np.zeros(len(pts), dtype=bool)
+        at_region[tris[region]] = True
+        ring = np.flatnonzero(at_region[tris].any(axis=1))
+        if len(ring) < SUB_MESH_SHARE * len(tris):
+            mesh = _sub_mesh(pts, tris, ring)
+            if mesh is not None:
+                return mesh, region[ring], ring
+    return cached_meshlib_mesh(pts, tris), region, None
+
+
 def _self_colliding_in(pts: np.ndarray, tris: np.ndarray, region: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """:func:`_self_colliding` of a face mask on a mesh of those faces and the ring of faces
-    around them: the search and its tree span the region, not the whole surface (a settling
-    round asks a few thousand faces of a million: 14 ms against 0.5 s), and every vertex of
-    the region keeps its whole fan of faces, so neighbours (which do not count) are the same."""
-    at_region = np.zeros(len(pts), dtype=bool)
-    at_region[tris[region]] = True
-    ring = np.flatnonzero(at_region[tris].any(axis=1))
-    mesh = _sub_mesh(pts, tris, ring)
-    if mesh is None:
-        return _self_colliding(cached_meshlib_mesh(pts, tris), region)
-    i, j = _self_colliding(mesh, region[ring])
-    return ring[i], ring[j]
+    """:func:`_self_colliding` of a face mask, on :func:`_region_mesh`."""
+    mesh, mask, faces = _region_mesh(pts, tris, region)
+    i, j = _self_colliding(mesh, mask)
+    return (i, j) if faces is None else (faces[i], faces[j])
 
 
 def _colliding_in(pa, ta, region_a, pb, tb, region_b) -> Tuple[np.ndarray, np.ndarray]:
-    """:func:`_colliding` of two face masks (None: the whole surface) on meshes of their faces."""
-    meshes, faces = [], []
-    for p, t, region in ((pa, ta, region_a), (pb, tb, region_b)):
-        if region is None or region.mean() >= SUB_MESH_SHARE:
-            meshes.append((cached_meshlib_mesh(p, t), region))
-            faces.append(None)
-            continue
-        idx = np.flatnonzero(region)
-        mesh = _sub_mesh(p, t, idx)
-        meshes.append((cached_meshlib_mesh(p, t), region) if mesh is None else (mesh, None))
-        faces.append(None if mesh is None else idx)
-    i, j = _colliding(meshes[0][0], meshes[0][1], meshes[1][0], meshes[1][1])
-    return (i if faces[0] is None else faces[0][i]), (j if faces[1] is None else faces[1][j])
+    """:func:`_colliding` of two face masks (None: the whole surface), on :func:`_region_mesh`."""
+    (ma, ra, fa), (mb, rb, fb) = _region_mesh(pa, ta, region_a), _region_mesh(pb, tb, region_b)
+    i, j = _colliding(ma, ra, mb, rb)
+    return (i if fa is None else fa[i]), (j if fb is None else fb[j])
 
 
 def _part(mesh, region: Optional[np.ndarray]):
@@ -184,7 +188,6 @@ def intersecting_pairs(a: vtk.vtkPolyData, b: vtk.vtkPolyData, region_a: Optiona
         if region is not None and not region.any():
             return empty
         regions.append(None if region is None or region.all() else region)
-    import meshlib.mrmeshpy as mr
     key = ("cross", _key(pa, ta), _key(pb, tb)) + tuple(() if r is None else fingerprint(r) for r in regions)
     return cached(_PAIR_CACHE, key, lambda: _colliding_in(pa, ta, regions[0], pb, tb, regions[1]), 256)
 

@@ -692,7 +692,9 @@ def contour_spacing_for(spacing_zyx, target_edge_mm: float) -> float:
     white-matter surface 0.54 mm from the voxel truth on average, the 1.5 mm label grid 0.25 mm),
     and a coarse label grid (4 mm) is contoured finer than its voxels so that the surfaces of a
     cortex thinner than a voxel keep their volumes through smoothing. Finer grids only multiply
-    the triangles for the remeshing to merge, and every step before it works on them.
+    the triangles for the remeshing to merge, and every step before it works on them. The rule
+    steps down at 0.75 target edge (labels just finer are contoured at 0.875, labels at 0.75 on
+    their own grid): measured on 1 mm and 1.5 mm labels, not between.
     """
     largest = float(np.max(spacing_zyx))
     if largest < 0.75 * target_edge_mm:
@@ -1376,7 +1378,8 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
         target edge for finer labels).
     min_thickness_mm : the parts of the :data:`THICKENED` compartments thinner than this (mm)
         are thickened to it (:func:`thicken_thin_parts`); default :data:`MIN_THICKNESS_EDGES`
-        target edges when the contouring grid is coarser than the labels, else 0 (none:
+        target edges (and not under 8/7 of the grid step) when the contouring grid is coarser
+        than the labels, else 0 (none:
         on the 1.5 mm demo labels, contoured on their own grid, thickening left 1367
         tetrahedra over the bounds instead of 1116).
     include_vessels : also return stand-alone "arteries" / "veins" surfaces when labelled.
@@ -1403,7 +1406,10 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
         contour_spacing_mm = contour_spacing_for(spacing_zyx, target_edge_mm)
     steps = _coarse_steps(spacing_zyx, contour_spacing_mm)
     if min_thickness_mm is None:       # only a grid coarser than the labels loses thin parts
-        min_thickness_mm = MIN_THICKNESS_EDGES * target_edge_mm if steps.max() > 1 else 0.0
+        # (not under 8/7 of the grid step, the 2 mm of the 1.75 mm grid: a grid coarser than
+        # asked for drops thicker blades between its nodes)
+        min_thickness_mm = (max(MIN_THICKNESS_EDGES * target_edge_mm, 8.0 * contour_spacing_mm / 7.0)
+                            if steps.max() > 1 else 0.0)
     pad = _PAD + int(math.ceil(3 * smoothing_mm / spacing_zyx.min())) + int(math.ceil(steps.max()))
     present = [int(v) for v in np.unique(arr) if v]
     tissue = tissue_map(arr, spacing_zyx)
@@ -1480,13 +1486,16 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
             # where a child's wall runs along this surface (a ventricle against the deep grey
             # matter), this surface stands off half the field gap outside it and the child the
             # other half inside: the two share the error the nesting makes there
-            walls = [_crop(*raw_fields[c], cbox, fill=np.inf) - 0.5 * field_gap for c in names
-                     if c in raw_fields and tree[c]["parent"] == name and c in SHARE_GAP_WITH_PARENT]
+            walls = None
+            for c in names:
+                if c in raw_fields and tree[c]["parent"] == name and c in SHARE_GAP_WITH_PARENT:
+                    wall = _crop(*raw_fields[c], cbox, fill=np.inf) - 0.5 * field_gap
+                    walls = wall if walls is None else np.minimum(walls, wall)
 
             def nested(shift, raw=raw, cbox=cbox, parent=parent, siblings=siblings, walls=walls):
                 phi = raw - shift
-                for wall in walls:
-                    phi = np.minimum(phi, wall)
+                if walls is not None:
+                    phi = np.minimum(phi, walls)
                 if parent in fields:
                     pphi, pbox = fields[parent]
                     phi = np.maximum(phi, _crop(pphi, pbox, cbox, fill=np.inf) + field_gap)
@@ -1561,11 +1570,12 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
 
 
 def compile_kernels(progress: Optional[Progress] = None) -> float:
-    """Compile the stage's numba kernels into numba's disk cache now (the set-up does it once
-    per machine): the first surfaces of a fresh install would otherwise spend about 15 s
-    compiling (1 mm phantom, labels to surfaces: 39 s instead of 25 s). Runs the stage on a
-    small label map of nested ellipsoids (1.5 mm voxels, 48 per side), which calls every kernel
-    with the argument types of a real run. Returns the seconds it took."""
+    """Compile the numba kernels into numba's disk cache now (the set-up does it once per
+    machine): the first surfaces of a fresh install would otherwise spend about 15 s compiling
+    (1 mm phantom, labels to surfaces: 39 s instead of 25 s). Runs the stage on a small label
+    map of nested ellipsoids (1.5 mm voxels, 48 per side), and the tetrahedral mesh's enclosure
+    test of the surface pieces on its surfaces: every kernel, with the argument types of a real
+    run. Returns the seconds it took."""
     import time
     t0 = time.perf_counter()
     n = 48
@@ -1578,7 +1588,9 @@ def compile_kernels(progress: Optional[Progress] = None) -> float:
     lab[(r < 8) & (np.abs(x) > 1.5)] = L.LATERAL_VENTRICLES
     image = sitk.GetImageFromArray(lab)
     image.SetSpacing((1.5, 1.5, 1.5))
-    extract_surfaces(image, progress=progress)
+    surfaces = extract_surfaces(image, progress=progress)
+    from .volume_mesh import surface_components
+    surface_components(list(surfaces.values()))
     return time.perf_counter() - t0
 
 
