@@ -578,38 +578,19 @@ def _blades_label_map(n: int = 64) -> sitk.Image:
 
 def _share_thinner_than(poly, thickness_mm: float) -> float:
     """Share of the faces from whose centroid the point thickness_mm / 2 inward is outside."""
-    import vtk
-    from vtk.util import numpy_support as nps
     from BrainMeshLib.surfaces import polydata_arrays
     p, t = polydata_arrays(poly)
     fn = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]])
     fn /= np.linalg.norm(fn, axis=1, keepdims=True)
-    probe = vtk.vtkPoints()
-    probe.SetData(nps.numpy_to_vtk(np.ascontiguousarray(p[t].mean(axis=1) - 0.5 * thickness_mm * fn), deep=True))
-    cloud = vtk.vtkPolyData()
-    cloud.SetPoints(probe)
-    sel = vtk.vtkSelectEnclosedPoints()
-    sel.SetInputData(cloud)
-    sel.SetSurfaceData(poly)
-    sel.SetTolerance(1e-6)
-    sel.Update()
-    return 1.0 - nps.vtk_to_numpy(sel.GetOutput().GetPointData().GetArray("SelectedPoints")).mean()
+    return 1.0 - _enclosed(p[t].mean(axis=1) - 0.5 * thickness_mm * fn, poly).mean()
 
 
-def _share_of_blade_voxels_inside(image: sitk.Image, poly) -> float:
-    """Share of the blade voxels of :func:`_blades_label_map` (white matter outside the core)
-    whose centres lie inside *poly*."""
+def _enclosed(points: np.ndarray, poly) -> np.ndarray:
+    """Whether each point (n, 3) lies inside the closed surface *poly* (vtkSelectEnclosedPoints)."""
     import vtk
     from vtk.util import numpy_support as nps
-    arr = sitk.GetArrayFromImage(image)
-    n = arr.shape[0]
-    z, y, x = np.mgrid[:n, :n, :n].astype(float)
-    c = (n - 1) / 2
-    r = np.sqrt((x - c) ** 2 + (y - c) ** 2 + (z - c) ** 2)
-    idx = np.argwhere((arr == L.WHITE_MATTER) & (r > 14))[:, ::-1].astype(float)
-    pts = np.array([image.TransformContinuousIndexToPhysicalPoint(tuple(v)) for v in idx])
     vp = vtk.vtkPoints()
-    vp.SetData(nps.numpy_to_vtk(pts, deep=True))
+    vp.SetData(nps.numpy_to_vtk(np.ascontiguousarray(points, dtype=float), deep=True))
     cloud = vtk.vtkPolyData()
     cloud.SetPoints(vp)
     sel = vtk.vtkSelectEnclosedPoints()
@@ -617,7 +598,20 @@ def _share_of_blade_voxels_inside(image: sitk.Image, poly) -> float:
     sel.SetSurfaceData(poly)
     sel.SetTolerance(1e-6)
     sel.Update()
-    return float(nps.vtk_to_numpy(sel.GetOutput().GetPointData().GetArray("SelectedPoints")).mean())
+    return nps.vtk_to_numpy(sel.GetOutput().GetPointData().GetArray("SelectedPoints")) > 0
+
+
+def _share_of_blade_voxels_inside(image: sitk.Image, poly) -> float:
+    """Share of the blade voxels of :func:`_blades_label_map` (white matter outside the core)
+    whose centres lie inside *poly*."""
+    arr = sitk.GetArrayFromImage(image)
+    n = arr.shape[0]
+    z, y, x = np.mgrid[:n, :n, :n].astype(float)
+    c = (n - 1) / 2
+    r = np.sqrt((x - c) ** 2 + (y - c) ** 2 + (z - c) ** 2)
+    idx = np.argwhere((arr == L.WHITE_MATTER) & (r > 14))[:, ::-1].astype(float)
+    pts = np.array([image.TransformContinuousIndexToPhysicalPoint(tuple(v)) for v in idx])
+    return float(_enclosed(pts, poly).mean())
 
 
 def test_one_voxel_white_matter_blades_keep_a_thickness_the_contouring_grid_resolves():

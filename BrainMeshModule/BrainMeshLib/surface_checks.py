@@ -69,9 +69,8 @@ def self_intersecting_pairs(poly: vtk.vtkPolyData, region: Optional[np.ndarray] 
 
     Neighbours (a shared edge or vertex) do not count unless they fold onto each other; other
     triangles that merely touch (a vertex on another triangle: TetGen calls it a
-    self-intersection) do. MeshLib's AABB-tree
-    collision search on the float32 points (the stage rounds its points to float32, so the
-    geometry checked is the geometry written). *region*: a face mask; only pairs of two faces
+    self-intersection) do. MeshLib's AABB-tree collision search on the float32 points (the
+    stage rounds its points to float32, so the geometry checked is the geometry written). *region*: a face mask; only pairs of two faces
     in it are searched (a caller that changed a few vertices asks only around them).
     """
     pts, tris = polydata_arrays(poly)
