@@ -34,6 +34,8 @@ set(BRAINMESH_SHARED_RESOURCES
   Resources/BrainMeshColors.ctbl
   Resources/BrainMeshTerminology.json
   Resources/biometrics_reference.tsv
+  Resources/slicer-requirements.txt
+  Resources/slicer-requirements-nodeps.txt
   Resources/surface_reference.tsv
   )
 foreach(resource ${BRAINMESH_SHARED_RESOURCES})

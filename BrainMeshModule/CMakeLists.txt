@@ -2,11 +2,13 @@
 set(MODULE_NAME BrainMeshModule)
 
 #-----------------------------------------------------------------------------
-# Every .py of the module and of its core package, and every file under Resources/:
+# Every .py of the module, of its core package and of the Slicer side both modules share
+# (BrainMeshSlicer), and every file under Resources/:
 # Testing/test_slicer_module_static.py fails when a file is missing from these lists.
 set(MODULE_PYTHON_SCRIPTS
   ${MODULE_NAME}.py
   BrainMeshLib/__init__.py
+  BrainMeshLib/atlas.py
   BrainMeshLib/atomic.py
   BrainMeshLib/bias.py
   BrainMeshLib/biometrics.py
@@ -18,8 +20,10 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/errors.py
   BrainMeshLib/exports.py
   BrainMeshLib/freesurfer.py
+  BrainMeshLib/headgate.py
   BrainMeshLib/imageio.py
   BrainMeshLib/labels.py
+  BrainMeshLib/learned_brain.py
   BrainMeshLib/markups.py
   BrainMeshLib/masks.py
   BrainMeshLib/kernels.py
@@ -44,8 +48,14 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/surfaces.py
   BrainMeshLib/tables.py
   BrainMeshLib/tissues.py
+  BrainMeshLib/ventricles.py
   BrainMeshLib/volume_mesh.py
   BrainMeshLib/vtkio.py
+  BrainMeshSlicer/__init__.py
+  BrainMeshSlicer/background.py
+  BrainMeshSlicer/controls.py
+  BrainMeshSlicer/install.py
+  BrainMeshSlicer/scene.py
   )
 
 set(MODULE_PYTHON_RESOURCES

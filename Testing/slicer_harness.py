@@ -36,12 +36,14 @@ import vtk
 #: the repository root (the module folders are under it)
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
-#: what the compiled BrainMeshModuleLogic needs from its module file besides slicer-core
-BRAINMESH_NAMES = ["BrainMeshModuleLogic", "volumesToRegister", "addResultFilesToScene", "resultFiles",
-                   "resultKind", "_modality", "rereadChangedFiles", "corePythonPath", "BackgroundRun", "_folderItem",
-                   "_mergeFolder", "_removeWithItsNodes", "_groupCurvesBySystem"]
-#: the same for VesselModuleLogic (it imports its helpers from BrainMeshModule)
+#: what is compiled from BrainMeshModule.py (the rest of what the Logic uses comes from BrainMeshSlicer)
+BRAINMESH_NAMES = ["BrainMeshModuleLogic"]
+#: the same for VesselModuleLogic
 VESSEL_NAMES = ["VesselModuleLogic", "writeSeedPoints"]
+#: what both module files import from the shared Slicer-side package (their load-time imports)
+SHARED_NAMES = {"BrainMeshSlicer.background": ["BackgroundRun", "raiseIfFailed"],
+                "BrainMeshSlicer.scene": ["CREATED_BY_RUN", "VOLUME_NAMES_FILE", "addResultFilesToScene",
+                                          "rereadChangedFiles", "resultFiles", "showResults", "volumesToRegister"]}
 #: the phantom the Logic tests run on (mm): the coarsest the phantom allows, to stay within the test budget
 PHANTOM_SPACING_MM = 4.0
 
@@ -98,8 +100,14 @@ def module_functions(module: str, names, namespace: dict) -> dict:
     return namespace
 
 
+def _shared() -> dict:
+    import importlib
+    return {name: getattr(importlib.import_module(module), name)
+            for module, names in SHARED_NAMES.items() for name in names}
+
+
 def _namespace():
-    return {"slicer": SLICER, "vtk": vtk, "pathlib": pathlib, "os": os, "json": json, "re": re, "time": time,
+    return {**_shared(), "slicer": SLICER, "vtk": vtk, "pathlib": pathlib, "os": os, "json": json, "re": re, "time": time,
             "logging": logging, "tempfile": tempfile, "shutil": shutil, "sys": sys, "Optional": Optional,
             "queue": __import__("queue"), "threading": __import__("threading"),
             "subprocess": __import__("subprocess"), "ScriptedLoadableModuleLogic": object}
@@ -122,8 +130,7 @@ def brainmesh_module() -> types.ModuleType:
     """BrainMeshModule.py's Logic and scene functions, compiled against slicer-core, as a module object."""
     if "BrainMeshModule" not in _COMPILED:
         namespace = _namespace()
-        namespace.update(_constants("BrainMeshModule", ("CREATED_BY_RUN", "VOLUME_NAMES_FILE", "README_URL")))
-        namespace["PIP_PACKAGES"] = {}
+        namespace.update(_constants("BrainMeshModule", ("README_URL",)))
         module_functions("BrainMeshModule", BRAINMESH_NAMES, namespace)
         module = types.ModuleType("BrainMeshModule")
         module.__dict__.update(namespace)
@@ -132,8 +139,7 @@ def brainmesh_module() -> types.ModuleType:
 
 
 def vessel_module() -> types.ModuleType:
-    """VesselModule.py's Logic compiled against slicer-core (its ``from BrainMeshModule import ...`` gets
-    :func:`brainmesh_module` while :func:`installed` is active)."""
+    """VesselModule.py's Logic compiled against slicer-core."""
     if "VesselModule" not in _COMPILED:
         namespace = _namespace()
         module_functions("VesselModule", VESSEL_NAMES, namespace)
@@ -179,8 +185,34 @@ def parameters(module: str, **values) -> types.SimpleNamespace:
 # ------------------------------------------------------------------ data
 
 def new_scene():
+    """An empty scene with the view nodes Slicer's default layout has (Red, Yellow, Green slice views with
+    their composite nodes; 3D view "1" with its camera), so that what a run shows can be checked."""
     from BrainMeshLib import mrml
-    return mrml.new_scene()
+    slicer = _slicer()
+    factory = slicer.vtkSegmentationConverterFactory.GetInstance()
+    if not factory.GetConverterRules():   # what Slicer's Segmentations module registers at start-up
+        for rule in ("vtkBinaryLabelmapToClosedSurfaceConversionRule", "vtkClosedSurfaceToBinaryLabelmapConversionRule",
+                     "vtkClosedSurfaceToFractionalLabelmapConversionRule",
+                     "vtkFractionalLabelmapToClosedSurfaceConversionRule"):
+            factory.RegisterConverterRule(getattr(slicer, rule)())
+    scene = mrml.new_scene()
+    for name in ("Red", "Yellow", "Green"):
+        slice_node = slicer.vtkMRMLSliceNode()
+        slice_node.SetLayoutName(name)
+        slice_node.SetName(f"Slice{name}")
+        scene.AddNode(slice_node)
+        composite = slicer.vtkMRMLSliceCompositeNode()
+        composite.SetLayoutName(name)
+        scene.AddNode(composite)
+    view = slicer.vtkMRMLViewNode()
+    view.SetLayoutName("1")
+    scene.AddNode(view)
+    camera = slicer.vtkMRMLCameraNode()
+    camera.SetLayoutName("1")
+    camera.SetPosition(0.0, 500.0, 0.0)
+    camera.SetFocalPoint(0.0, 0.0, 0.0)
+    scene.AddNode(camera)
+    return scene
 
 
 def volume_nodes(scene, phantom: pathlib.Path, modalities=("T1", "T2", "MRA", "MRV")) -> dict:

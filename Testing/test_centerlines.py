@@ -107,7 +107,7 @@ def test_each_cell_runs_node_to_node_and_carries_radius_type_and_branch_id(phant
 
 
 def test_the_branch_table_has_the_design_columns(phantom_vessels):
-    """branches.tsv is read by people and by Slicer: the DESIGN.md columns must be there."""
+    """branches.tsv is read by people and by Slicer: the docs/DESIGN.md columns must be there."""
     text = (phantom_vessels["out"] / "branches.tsv").read_text(encoding="utf-8").splitlines()
     header = text[0].split("\t")
     for col in ("branch_id", "system", "start_node", "end_node", "kind", "length_mm",

@@ -205,3 +205,15 @@ def test_the_pipeline_writes_labels_segmentation_and_sourced_biometrics(mni_run)
     ml = float(np.prod(labels.GetSpacing())) / 1000.0
     gm = np.count_nonzero(lab == L.GREY_MATTER) * ml
     assert abs(rows["grey_matter"]["value"] - gm) < 0.01, "the biometric volume is not the label volume"
+
+
+@pytest.mark.parametrize("case", ["seg3d", "stroke"])
+def test_the_ventricles_of_seg3d_and_stroke_are_of_adult_size_where_anatomy_puts_them(case, request):
+    """The same real heads, their ventricles named with the atlas: lateral pair on both sides above
+    the thalami, third between them, fourth behind the pons, each within the adult ranges."""
+    from test_ventricles_atlas import check_adult_ventricles, check_ventricle_anatomy
+    result = request.getfixturevalue(case)
+    result = result[0] if isinstance(result, tuple) else result
+    name = {"seg3d": "Seg3D T1", "stroke": "stroke T1+T2"}[case]
+    check_adult_ventricles(name, result)
+    check_ventricle_anatomy(name, result)

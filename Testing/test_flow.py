@@ -181,7 +181,7 @@ def _write_tree(path, **kw):
 
 
 def test_the_flow_command_writes_the_tables_and_models(tmp_path):
-    """`brainmesh flow` is how batch users run the simulation: exit 0 and the DESIGN.md columns."""
+    """`brainmesh flow` is how batch users run the simulation: exit 0 and the docs/DESIGN.md columns."""
     c = _write_tree(tmp_path / "centerlines.vtp", generations=3, bend_mm=1.0)
     before = c.read_bytes()
     out = tmp_path / "out"

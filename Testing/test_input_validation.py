@@ -85,22 +85,22 @@ def test_a_2d_image_is_refused(tmp_path, capsys):
 def test_a_4d_image_with_several_volumes_is_refused_and_one_volume_is_accepted(tmp_path, capsys):
     """fMRI/DWI series are not one anatomy; a 4D file holding one volume is just a volume."""
     many = tmp_path / "series.nii.gz"
-    vols = [sitk.GetImageFromArray(np.random.default_rng(k).random((6, 7, 8)).astype(np.float32)) for k in range(3)]
+    vols = [sitk.GetImageFromArray(np.random.default_rng(k).random((8, 9, 10)).astype(np.float32)) for k in range(3)]
     sitk.WriteImage(sitk.JoinSeries(vols), str(many))
     _assert_one_line_exit_2(["info", str(many)], capsys, "3 volumes")
 
     one = tmp_path / "one.nii.gz"
-    arr = np.random.default_rng(1).random((1, 6, 7, 8)).astype(np.float32)
+    arr = np.random.default_rng(1).random((1, 8, 9, 10)).astype(np.float32)
     sitk.WriteImage(sitk.JoinSeries([sitk.GetImageFromArray(arr[0])]), str(one))
     img = read_image(one)
-    assert img.GetDimension() == 3 and img.GetSize() == (8, 7, 6), "a single-volume 4D file must read as its 3D volume"
+    assert img.GetDimension() == 3 and img.GetSize() == (10, 9, 8), "a single-volume 4D file must read as its 3D volume"
     np.testing.assert_allclose(sitk.GetArrayFromImage(img), arr[0])
 
 
 def test_a_color_image_is_refused_where_a_scalar_is_needed(tmp_path, capsys):
     """An RGB screenshot or a vector field cannot be segmented as an MRI."""
     p = tmp_path / "rgb.nrrd"
-    rgb = sitk.GetImageFromArray(np.random.default_rng(0).integers(0, 255, (5, 6, 7, 3)).astype(np.uint8), isVector=True)
+    rgb = sitk.GetImageFromArray(np.random.default_rng(0).integers(0, 255, (8, 9, 10, 3)).astype(np.uint8), isVector=True)
     sitk.WriteImage(rgb, str(p))
     _assert_one_line_exit_2(["info", str(p)], capsys, "3 components")
 
@@ -112,7 +112,7 @@ def test_nan_or_infinite_values_are_refused(tmp_path, capsys, bad, ext):
 
     (ITK's NIfTI reader silently turns NaN into 0, so NIfTI is checked as stored.)
     """
-    arr = np.random.default_rng(0).random((6, 7, 8)).astype(np.float32)
+    arr = np.random.default_rng(0).random((8, 9, 10)).astype(np.float32)
     arr[2, 3, 4] = bad
     p = tmp_path / f"nan{ext}"
     sitk.WriteImage(sitk.GetImageFromArray(arr), str(p))
@@ -189,7 +189,7 @@ def test_every_common_format_reads_with_its_geometry(tmp_path, ext):
 
 def test_a_dicom_series_folder_reads_as_one_volume(tmp_path):
     """Scanner exports are DICOM folders; the slices must stack into the right geometry."""
-    src = sitk.Cast(sitk.RescaleIntensity(_volume((6, 16, 16)), 0, 1000), sitk.sitkInt16)
+    src = sitk.Cast(sitk.RescaleIntensity(_volume((8, 16, 16)), 0, 1000), sitk.sitkInt16)
     folder = tmp_path / "dicom"
     folder.mkdir()
     writer = sitk.ImageFileWriter()

@@ -129,12 +129,13 @@ def test_work_in_processes_uses_no_cpu_of_the_caller():
 
     def spin(k):
         t = time.process_time()
-        while time.process_time() - t < 0.3:
+        while time.process_time() - t < 1.0:
             pass
         return os.getpid()
 
+    # 2 s of work: forking a large test process costs the caller some page-table copying, not seconds
     map_items(spin, [1, 2], threads=2, processes=True)
-    assert time.process_time() - cpu < 0.2, "the work ran in the caller's process"
+    assert time.process_time() - cpu < 0.5, "the work ran in the caller's process"
 
 
 def test_an_error_or_a_crash_in_a_child_is_raised_and_no_child_is_left():

@@ -24,7 +24,7 @@ CHROMIUM = next((p for p in ("/usr/bin/chromium", "/usr/bin/chromium-browser", "
 def report(phantom_run, phantom_dir, phantom_truth, tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
     t1 = sitk.ReadImage(str(phantom_dir / "T1.nii.gz"))
-    # the T1 is on its own grid; the truth labels on the T1 grid (DESIGN.md)
+    # the T1 is on its own grid; the truth labels on the T1 grid (docs/DESIGN.md)
     path = write_report(out, t1, phantom_truth, phantom_run["surfaces"],
                         phantom_run["biometrics_rows"], phantom_run["quality_rows"])
     return path
@@ -62,6 +62,22 @@ def test_the_report_marks_values_out_of_range(report, phantom_run):
         if r["status"] == "out-of-range":
             assert "out of range" in text, "an out-of-range value is not marked"
             break
+
+
+def test_the_quality_record_comes_first_with_its_flags(phantom_run, phantom_dir, phantom_truth, tmp_path):
+    """A reviewer opens the report to know where to look first: which extraction and atlas ran,
+    and every compartment outside its adult range, above the pictures."""
+    t1 = sitk.ReadImage(str(phantom_dir / "T1.nii.gz"))
+    quality = {"brain_extraction": "classical", "atlas": {"name": "test atlas", "brain_dice": 0.93},
+               "flags": ["third_ventricle volume 0.3 ml outside 0.45-1.35"]}
+    page = write_report(tmp_path, t1, phantom_truth, {}, phantom_run["biometrics_rows"],
+                        phantom_run["quality_rows"], run_quality=quality).read_text(encoding="utf-8")
+    assert "Quality record" in page and page.index("Quality record") < page.index("Label map on the T1")
+    assert "third_ventricle volume 0.3 ml outside 0.45-1.35" in page, "a flag is not shown"
+    assert "brain_dice 0.93" in page and "classical" in page, "what ran is not said"
+    clean = write_report(tmp_path / "clean", t1, phantom_truth, {}, phantom_run["biometrics_rows"],
+                         phantom_run["quality_rows"], run_quality=dict(quality, flags=[]))
+    assert "within its reference range" in clean.read_text(encoding="utf-8")
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="headless Chromium is not installed (apt-get install chromium)")

@@ -19,7 +19,7 @@ from BrainMeshLib.pipeline import run_all
 from BrainMeshLib.progress import silent
 from BrainMeshLib.tables import read_table_tsv
 
-#: the files DESIGN.md promises for `brainmesh run` with T1, T2, MRA and MRV
+#: the files docs/DESIGN.md promises for `brainmesh run` with T1, T2, MRA and MRV
 PROMISED = ["registration/T2.tfm", "registration/MRA.tfm", "registration/MRV.tfm",
             "labels.nii.gz", "compartments.seg.nrrd", "biometrics.tsv",
             "surfaces/scalp.vtp", "surfaces/skull.vtp", "surfaces/grey_matter.vtp", "surfaces/white_matter.vtp",
@@ -44,7 +44,7 @@ def coarse_run(tmp_path_factory):
 
 
 def test_a_run_writes_every_promised_file(coarse_run):
-    """Users and checks rely on the DESIGN.md file names."""
+    """Users and checks rely on the docs/DESIGN.md file names."""
     missing = [f for f in PROMISED if not (coarse_run["out"] / f).is_file()]
     assert not missing, f"brainmesh run did not write: {missing}"
     assert [s for s, what in coarse_run["first"]["log"] if what != "ran"] == [], "a first run must run every stage"

@@ -1,7 +1,7 @@
 """The scene writer: a .mrml (and .mrb) that a fresh MRML scene imports with every node.
 
 The user opens scene.mrml (or drags scene.mrb) into Slicer and must find every result of
-the run, in one folder, with the DESIGN.md colors, each node reading its file. Checked with
+the run, in one folder, with the docs/DESIGN.md colors, each node reading its file. Checked with
 slicer-core's real MRML: a fresh vtkMRMLScene imports what we wrote. Data: the Seg3D head
 (real T1 and masks), synthetic centerlines, a synthetic moved volume with a known rigid
 transform, and the phantom demo scene once the phantom exists.
@@ -134,7 +134,7 @@ def check_nodes_and_colors(scene, where: str) -> None:
 
 
 def test_a_fresh_scene_imports_every_node_with_its_colors(imported):
-    """Opening scene.mrml shows every result: right classes, names and DESIGN.md colors."""
+    """Opening scene.mrml shows every result: right classes, names and docs/DESIGN.md colors."""
     check_nodes_and_colors(imported, "scene.mrml")
 
 
@@ -305,7 +305,7 @@ def test_a_volume_node_holds_the_image_at_its_physical_place(oblique_image):
 
 def test_a_segmentation_node_holds_the_labels_and_gives_them_back(run_dir):
     """The review loop: labels -> segmentation node (what the user edits) -> labels, on the
-    T1 grid, with the DESIGN.md names and colors."""
+    T1 grid, with the docs/DESIGN.md names and colors."""
     labels = sitk.ReadImage(str(run_dir / "labels.nii.gz"), sitk.sitkUInt8)
     scene = mrml.new_scene()
     node = mrml.segmentation_node_from_labels(scene, labels, "compartments")
@@ -324,7 +324,7 @@ def test_a_segmentation_node_holds_the_labels_and_gives_them_back(run_dir):
 
 def test_models_and_curves_land_in_ras_and_come_back_in_lps(tmp_path):
     """Surfaces and centerlines handed to Slicer in memory keep their physical place and the
-    DESIGN.md colors; curves carry the radius."""
+    docs/DESIGN.md colors; curves carry the radius."""
     scene = mrml.new_scene()
     sphere = vtk.vtkSphereSource()
     sphere.SetCenter(30.0, -12.0, 55.0)

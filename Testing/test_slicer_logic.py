@@ -95,6 +95,35 @@ def test_one_segmentation_referenced_to_the_t1_with_named_colored_tagged_segment
             f"'{name}' carries no terminology of {label.type} (tag {str(tag)!r})"
 
 
+def test_the_user_sees_the_t1_the_moved_t2_and_the_segmentation_in_every_view(brainmesh):
+    """Results that reach the scene but not the views look like an empty run: every slice view must show the
+    T1 with the moved T2 over it, the segmentation must have its 3D surface shown, and the 3D camera must look
+    at the head (its focal point within 10 mm of the T1's centre, the head in front of it)."""
+    scene, volumes = brainmesh["scene"], brainmesh["volumes"]
+    moved = _added(brainmesh, "vtkMRMLScalarVolumeNode")["T2 moved"]
+    composites = harness.nodes(scene, "vtkMRMLSliceCompositeNode")
+    assert len(composites) == 3, "the harness scene lacks Slicer's three slice views"
+    for composite in composites:
+        assert composite.GetBackgroundVolumeID() == volumes["T1"].GetID(), \
+            f"the {composite.GetLayoutName()} view does not show the T1"
+        assert composite.GetForegroundVolumeID() == moved.GetID() and 0 < composite.GetForegroundOpacity() < 1, \
+            f"the {composite.GetLayoutName()} view does not show the moved T2 over the T1"
+    segmentation = brainmesh["parameters"].outputSegmentation
+    display = segmentation.GetDisplayNode()
+    assert segmentation.GetSegmentation().ContainsRepresentation("Closed surface"), \
+        "the segmentation has no closed surface: the 3D view shows nothing of it"
+    assert display.GetVisibility() and display.GetVisibility2D() and display.GetVisibility3D(), \
+        "the segmentation is hidden in the slice or 3D views"
+    bounds = [0.0] * 6
+    volumes["T1"].GetRASBounds(bounds)
+    centre = np.array([(bounds[2 * k] + bounds[2 * k + 1]) / 2 for k in range(3)])
+    size = np.linalg.norm([bounds[2 * k + 1] - bounds[2 * k] for k in range(3)])
+    camera = harness.nodes(scene, "vtkMRMLCameraNode")[0]
+    focal, position = np.array(camera.GetFocalPoint()), np.array(camera.GetPosition())
+    assert np.linalg.norm(focal - centre) <= 10.0, f"the 3D view looks at {focal}, the head's centre is {centre}"
+    assert size <= np.linalg.norm(position - focal) <= 5 * size, "the camera is inside the head or far beyond it"
+
+
 def test_each_surface_is_a_model_in_its_label_color(brainmesh):
     """Every surface file becomes one model (no second copy from the STL export) in the label table's
     color, so the 3D view matches the segmentation; the tetrahedral mesh is a model of tetrahedra."""
@@ -166,7 +195,7 @@ def test_the_surface_models_lie_on_their_label_boundary_in_physical_space(brainm
 
 def test_the_biometrics_and_mesh_quality_are_tables_with_the_file_rows(brainmesh):
     """The biometrics and the mesh quality reach the user as table nodes with the rows of the .tsv files and
-    the DESIGN.md columns (a table that lost rows would hide a compartment)."""
+    the docs/DESIGN.md columns (a table that lost rows would hide a compartment)."""
     from BrainMeshLib.tables import read_table_tsv
     tables = _added(brainmesh, "vtkMRMLTableNode")
     for name, columns in (("biometrics", ("structure", "quantity", "value", "unit", "reference_low",
@@ -308,6 +337,18 @@ def test_the_centerlines_are_curves_with_radius_on_the_true_vessels_in_their_fol
     distance, _nearest = cKDTree(truth).query(np.asarray(points))
     on_truth = float(np.mean(distance <= 1.5 * harness.PHANTOM_SPACING_MM))
     assert on_truth >= ON_TRUTH, f"only {100 * on_truth:.0f} % of the centerline points lie on the true vessels"
+
+
+def test_the_vessel_curves_and_models_are_shown(vessels):
+    """Curves and vessel models hidden by default look like a run that found no vessels: each must be
+    visible, and the vessel segmentation must have its 3D surface."""
+    shown = [n for n in vessels["added"] if n.IsA("vtkMRMLMarkupsCurveNode") or n.IsA("vtkMRMLModelNode")]
+    assert shown, "no curve or model reached the scene"
+    hidden = [n.GetName() for n in shown if n.GetDisplayNode() is None or not n.GetDisplayNode().GetVisibility()]
+    assert not hidden, f"hidden in the views: {hidden}"
+    segmentation = vessels["parameters"].vesselSegmentation
+    assert segmentation.GetSegmentation().ContainsRepresentation("Closed surface"), \
+        "the vessel segmentation has no 3D surface"
 
 
 def test_the_hex_mesh_and_the_flow_reach_the_scene(vessels):

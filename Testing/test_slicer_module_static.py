@@ -23,7 +23,6 @@ from pathlib import Path
 import pytest
 import vtk
 
-from slicer_harness import module_functions
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,6 +35,8 @@ MRML_ADAPTER = ROOT / "BrainMeshModule" / "BrainMeshLib" / "mrml.py"
 SLICER_NAMES = {"slicer", "qt", "ctk", "__main__", "MRMLCorePython", "vtkSegmentationCorePython"}
 #: what a module file may import when Slicer loads it (anything else must be imported lazily)
 LOAD_TIME_IMPORTS = SLICER_NAMES | {"vtk"} | set(getattr(sys, "stdlib_module_names", ()))
+#: the Slicer side both modules share (a package in BrainMeshModule; itself held to LOAD_TIME_IMPORTS)
+SHARED_PACKAGE = ROOT / "BrainMeshModule" / "BrainMeshSlicer"
 
 PYTHONS = {
     "3.9": Path(os.popen("pyenv root 2>/dev/null").read().strip() or "/nonexistent") / "versions" / "3.9.18" / "bin" / "python3",
@@ -157,11 +158,12 @@ def test_the_module_file_compiles_on_the_python_of_each_supported_slicer(module,
     python = PYTHONS[version]
     if not python.exists():
         pytest.skip(f"no Python {version} interpreter at {python}")
+    files = [module_file(module)] + (sorted(SHARED_PACKAGE.glob("*.py")) if module == "BrainMeshModule" else [])
     run = subprocess.run([str(python), "-c", "import py_compile, sys; "
-                          "py_compile.compile(sys.argv[1], cfile=sys.argv[2], doraise=True)",
-                          str(module_file(module)), str(tmp_path / "module.pyc")],
+                          "[py_compile.compile(f, cfile=sys.argv[1], doraise=True) for f in sys.argv[2:]]",
+                          str(tmp_path / "module.pyc")] + [str(f) for f in files],
                          capture_output=True, text=True, encoding="utf-8", errors="replace", timeout=60)
-    assert run.returncode == 0, f"{module}.py does not compile on Python {version}: {run.stderr.strip()}"
+    assert run.returncode == 0, f"{module}.py (or BrainMeshSlicer) does not compile on Python {version}: {run.stderr.strip()}"
 
 
 @pytest.mark.parametrize("module", sorted(MODULES))
@@ -190,14 +192,15 @@ def test_every_widget_the_code_uses_exists_in_its_ui(module):
 
 
 def test_both_modules_have_the_controls_the_shared_run_controls_drive():
-    """BrainMeshModule's RunControls drives the progress bar and status line of both modules: a .ui without them
-    breaks Vessel Mesh the moment a run starts."""
-    tree = module_tree("BrainMeshModule")
+    """BrainMeshSlicer's RunControls drives the progress bar and status line of both modules: a .ui without them
+    breaks either module the moment a run starts."""
+    tree = ast.parse((SHARED_PACKAGE / "controls.py").read_text(encoding="utf-8"))
     controls = next(c for c in tree.body if isinstance(c, ast.ClassDef) and c.name == "RunControls")
     used = {n.attr for n in ast.walk(controls) if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Attribute)
             and n.value.attr == "ui"}
     assert {"progressBar", "statusLabel"} <= used, f"RunControls uses {sorted(used)}"
-    assert "RunControls(self.ui" in module_file("VesselModule").read_text(encoding="utf-8"), "Vessel Mesh does not use RunControls"
+    for module in MODULES:
+        assert "RunControls(self.ui" in module_file(module).read_text(encoding="utf-8"), f"{module} does not use RunControls"
     for module in MODULES:
         missing = sorted(used - set(ui_widgets(module)))
         assert not missing, f"{ui_file(module).name} lacks {missing}, which RunControls drives"
@@ -331,8 +334,22 @@ def test_the_test_class_runs_every_test_from_run_test(module):
 def test_the_module_files_load_without_the_optional_packages(module):
     """Slicer imports every module file at start-up: importing the core or scikit-image there would break
     start-up on a fresh Slicer; they are imported inside the Logic, after the user agreed to install them."""
-    late = [(line, name) for line, name in module_level_imports(module_tree(module)) if name not in LOAD_TIME_IMPORTS]
+    late = [(line, name) for line, name in module_level_imports(module_tree(module))
+            if name not in LOAD_TIME_IMPORTS | {"BrainMeshSlicer"}]
     assert not late, f"{module}.py imports at load time what it must import lazily: {late}"
+
+
+def test_the_shared_slicer_package_loads_without_the_optional_packages_and_the_cores_never_import_it():
+    """Both module files import BrainMeshSlicer when Slicer starts: it may itself load only what Slicer ships.
+    The cores must run as the command line without it."""
+    late = []
+    for path in sorted(SHARED_PACKAGE.glob("*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        late += [(path.name, line, name) for line, name in module_level_imports(tree) if name not in LOAD_TIME_IMPORTS]
+    assert not late, f"BrainMeshSlicer imports at load time what it must import lazily: {late}"
+    users = [str(path.relative_to(ROOT)) for core in CORES for path in core.rglob("*.py")
+             if "BrainMeshSlicer" in {name for _line, name in all_imports(ast.parse(path.read_text(encoding="utf-8")))}]
+    assert not users, f"core files import the Slicer side: {users}"
 
 
 def test_no_core_file_imports_slicer_except_the_mrml_adapter_lazily():
@@ -356,8 +373,8 @@ def test_no_core_file_imports_slicer_except_the_mrml_adapter_lazily():
 
 def _module_files_on_disk(module: str):
     base = ROOT / module
-    lib = MODULES[module]
-    scripts = {f"{module}.py"} | {str(p.relative_to(base)) for p in (base / lib).rglob("*.py")
+    packages = [MODULES[module]] + (["BrainMeshSlicer"] if module == "BrainMeshModule" else [])
+    scripts = {f"{module}.py"} | {str(p.relative_to(base)) for lib in packages for p in (base / lib).rglob("*.py")
                                   if "__pycache__" not in p.parts}
     resources = {str(p.relative_to(base)) for p in (base / "Resources").rglob("*")
                  if p.is_file() and "__pycache__" not in p.parts}
@@ -461,6 +478,7 @@ def test_the_catalog_entry_validates_against_slicers_schema():
     ("BrainMeshModule/Resources/Icons/BrainMeshModule.png", (128, 128)),
     ("VesselModule/Resources/Icons/VesselModule.png", (128, 128)),
     ("Resources/Screenshots/BrainMesh_seg3d_head_cutaway.png", None),
+    ("Resources/Screenshots/BrainMesh_slicer_3d_view.png", None),
     ("Resources/Screenshots/BrainMesh_phantom.png", None),
 ])
 def test_the_icons_and_screenshot_are_real_pictures(path, size):
@@ -532,12 +550,10 @@ def test_the_shim_says_what_to_install_when_vmtk_is_missing():
 
 @pytest.fixture(scope="module")
 def scene_step():
-    """BrainMeshModule's resultFiles / resultKind / addResultFilesToScene bound to slicer-core's MRML."""
-    slicer = pytest.importorskip("slicer")
-    import pathlib
-    return module_functions("BrainMeshModule", ["resultFiles", "_modality", "resultKind", "addResultFilesToScene",
-                                                "_folderItem", "_mergeFolder", "_removeWithItsNodes", "_groupCurvesBySystem"],
-                            {"slicer": slicer, "vtk": vtk, "pathlib": pathlib, "os": os})
+    """BrainMeshSlicer.scene (resultFiles / resultKind / addResultFilesToScene), on slicer-core's MRML."""
+    pytest.importorskip("slicer")
+    from BrainMeshSlicer import scene
+    return vars(scene)
 
 
 @pytest.fixture(scope="module")
@@ -680,11 +696,9 @@ def test_a_second_run_in_the_same_folder_updates_the_nodes_it_already_made(resul
     surface, and no second copy may appear in the data tree."""
     from BrainMeshLib import mrml
     from BrainMeshLib.vtkio import write_mesh
-    slicer = pytest.importorskip("slicer")
-    ns = module_functions("BrainMeshModule", ["resultFiles", "_modality", "resultKind", "addResultFilesToScene",
-                                              "rereadChangedFiles", "_folderItem", "_mergeFolder", "_removeWithItsNodes",
-                                              "_groupCurvesBySystem"],
-                          {"slicer": slicer, "vtk": vtk, "pathlib": __import__("pathlib"), "os": os})
+    pytest.importorskip("slicer")
+    from BrainMeshSlicer import scene as shared_scene
+    ns = vars(shared_scene)
     folder = tmp_path / "results"
     shutil.copytree(result_folder, folder)
     scene = mrml.new_scene()
@@ -709,15 +723,9 @@ def test_a_second_run_in_the_same_folder_updates_the_nodes_it_already_made(resul
 
 @pytest.fixture(scope="module")
 def background():
-    """BrainMeshModule's BackgroundRun (the GUI's child-process runner), compiled from the module file."""
-    import pathlib
-    import queue
-    import threading
-    import time
-    from typing import Optional
-    return module_functions("BrainMeshModule", ["corePythonPath", "BackgroundRun"], {
-        "os": os, "re": re, "sys": sys, "shutil": shutil, "subprocess": subprocess, "threading": threading,
-        "queue": queue, "time": time, "pathlib": pathlib, "Optional": Optional})["BackgroundRun"]
+    """The modules' child-process runner (BrainMeshSlicer.background.BackgroundRun)."""
+    from BrainMeshSlicer.background import BackgroundRun
+    return BackgroundRun
 
 
 def test_a_background_run_shows_the_core_progress_and_its_one_line_error(background, tmp_path):
@@ -785,7 +793,11 @@ def test_the_command_lines_the_buttons_run_are_ones_the_cli_accepts(module, stag
     from BrainMeshLib.cli import build_parser
     commands = _logic_method(module, "commands")
     inputs = {name: tmp_path / f"{name}.nrrd" for name in ("T1", "T2", "MRA", "MRV", "reference")}
-    lines = commands(types.SimpleNamespace(registrationOptimizer="oneplusone"), stages, inputs, tmp_path / "out")
+    lines = commands(types.SimpleNamespace(registrationOptimizer="oneplusone", freesurferAseg=tmp_path / "aseg.mgz"),
+                     stages, inputs, tmp_path / "out")
+    if module == "BrainMeshModule":
+        with_aseg = [line for line in lines if line[0] in ("run", "compartments")]
+        assert with_aseg and all("--aseg" in line for line in with_aseg), f"the FreeSurfer aseg is not passed: {lines}"
     expected = {"all": 1, "registration": 3}
     assert len(lines) == sum(expected.get(s, 1) for s in stages), f"{stages} gave the command lines {lines}"
     parser = build_parser()
@@ -797,54 +809,3 @@ def test_the_command_lines_the_buttons_run_are_ones_the_cli_accepts(module, stag
     assert [line[0] for line in lines] == [s for s in (["run"] if stages == ["all"] else
                                                        ["register"] * 3 + stages[1:] if stages[0] == "registration"
                                                        else stages)], f"the commands run in this order: {lines}"
-
-
-#: what Slicer's Python ships, or what an extension provides (VMTK through SlicerVMTK), or
-#: what the core only uses on request (mmgpy: volume_mesh.tetrahedralize(improve=True))
-SHIPPED_WITH_SLICER = {"numpy", "scipy", "SimpleITK", "vtk", "vtkmodules", "vmtk", "mmgpy"}
-
-
-def test_every_package_the_cores_import_is_offered_for_install_in_slicer():
-    """A package the core imports that Slicer neither ships nor installs on first run fails in
-    the middle of a pipeline, after minutes of work; the module must offer every one."""
-    tree = ast.parse((ROOT / "BrainMeshModule" / "BrainMeshModule.py").read_text(encoding="utf-8"))
-    offered = next(ast.literal_eval(node.value) for node in ast.walk(tree)
-                   if isinstance(node, ast.Assign) and any(getattr(t, "id", "") == "PIP_PACKAGES" for t in node.targets))
-    stdlib = set(sys.stdlib_module_names)
-    imported = set()
-    for core in CORES:
-        for path in core.glob("*.py"):
-            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-                if isinstance(node, ast.Import):
-                    imported |= {a.name.split(".")[0] for a in node.names}
-                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                    imported.add(node.module.split(".")[0])
-    third_party = imported - stdlib - SLICER_NAMES - SHIPPED_WITH_SLICER - {"BrainMeshLib", "VesselLib"}
-    missing = sorted(third_party - set(offered))
-    assert not missing, f"the cores import {missing} but the Slicer module never offers to install them"
-
-
-def test_installing_the_missing_packages_keeps_slicers_numpy_where_it_is():
-    """Slicer and every extension are built against the numpy Slicer ships; a package's own
-    pins (numba 0.68 wants numpy < 2.6) could make pip up- or downgrade it inside Slicer and
-    break modules that have nothing to do with BrainMesh. The install must pin numpy to the
-    version installed, and still ask for every missing package."""
-    import types
-    from importlib.metadata import version
-    calls = []
-    fake_slicer = types.SimpleNamespace(util=types.SimpleNamespace(pip_install=calls.append))
-    ns = module_functions("BrainMeshModule", ["BrainMeshModuleLogic", "pinnedRequirements"],
-                          {"slicer": fake_slicer, "ScriptedLoadableModuleLogic": object,
-                           "pathlib": __import__("pathlib")})
-    logic = ns["BrainMeshModuleLogic"]()
-    logic.installPackages([])
-    assert not calls, f"pip was called with nothing to install: {calls}"
-    wanted = ["numba", "meshio", "scikit-image"]
-    logic.installPackages(wanted)
-    assert len(calls) == 1, f"pip was called {len(calls)} times for one install"
-    requirements = calls[0] if isinstance(calls[0], list) else str(calls[0]).split()
-    pins = [r for r in requirements if re.match(r"numpy\b", r)]
-    assert pins == [f"numpy=={version('numpy')}"], \
-        f"numpy is not pinned to the installed {version('numpy')}: pip was asked for {requirements}"
-    assert [r for r in requirements if r not in pins] == wanted, \
-        f"pip was asked for {requirements}, not for every missing package {wanted}"

@@ -165,6 +165,34 @@ def test_an_update_without_a_new_edit_reuses_every_stage(skull_review):
     assert skull_review["again"] == skull_review["after"], "the second Update changed files"
 
 
+def test_the_update_button_runs_in_the_background_process_with_the_same_result(skull_review, tmp_path_factory):
+    """The Update button runs `brainmesh update` in the background process (Slicer must not freeze or fork):
+    from the same edit it must give what the in-process Update gave: the same skull volume, the skull model
+    showing the new surface file, the registration untouched."""
+    from BrainMeshLib.vtkio import read_mesh
+    run = harness.brainmesh_run(tmp_path_factory)
+    folder = harness.copy_results(run["out"], to=tmp_path_factory.mktemp("background_review") / "results")
+    scene = harness.new_scene()
+    volumes = harness.volume_nodes(scene, run["phantom"], ("T1", "T2"))
+    labels = sitk.ReadImage(str(folder / "labels.nii.gz"), sitk.sitkUInt8)
+    with harness.installed(scene):
+        logic = harness.brainmesh_module().BrainMeshModuleLogic()
+        p = harness.parameters("BrainMeshModule", t1Volume=volumes["T1"], t2Volume=volumes["T2"],
+                               outputDirectory=folder)
+        _load_as_apply_does(logic, p, folder)
+        before = harness.digests(folder, UPSTREAM)
+        skull = harness.segment_array(p.outputSegmentation, "skull", labels)
+        harness.set_segment_array(p.outputSegmentation, "skull", skull & ~_outer_layer_where_thick(skull, labels),
+                                  labels)
+        logic.updateInBackground(p)
+    assert harness.digests(folder, UPSTREAM) == before, "the background Update rewrote the registration or inputs"
+    assert _biometric(folder, "skull") == pytest.approx(_biometric(skull_review["folder"], "skull"), abs=0.01), \
+        "the background Update measures another skull volume than the in-process one"
+    skull_model = next(n for n in harness.nodes(scene, "vtkMRMLModelNode") if n.GetName() == "skull")
+    assert skull_model.GetPolyData().GetNumberOfPoints() == \
+        read_mesh(folder / "surfaces" / "skull.vtp").GetNumberOfPoints(), "the skull model shows the old surface"
+
+
 def test_the_update_keeps_the_scene_in_the_runs_one_folder(skull_review):
     """Update refreshes what the user already sees: no second run folder, no duplicate node."""
     sh = harness.subject_hierarchy(skull_review["scene"])

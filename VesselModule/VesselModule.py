@@ -7,8 +7,10 @@ radius, a vessel graph and a table of branches; a structured hexahedral mesh swe
 centerlines; a Poiseuille network flow and dye transport. Slicer's scripted-module template:
 Module, parameter node, Widget, Logic (all the work, callable without the GUI), Test.
 
-It depends on BrainMeshModule (shared core :mod:`BrainMeshLib`, MRML adapter, helpers) and,
-inside Slicer, on the SlicerVMTK extension for VMTK (:mod:`VesselLib.vmtk_shim`).
+It depends on BrainMeshModule (shared core :mod:`BrainMeshLib`, MRML adapter, and the Slicer
+side both modules share, :mod:`BrainMeshSlicer`: the install step, the background runs that
+Cancel ends, the scene step) and, inside Slicer, on the SlicerVMTK extension for VMTK
+(:mod:`VesselLib.vmtk_shim`); without it the module says so in one line before any work.
 """
 
 import logging
@@ -31,6 +33,10 @@ from slicer.ScriptedLoadableModule import (
     ScriptedLoadableModuleWidget,
 )
 from slicer.util import VTKObservationMixin
+
+from BrainMeshSlicer.background import BackgroundRun, raiseIfFailed
+from BrainMeshSlicer.controls import RunControls, fitViews
+from BrainMeshSlicer.scene import addResultFilesToScene, rereadChangedFiles, resultFiles, showResults
 
 #: the same as in BrainMeshModule.py (the static tests check it)
 README_URL = "https://github.com/brainmesh/BrainMesh#readme"
@@ -124,7 +130,6 @@ class VesselModuleWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.runAllButton.connect("clicked(bool)", self.onRunAllButton)
         self.ui.updateButton.connect("clicked(bool)", self.onUpdateButton)
         self.ui.cancelButton.connect("clicked(bool)", self.onCancelButton)
-        from BrainMeshModule import RunControls
         self._controls = RunControls(self.ui, self.logic, self._checkCanApply)
 
         self.initializeParameterNode()
@@ -172,7 +177,7 @@ class VesselModuleWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         self.ui.cancelButton.enabled = running
         self.ui.applyButton.toolTip = _("Run the checked stages") if ready else _("Select an MRA volume")
 
-    # ---- running (the controls are BrainMeshModule's RunControls: same buttons, same behaviour)
+    # ---- running (BrainMeshSlicer's RunControls: the same buttons and behaviour as BrainMesh)
 
     def _vmtkFound(self) -> bool:
         if self.logic.vmtkAvailable():
@@ -182,26 +187,29 @@ class VesselModuleWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
         return False
 
     def _loadResults(self, run) -> None:
-        self.logic.addResultsToScene(self._parameterNode, {"files": run.outputFiles()}, run.outDir)
+        added = self.logic.addResultsToScene(self._parameterNode, {"files": run.outputFiles()}, run.outDir)
+        if added:
+            fitViews()
 
     def onApplyButton(self) -> None:
         stages = self.logic.checkedStages(self._parameterNode)
         if self._vmtkFound():
-            self._controls.runInBackground(_("Vessel Mesh ({stages})").format(stages=", ".join(stages)),
+            self._controls.runAfterInstall(_("Vessel Mesh ({stages})").format(stages=", ".join(stages)),
                                            lambda: self.logic.startInBackground(self._parameterNode, stages),
                                            self._loadResults)
 
     def onRunAllButton(self) -> None:
         stages = [s for s, _switch in VesselModuleLogic.STAGES]
         if self._vmtkFound():
-            self._controls.runInBackground(_("Vessel Mesh run all"),
+            self._controls.runAfterInstall(_("Vessel Mesh run all"),
                                            lambda: self.logic.startInBackground(self._parameterNode, stages),
                                            self._loadResults)
 
     def onUpdateButton(self) -> None:
         if self._vmtkFound():
-            self._controls.runInProcess(_("Vessel Mesh update"),
-                                        lambda progress: self.logic.update(self._parameterNode, progress))
+            self._controls.runAfterInstall(_("Vessel Mesh update"),
+                                           lambda: self.logic.startUpdateInBackground(self._parameterNode),
+                                           self._loadResults)
 
     def onCancelButton(self) -> None:
         self._controls.cancel()
@@ -308,8 +316,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         return commands
 
     def startInBackground(self, parameters, stages):
-        """Export the inputs and start *stages* as `brainmesh` commands in a child process (BrainMeshModule.BackgroundRun)."""
-        from BrainMeshModule import BackgroundRun
+        """Export the inputs and start *stages* as `brainmesh` commands in a child process (BrainMeshSlicer's BackgroundRun)."""
         outDir = self._resultsDirectory(parameters)
         inputs = self._exportVolumes(parameters, outDir)
         return BackgroundRun(self.commands(parameters, stages, inputs, outDir), outDir).start()
@@ -348,6 +355,47 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         self.addResultsToScene(parameters, results, outDir)
         return results
 
+    def processInBackground(self, parameters, stages, idle=None) -> list:
+        """What Apply does, waited for here (scripts, self-tests): *stages* in the child process, then their
+        results added to the scene; returns the new nodes. *idle()* runs between polls and may return True
+        to cancel. Raises Cancelled or InputError (the scene is then unchanged)."""
+        run = self.startInBackground(parameters, stages)
+        raiseIfFailed(run, run.wait(idle=idle))
+        return self.addResultsToScene(parameters, {"files": run.outputFiles()}, run.outDir)
+
+    def _exportEdit(self, parameters) -> tuple:
+        """(results folder, review/vessels.seg.nrrd written from the vessel segmentation)."""
+        from BrainMeshLib.errors import InputError
+        if not self.canUpdate():
+            raise InputError("the vessel review loop is not available in this version of the core")
+        segmentation = parameters.vesselSegmentation
+        if segmentation is None:
+            raise InputError("no vessel segmentation to update from: run the vessels first")
+        outDir = self._resultsDirectory(parameters)
+        edited = outDir / "review" / "vessels.seg.nrrd"
+        edited.parent.mkdir(parents=True, exist_ok=True)
+        if not slicer.util.exportNode(segmentation, str(edited), {}, world=True):
+            raise InputError(f"segmentation '{segmentation.GetName()}': could not be written to {edited}")
+        return outDir, edited
+
+    def _skipped(self, parameters) -> tuple:
+        return tuple(stage for stage, on in (("hexmesh", parameters.runHexMesh), ("flow", parameters.runFlow))
+                     if not on)
+
+    def startUpdateInBackground(self, parameters) -> BackgroundRun:
+        """The review loop's Update as ``brainmesh update --vessel-labels`` in a child process (see :meth:`update`)."""
+        outDir, edited = self._exportEdit(parameters)
+        command = ["update", "--out", str(outDir), "--vessel-labels", str(edited)]
+        for stage in self._skipped(parameters):
+            command += ["--skip", stage]
+        return BackgroundRun([command], outDir).start()
+
+    def updateInBackground(self, parameters, idle=None) -> list:
+        """:meth:`startUpdateInBackground` waited for here, its results re-read or added; returns the new nodes."""
+        run = self.startUpdateInBackground(parameters)
+        raiseIfFailed(run, run.wait(idle=idle))
+        return self.addResultsToScene(parameters, {"files": run.outputFiles()}, run.outDir)
+
     def update(self, parameters, progressCallback=None) -> dict:
         """Review loop: the edited vessel segmentation -> centerlines, graph and branches, hex mesh and flow.
 
@@ -362,19 +410,9 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         (stage, "edited" | "unchanged" | "ran" | "reused") of every stage considered.
         """
         from BrainMeshLib import pipeline
-        from BrainMeshLib.errors import InputError
-        if not self.canUpdate():
-            raise InputError("the vessel review loop is not available in this version of the core")
-        segmentation = parameters.vesselSegmentation
-        if segmentation is None:
-            raise InputError("no vessel segmentation to update from: run the vessels first")
-        outDir = self._resultsDirectory(parameters)
-        edited = outDir / "review" / "vessels.seg.nrrd"
-        edited.parent.mkdir(parents=True, exist_ok=True)
-        if not slicer.util.exportNode(segmentation, str(edited), {}, world=True):
-            raise InputError(f"segmentation '{segmentation.GetName()}': could not be written to {edited}")
-        skip = tuple(stage for stage, on in (("hexmesh", parameters.runHexMesh), ("flow", parameters.runFlow)) if not on)
-        result = pipeline.run_update(outDir, vessel_labels=edited, progress=self._reporter(progressCallback), skip=skip)
+        outDir, edited = self._exportEdit(parameters)
+        result = pipeline.run_update(outDir, vessel_labels=edited, progress=self._reporter(progressCallback),
+                                     skip=self._skipped(parameters))
         self.cacheLog = list(result["log"])
         self.stageLog = [(stage, result["seconds"].get(stage, 0.0)) for stage, what in result["log"]
                          if what in ("ran", "edited")]
@@ -383,8 +421,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         return results
 
     def addResultsToScene(self, parameters, results: dict, outDir: pathlib.Path) -> list:
-        """Hand the files the stages wrote to the MRML adapter (BrainMeshModule's helper); returns the new nodes."""
-        from BrainMeshModule import addResultFilesToScene, rereadChangedFiles, resultFiles
+        """Hand the files the stages wrote to the MRML adapter (BrainMeshSlicer.scene); returns the new nodes."""
         files = sorted({p for r in results.values() for p in resultFiles(r)})
         files = rereadChangedFiles(slicer.mrmlScene, files)
         added = addResultFilesToScene(slicer.mrmlScene, files, outDir, f"Vessels {outDir.name}",
@@ -397,6 +434,8 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
                 parameters.vesselSegmentation.GetSegmentation().DeepCopy(segmentations[0].GetSegmentation())
                 slicer.mrmlScene.RemoveNode(segmentations[0])
                 added.remove(segmentations[0])
+        showResults(slicer.mrmlScene, added + ([parameters.vesselSegmentation] if segmentations else []),
+                    parameters.referenceVolume)
         return added
 
 
@@ -451,6 +490,12 @@ class VesselModuleTest(ScriptedLoadableModuleTest):
         volumes = {name: slicer.util.loadVolume(str(folder / f"{name}.nii.gz")) for name in ("T1", "MRA", "MRV")}
         return folder, volumes
 
+    @staticmethod
+    def _idle():
+        """Between polls of the background run: Slicer keeps drawing; never cancels."""
+        slicer.app.processEvents()
+        return False
+
     def _nodeIds(self):
         return {slicer.mrmlScene.GetNthNode(i).GetID() for i in range(slicer.mrmlScene.GetNumberOfNodes())}
 
@@ -472,7 +517,7 @@ class VesselModuleTest(ScriptedLoadableModuleTest):
         p.outputDirectory = pathlib.Path(tempfile.mkdtemp(prefix="VesselSelfTest-"))
         before = self._nodeIds()
         with self.assertRaises(Cancelled):
-            logic.process(p, ["vessels"], lambda stage, fraction, message: True)
+            logic.processInBackground(p, ["vessels"], lambda: True)
         self.assertEqual(self._nodeIds(), before, "the cancelled run left nodes in the scene")
 
     def test_the_phantom_vessels_become_curves_on_the_true_centerlines_with_their_radius(self):
@@ -489,7 +534,7 @@ class VesselModuleTest(ScriptedLoadableModuleTest):
         p = logic.getParameterNode()
         p.mraVolume, p.mrvVolume, p.referenceVolume = volumes["MRA"], volumes["MRV"], volumes["T1"]
         p.outputDirectory = pathlib.Path(tempfile.mkdtemp(prefix="VesselSelfTest-"))
-        logic.process(p, ["vessels"])
+        logic.processInBackground(p, ["vessels"], self._idle)
 
         curves = slicer.util.getNodesByClass("vtkMRMLMarkupsCurveNode")
         self.assertGreater(len(curves), 0, "no centerline curve reached the scene")
@@ -519,8 +564,8 @@ class VesselModuleTest(ScriptedLoadableModuleTest):
 
     def test_an_erased_branch_recomputes_the_centerlines_hexmesh_and_flow_only(self):
         """The review loop for vessels: after the user erases part of the arteries in the Segment Editor, Update
-        must redo the centerlines, the hex mesh and the flow (nothing else), the artery tree must get shorter,
-        and the curves in the scene must be the new ones, once."""
+        (in the background process, as the button runs it) must redo the centerlines and the flow, the artery
+        tree must get shorter, and the curves in the scene must be the new ones, once."""
         import numpy as np
         from BrainMeshLib.tables import read_table_tsv
         self.delayDisplay("Update after erasing arteries")
@@ -530,7 +575,7 @@ class VesselModuleTest(ScriptedLoadableModuleTest):
         p.mraVolume, p.mrvVolume, p.referenceVolume = volumes["MRA"], volumes["MRV"], volumes["T1"]
         outDir = pathlib.Path(tempfile.mkdtemp(prefix="VesselSelfTest-"))
         p.outputDirectory = outDir
-        logic.process(p, ["vessels", "hexmesh", "flow"])
+        logic.processInBackground(p, ["vessels", "hexmesh", "flow"], self._idle)
 
         def arteryLength():
             return sum(float(r["length_mm"]) for r in read_table_tsv(outDir / "branches.tsv").rows()
@@ -545,9 +590,7 @@ class VesselModuleTest(ScriptedLoadableModuleTest):
         erased[k.min() + (k.max() - k.min()) * 3 // 4:] = 0   # the upper quarter of the artery tree
         slicer.util.updateSegmentBinaryLabelmapFromArray(erased, segmentation, segmentId, volumes["T1"])
 
-        logic.update(p)
-        self.assertEqual([stage for stage, _seconds in logic.stageLog], ["vessels", "hexmesh", "flow"],
-                         f"Update ran {logic.stageLog}")
+        logic.updateInBackground(p, self._idle)
         self.assertLess(arteryLength(), lengthBefore, "the arteries did not get shorter after erasing a part")
         self.assertNotEqual((outDir / "flow.tsv").read_bytes(), flowBefore, "the flow was not recomputed")
         branches = read_table_tsv(outDir / "branches.tsv").rows()

@@ -15,8 +15,8 @@ The per-surface work runs on BRAINMESH_THREADS threads (default: the cores; prin
 
 --surfaces DIR meshes the surfaces saved there (<name>.vtp, e.g. a surfaces engineer's fixtures)
 instead of extracting them, to time the tet step alone. --interior-growth sets the graded
-interior of the Gmsh tetrahedra (mm per mm; ``none``: the surface sizes throughout, as before
-session 7; default volume_mesh.INTERIOR_GROWTH). The bad tetrahedra are split by cause
+interior of the Gmsh tetrahedra (mm per mm; ``none``: the surface sizes throughout;
+default volume_mesh.INTERIOR_GROWTH). The bad tetrahedra are split by cause
 (mesh_quality.bad_tetrahedra_causes): on a surface triangle over the radius-edge bound (no
 mesher can help), shortest edge a surface edge, or the mesher's own.
 

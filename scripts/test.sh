@@ -6,4 +6,10 @@ bash "$ROOT/scripts/venv.sh"
 cd "$ROOT"
 # one worker per core, each test file on one worker (its module fixtures are computed once);
 # most stages are single-threaded, so two workers on two cores halve the wall time
+# --quick: the fast lane, unit tests on small inputs (Testing/conftest.py marks the end-to-end
+# modules "e2e"; realdata tests read full-size volumes)
+if [ "${1:-}" = "--quick" ]; then
+    shift
+    set -- -m "not e2e and not realdata and not slow" "$@"
+fi
 exec "$ROOT/.venv/bin/python" -m pytest -q -rs -n auto --dist loadfile "$@"

@@ -30,7 +30,7 @@ PathLike = Union[str, os.PathLike]
 #: the reference table: <repository>/Resources/biometrics_reference.tsv
 REFERENCE_TABLE = Path(__file__).resolve().parents[2] / "Resources" / "biometrics_reference.tsv"
 
-#: columns of biometrics.tsv (DESIGN.md, then the source columns)
+#: columns of biometrics.tsv (docs/DESIGN.md, then the source columns)
 COLUMNS = ("structure", "quantity", "value", "unit", "reference_low", "reference_high", "status",
            "reference_kind", "source", "doi")
 
@@ -59,7 +59,7 @@ def volume_biometrics(labels: sitk.Image, reference: Optional[PathLike] = None) 
 
     Parameters
     ----------
-    labels : label map with DESIGN.md values (voxel spacing in mm).
+    labels : label map with docs/DESIGN.md values (voxel spacing in mm).
     reference : optional path of a reference table (default :data:`REFERENCE_TABLE`).
 
     Returns
@@ -91,7 +91,7 @@ def volume_biometrics(labels: sitk.Image, reference: Optional[PathLike] = None) 
 
 
 def write_biometrics_tsv(rows: List[dict], path: PathLike) -> Path:
-    """Write biometrics rows as a .tsv (DESIGN.md columns first) with its Slicer schema."""
+    """Write biometrics rows as a .tsv (docs/DESIGN.md columns first) with its Slicer schema."""
     columns = {c: [row.get(c) for row in rows] for c in COLUMNS}
     return write_table_tsv(columns, path, units={"value": "ml", "reference_low": "ml", "reference_high": "ml"},
                            descriptions={"value": "measured volume",

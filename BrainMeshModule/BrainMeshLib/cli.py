@@ -1,4 +1,4 @@
-"""The ``brainmesh`` command line (contract: DESIGN.md, "Command line").
+"""The ``brainmesh`` command line (contract: docs/DESIGN.md, "Command line").
 
 Every subcommand prints progress on stderr (``--quiet`` silences it) and exits 0 on
 success, 2 on bad input with one line on stderr, 1 on an internal error. Inputs are never
@@ -87,8 +87,8 @@ def cmd_register(args, progress: Progress) -> None:
 def cmd_compartments(args, progress: Progress) -> None:
     from .pipeline import run_compartments
     out = Path(args.out)
-    _check_outputs_apart(out, [args.t1, args.t2])
-    run_compartments(args.t1, args.t2, out, progress=progress)
+    _check_outputs_apart(out, [args.t1, args.t2, args.aseg, args.ribbon])
+    run_compartments(args.t1, args.t2, out, progress=progress, aseg=args.aseg, ribbon=args.ribbon)
 
 
 def cmd_surfaces(args, progress: Progress) -> None:
@@ -100,6 +100,8 @@ def cmd_surfaces(args, progress: Progress) -> None:
 
 def cmd_vessels(args, progress: Progress) -> None:
     from VesselLib.pipeline import run_vessels
+    from VesselLib.vmtk_shim import require_vmtk
+    require_vmtk()   # one line naming SlicerVMTK, exit 2, before anything is read or written
     out = Path(args.out)
     _check_outputs_apart(out, [args.mra, args.mrv, args.reference, args.seeds])
     seeds = None
@@ -128,15 +130,16 @@ def cmd_flow(args, progress: Progress) -> None:
 def cmd_run(args, progress: Progress) -> None:
     from .pipeline import run_all
     out = Path(args.out)
-    _check_outputs_apart(out, [args.t1, args.t2, args.mra, args.mrv])
-    run_all(out, t1=args.t1, t2=args.t2, mra=args.mra, mrv=args.mrv, progress=progress)
+    _check_outputs_apart(out, [args.t1, args.t2, args.mra, args.mrv, args.aseg, args.ribbon])
+    run_all(out, t1=args.t1, t2=args.t2, mra=args.mra, mrv=args.mrv, progress=progress,
+            aseg=args.aseg, ribbon=args.ribbon)
 
 
 def cmd_update(args, progress: Progress) -> None:
     from .pipeline import run_update
     out = Path(args.out)
     _check_outputs_apart(out, [args.labels, args.vessel_labels])
-    run_update(out, labels=args.labels, vessel_labels=args.vessel_labels, progress=progress)
+    run_update(out, labels=args.labels, vessel_labels=args.vessel_labels, progress=progress, skip=tuple(args.skip))
 
 
 def cmd_demo(args, progress: Progress) -> None:
@@ -148,6 +151,14 @@ def cmd_demo(args, progress: Progress) -> None:
 
 _OUT_HELP = "output folder (created if missing)"
 _CENTERLINES_HELP = "centerlines.vtp of brainmesh vessels (point data Radius, mm)"
+
+
+def _freesurfer_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--aseg", default=None,
+                   help="FreeSurfer aseg.mgz or aparc+aseg.mgz: its grey/white matter and ventricles replace "
+                        "BrainMesh's inside the cranial cavity (registered to the T1 when it lies elsewhere)")
+    p.add_argument("--ribbon", default=None, help="FreeSurfer ribbon.mgz of the same subject (with --aseg): "
+                                                  "its cortex and cerebral white matter refine the aseg's")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -192,13 +203,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_register)
 
     p = sub.add_parser("compartments", parents=[common], help="scalp, skull, CSF, grey and white matter labels",
-                       description="Segment the head into the labels of DESIGN.md on the T1 grid (bias "
+                       description="Segment the head into the labels of docs/DESIGN.md on the T1 grid (bias "
                                    "correction, brain extraction, grey/white matter, CSF and ventricles, skull "
                                    "and scalp); writes OUT/labels.nii.gz, OUT/compartments.seg.nrrd and "
                                    "OUT/biometrics.tsv. A brain-extracted T1 gets no scalp or skull.")
     p.add_argument("--t1", required=True, help="T1-weighted volume (NIfTI, NRRD, MHA or a DICOM series folder): "
                                                "every label is on its grid")
     p.add_argument("--t2", default=None, help="T2 (any grid; it is registered to the T1) for CSF")
+    _freesurfer_options(p)
     p.add_argument("--out", required=True, help=_OUT_HELP)
     p.set_defaults(func=cmd_compartments)
 
@@ -206,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Closed, nested, intersection-free surfaces (0.2 mm apart) of every compartment "
                                    "and the tetrahedral head mesh conforming to them; writes OUT/surfaces/<name>.vtp "
                                    "(and .stl), OUT/head_mesh.vtu and .msh, OUT/mesh_quality.tsv.")
-    p.add_argument("--labels", required=True, help="label map with the values of DESIGN.md (e.g. labels.nii.gz "
+    p.add_argument("--labels", required=True, help="label map with the values of docs/DESIGN.md (e.g. labels.nii.gz "
                                                    "of brainmesh compartments, or an edited one)")
     p.add_argument("--out", required=True, help=_OUT_HELP)
     p.set_defaults(func=cmd_surfaces)
@@ -250,6 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--t2", default=None, help="T2 for the CSF (optional; without it CSF comes from the T1)")
     p.add_argument("--mra", default=None, help="time-of-flight MR angiogram for the arteries (optional)")
     p.add_argument("--mrv", default=None, help="MR venogram for the veins (optional; used together with --mra)")
+    _freesurfer_options(p)
     p.add_argument("--out", required=True, help="results folder (created if missing; re-used on a re-run)")
     p.set_defaults(func=cmd_run)
 
@@ -261,6 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="a results folder of brainmesh run / compartments")
     p.add_argument("--labels", default=None, help="edited compartments (labels 1-8)")
     p.add_argument("--vessel-labels", default=None, help="edited vessels (labels 9 arteries, 10 veins)")
+    p.add_argument("--skip", action="append", choices=["hexmesh", "flow"], default=[],
+                   help="a downstream stage to leave out (repeatable; the Vessel module's switches)")
     p.set_defaults(func=cmd_update)
 
     p = sub.add_parser("demo", parents=[common], help="phantom + run: the README's first command",

@@ -26,8 +26,10 @@ from scipy import ndimage as ndi
 from . import labels as L
 from .bias import bias_from_tissues, correct_bias, denoise_nonlocal, denoise_nonlocal_joint, noise_sigma
 from .brain import close_mm, dilate_mm, erode_mm, extract_brain, is_brain_extracted, largest_component
-from .csf import csf_from_t2, resolve_ventricle_lining, split_ventricles
+from .csf import csf_from_t2, resolve_ventricle_lining
+from .ventricles import name_ventricles
 from .errors import InputError
+from .headgate import check_grid, check_head
 from .imageio import validate_image
 from .masks import bounding_box
 from .progress import Progress, silent
@@ -48,6 +50,9 @@ DEFAULTS = dict(
     grey_white_t2=True,       # with a T2: grey and white split again on T1 and T2 together
     tissue_bias_iterations=2,  # residual bias removed with the tissue classes as model, then reclassified
     nonlocal_below_cnr=3.5,   # non-local means (T1 with T2) when grey/white contrast / noise is below this (0: never)
+    brain_extraction="auto",  # "learned" (deepbet's networks, learned_brain.py), "classical" (brain.py), "auto": learned when installed
+    learned_margin_mm=3.0,    # the classical brain is kept within this of the learned mask ...
+    learned_core_mm=3.0,      # ... and holds the learned mask eroded by this (cerebellum, brainstem)
     brain_erosion_mm=3.5,     # erosion that cuts the brain from the scalp (brain.py)
     max_brain_ml=1800.0,      # a larger extracted brain means scalp was included
     skull_thickness_mm=7.0,   # T1-only cavity: the outer table surface eroded by this
@@ -60,18 +65,21 @@ DEFAULTS = dict(
     csf_source="t1_mixture",  # CSF inside the cavity: "t1_mixture" or "t2_otsu" (the paper)
     t1_cavity_edge=True,      # with a T2: the cavity's edge redrawn at the CSF/bone midpoint of the T1
     t1_cavity_edge_min_cnr=7.0,  # ... where the T1's CSF/bone contrast is at least this many noise deviations
+    atlas="auto",             # ventricles named from a registered template ("auto", "atlas") or by geometry alone ("none")
 )
 
 
 @dataclass
 class CompartmentResult:
-    """labels: uint8 image on the T1 grid (DESIGN.md values 0..8).
+    """labels: uint8 image on the T1 grid (docs/DESIGN.md values 0..8).
 
     masks: name -> boolean (z, y, x) array of each compartment before merging (disjoint).
     t1_corrected: bias-corrected, denoised T1; t2_on_t1: T2 resampled onto the T1 grid
     (bias-corrected) or None; head, intracranial, brain: uint8 masks on the T1 grid;
     brain_extracted: the input T1 was already skull-stripped (no scalp or skull made);
-    tissue_means: T1 means of CSF, GM, WM from the mixture; options: the options used.
+    tissue_means: T1 means of CSF, GM, WM from the mixture; options: the options used;
+    quality: what a reviewer checks first (the head gate's measures, which brain extraction
+    and which ventricle naming ran, the atlas registration's figures), JSON-serialisable.
     """
     labels: sitk.Image
     masks: Dict[str, np.ndarray]
@@ -83,6 +91,7 @@ class CompartmentResult:
     brain_extracted: bool
     tissue_means: np.ndarray
     options: dict = field(default_factory=dict)
+    quality: dict = field(default_factory=dict)
 
 
 def _image(array: np.ndarray, reference: sitk.Image) -> sitk.Image:
@@ -255,10 +264,59 @@ def merge_disjoint(masks: Dict[str, np.ndarray], reference: sitk.Image) -> sitk.
     return _image(out, reference)
 
 
+#: least grey and white matter (mL) a brain shows; adult ranges are 710-980 and 260-600 mL (Hsu
+#: et al. 2015, Table 1), and a newborn's brain holds over 150 mL of each
+MIN_GREY_ML = 150.0
+MIN_WHITE_ML = 100.0
+
+
+def check_brain_tissue(grey: np.ndarray, white: np.ndarray, voxel_ml: float) -> None:
+    """Refuse a T1 whose cavity holds too little grey or white matter to be a brain."""
+    grey_ml, white_ml = float(grey.sum()) * voxel_ml, float(white.sum()) * voxel_ml
+    if grey_ml < MIN_GREY_ML or white_ml < MIN_WHITE_ML:
+        raise InputError(f"T1: no brain found: the cavity holds {grey_ml:.0f} mL of grey and {white_ml:.0f} mL "
+                         f"of white matter (a brain: over {MIN_GREY_ML:g} and {MIN_WHITE_ML:g}); is this a head MRI?")
+
+
+#: a learned brain mask outside these volumes (mL) is not trusted: the classical one runs
+LEARNED_BRAIN_ML = (500.0, 2500.0)
+
+
+def guided_brain(classical: np.ndarray, learned: np.ndarray, spacing_mm, margin_mm: float,
+                 core_mm: float) -> np.ndarray:
+    """The classical brain mask corrected by a learned one: cut to within *margin_mm* of it (no
+    scalp, neck or orbit joined through a thin band) and holding its core (the learned mask
+    eroded by *core_mm*: cerebellum and brainstem, which a thresholded erosion can cut off).
+
+    The learned mask (deepbet's) also holds the CSF around the brain; its eroded core keeps the
+    classical edge, along which the T1-only skull is grown, where the classical one found it.
+    """
+    return largest_component((classical & dilate_mm(learned, margin_mm, spacing_mm))
+                             | erode_mm(learned, core_mm, spacing_mm))
+
+
+def _learned_brain(t1: sitk.Image, head: np.ndarray, method: str, progress: Progress):
+    """(brain mask or None, what ran) for the option *method*: "auto", "learned" or "classical"."""
+    from .learned_brain import learned_brain_available, learned_brain_mask, learned_brain_reason
+    if method not in ("auto", "learned", "classical"):
+        raise InputError(f"brain_extraction: {method!r}; choose auto, learned or classical")
+    if method == "classical":
+        return None, "classical"
+    if not learned_brain_available():
+        if method == "learned":
+            raise InputError(f"learned brain extraction unavailable: {learned_brain_reason()}")
+        return None, f"classical (learned unavailable: {learned_brain_reason()})"
+    mask = (sitk.GetArrayFromImage(learned_brain_mask(t1, progress=progress)) > 0) & head
+    volume_ml = float(mask.sum() * np.prod(t1.GetSpacing())) / 1000.0
+    if not LEARNED_BRAIN_ML[0] <= volume_ml <= LEARNED_BRAIN_ML[1]:
+        return None, f"classical (the learned mask held {volume_ml:.0f} mL)"
+    return mask, "learned (deepbet 1.0.2 networks on ONNX Runtime)"
+
+
 def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
                          t2_to_t1: Optional[sitk.Transform] = None,
                          progress: Optional[Progress] = None, **options) -> CompartmentResult:
-    """Segment a head MRI into the DESIGN.md compartments on the T1 grid.
+    """Segment a head MRI into the docs/DESIGN.md compartments on the T1 grid.
 
     Parameters
     ----------
@@ -281,8 +339,10 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     opt = dict(DEFAULTS, **options)
     progress = progress or silent()
     t1 = validate_image(t1, "T1")
+    head_measures = check_head(t1, "T1")
     if t2 is not None:
         t2 = validate_image(t2, "T2")
+        check_grid(t2, "T2")
     sp = t1.GetSpacing()
 
     progress(0.0, "bias correction")
@@ -321,6 +381,11 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         t2c = correct_bias(t2r, inside).corrected if np.any(sitk.GetArrayViewFromImage(inside)) else t2r
 
     progress(0.35, "brain extraction")
+    extraction = "none (brain-extracted input)"
+    learned = None
+    if not extracted:
+        learned, extraction = _learned_brain(t1, head_arr, opt["brain_extraction"],
+                                             progress.sub("learned brain extraction", 0.35, 0.45))
     if extracted:
         brain_arr = head_arr.copy()
     else:
@@ -334,6 +399,8 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
                 extract_brain(t1_tissue, head, erosion_mm=opt["brain_erosion_mm"])) > 0
             if other.sum() < brain_arr.sum():
                 brain_arr = other
+        if learned is not None:
+            brain_arr = guided_brain(brain_arr, learned, sp, opt["learned_margin_mm"], opt["learned_core_mm"])
 
     progress(0.5, "CSF and cranial cavity")
     csf_t2 = None
@@ -420,6 +487,7 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         csf = icv & (cls == CSF_CLASS)
         white = icv & (cls == WM_CLASS)
         grey = icv & (cls == GM_CLASS)
+    check_brain_tissue(grey, white, float(np.prod(sp)) / 1000.0)
     if opt["separate_sulci"]:
         seam = sulcal_seam(grey, largest_component(white), sp, csf_evidence=post[CSF_CLASS - 1],
                            min_evidence=opt["seam_min_csf_posterior"])
@@ -427,7 +495,9 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         csf |= seam
 
     progress(0.75, "ventricles")
-    csf_named = split_ventricles(csf, grey | white, icv, sp, direction=t1.GetDirection())
+    csf_named, grey, white, naming = name_ventricles(
+        opt["atlas"], t1_tissue, icv, csf, grey, white, t2=t2_tissue, grey_level=float(tis.means[GM_CLASS - 1, 0]),
+        progress=progress.sub("atlas", 0.75, 0.8))
     for _ in range(int(opt["ventricle_lining"])):
         csf_named, grey, white = resolve_ventricle_lining(
             csf_named, grey, white, sitk.GetArrayViewFromImage(t1_tissue), float(tis.means[WM_CLASS - 1, 0]), sp)
@@ -451,7 +521,13 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     masks["third_ventricle"] = csf_named == L.THIRD_VENTRICLE
     masks["fourth_ventricle"] = csf_named == L.FOURTH_VENTRICLE
     labels = merge_disjoint(masks, t1)
+    quality = {"head_gate": head_measures.as_dict(),
+               "brain_extraction": extraction,
+               "grey_white_cnr": round(cnr, 2), **naming}
     progress(1.0, "compartments done")
     return CompartmentResult(labels=labels, masks=masks, t1_corrected=t1c, t2_on_t1=t2c,
                              head=head, intracranial=icv_img, brain=_image(brain_arr, t1),
-                             brain_extracted=extracted, tissue_means=tis.means, options=dict(opt, stds=tis.stds.ravel().round(1).tolist(), grey_white_cnr=round(cnr, 2)))
+                             brain_extracted=extracted, tissue_means=tis.means,
+                             options=dict(opt, stds=tis.stds.ravel().round(1).tolist(), grey_white_cnr=round(cnr, 2),
+                                          **naming),
+                             quality=quality)

@@ -3,7 +3,7 @@
 - ``surfaces/<name>.stl``: each closed surface in LPS mm (3D printing, CAD, any mesher).
 - ``head_mesh.msh``: the tetrahedral mesh in gmsh 2.2 format through meshio, the label as
   the physical (and geometrical) tag of each tetrahedron (FEniCS, SfePy, GetDP, SimNIBS).
-- ``head.obj`` + ``head.mtl`` and ``head.gltf``: every surface with its DESIGN.md color, from
+- ``head.obj`` + ``head.mtl`` and ``head.gltf``: every surface with its docs/DESIGN.md color, from
   VTK's exporters. OBJ keeps LPS mm; glTF follows its own convention (metres, +Y up, +Z
   to the front), so the head stands upright in a VR viewer: glTF (x, y, z) = 0.001 * (L, S, A).
 

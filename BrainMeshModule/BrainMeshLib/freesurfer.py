@@ -3,7 +3,7 @@ ribbon.mgz) as the grey/white matter and ventricle source, in BrainMesh label va
 
 FreeSurfer (Fischl 2012) labels each voxel with a code of its FreeSurferColorLUT: cortex
 and deep grey nuclei, cerebral and cerebellar white matter, brainstem, ventricles, CSF. The
-table :data:`FREESURFER_TO_BRAINMESH` maps every code onto the DESIGN.md labels (cortex,
+table :data:`FREESURFER_TO_BRAINMESH` maps every code onto the docs/DESIGN.md labels (cortex,
 cerebellar cortex and deep grey -> grey matter; cerebral/cerebellar white matter, brainstem,
 corpus callosum -> white matter; lateral and inferior lateral ventricles -> lateral
 ventricles; 3rd -> third, 4th -> fourth; CSF -> CSF). The ribbon (2/41 white, 3/42 cortex),
@@ -26,6 +26,7 @@ import SimpleITK as sitk
 
 from . import labels as L
 from .errors import InputError
+from .imageio import read_nibabel
 
 PathLike = Union[str, os.PathLike]
 
@@ -84,34 +85,8 @@ def map_freesurfer_codes(codes: np.ndarray) -> Tuple[np.ndarray, Dict[int, int]]
 
 
 def read_mgz(path: PathLike, what: str = "FreeSurfer volume") -> sitk.Image:
-    """An .mgz (or any nibabel-readable) label volume as a SimpleITK image in LPS.
-
-    The nibabel affine maps voxel (i, j, k) to RAS mm; LPS = diag(-1, -1, 1) RAS. Values are
-    kept as int32 codes.
-    """
-    import nibabel as nib
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{what}: {p}: no such file")
-    try:
-        img = nib.load(str(p))
-        data = np.asanyarray(img.dataobj)
-    except Exception as exc:  # nibabel raises several types for unreadable files
-        raise InputError(f"{what}: {p}: not a volume nibabel can read ({type(exc).__name__})") from None
-    if data.ndim == 4 and data.shape[3] == 1:
-        data = data[..., 0]
-    if data.ndim != 3:
-        raise InputError(f"{what}: {p}: {data.ndim}D data; a 3D label volume is needed")
-    affine = np.diag([-1.0, -1.0, 1.0, 1.0]) @ img.affine
-    spacing = np.linalg.norm(affine[:3, :3], axis=0)
-    if np.any(spacing <= 0) or not np.all(np.isfinite(affine)):
-        raise InputError(f"{what}: {p}: degenerate voxel-to-world matrix")
-    direction = affine[:3, :3] / spacing
-    out = sitk.GetImageFromArray(np.ascontiguousarray(np.transpose(data.astype(np.int32), (2, 1, 0))))
-    out.SetSpacing(tuple(float(s) for s in spacing))
-    out.SetOrigin(tuple(float(o) for o in affine[:3, 3]))
-    out.SetDirection(tuple(float(d) for d in direction.ravel()))
-    return out
+    """An .mgz (or any nibabel-readable) label volume as a SimpleITK image in LPS, int32 codes."""
+    return sitk.Cast(read_nibabel(path, what), sitk.sitkInt32)
 
 
 def read_freesurfer_labels(aseg: PathLike, ribbon: Optional[PathLike] = None,
@@ -168,3 +143,83 @@ def with_freesurfer_brain(labels: sitk.Image, freesurfer: sitk.Image) -> sitk.Im
     img = sitk.GetImageFromArray(out.astype(np.uint8))
     img.CopyInformation(labels)
     return img
+
+
+#: a registration that moves no point of the brain's box by more than this (mm) leaves the
+#: labels where they are (FreeSurfer keeps the scanner coordinates of the T1 it ran on)
+ALIGNED_WITHIN_MM = 1.0
+
+
+#: pseudo-intensities of the labels that drive the registration of two label maps: the
+#: grey/white and ventricle walls inside the brain fix its pose better than its outline does
+_PSEUDO_T1 = {L.CSF: 0.3, L.GREY_MATTER: 1.0, L.WHITE_MATTER: 2.0, L.LATERAL_VENTRICLES: 0.3,
+              L.THIRD_VENTRICLE: 0.3, L.FOURTH_VENTRICLE: 0.3}
+
+
+def _brain_overlap(fs_on_ref: sitk.Image, cavity: np.ndarray) -> float:
+    fs = sitk.GetArrayViewFromImage(fs_on_ref) > 0
+    return float((fs & cavity).sum()) / max(int(fs.sum()), 1)
+
+
+def _pseudo_t1(labels: sitk.Image, spacing_mm: float = 2.0) -> sitk.Image:
+    """Label map -> smooth pseudo-T1 at *spacing_mm*, cropped to the labelled box."""
+    a = sitk.GetArrayViewFromImage(labels)
+    lut = np.zeros(256, np.float32)
+    for value, level in _PSEUDO_T1.items():
+        lut[value] = level
+    img = sitk.GetImageFromArray(lut[np.clip(a, 0, 255)])
+    img.CopyInformation(labels)
+    nz = np.argwhere(a > 0)
+    if len(nz):
+        lo = np.maximum(nz.min(axis=0) - 8, 0)[::-1]
+        hi = np.minimum(nz.max(axis=0) + 9, a.shape)[::-1]
+        img = sitk.RegionOfInterest(img, [int(h - lo_) for lo_, h in zip(lo, hi)], [int(v) for v in lo])
+    img = sitk.SmoothingRecursiveGaussian(img, spacing_mm / 2)
+    size = [max(int(round(n * s / spacing_mm)), 8) for n, s in zip(img.GetSize(), img.GetSpacing())]
+    return sitk.Resample(img, size, sitk.Transform(), sitk.sitkLinear, img.GetOrigin(), (spacing_mm,) * 3,
+                         img.GetDirection(), 0.0, sitk.sitkFloat32)
+
+
+def _largest_shift_mm(transform: sitk.Transform, image: sitk.Image) -> float:
+    """Largest displacement (mm) *transform* gives the corners of *image*'s box."""
+    size = image.GetSize()
+    corners = [image.TransformContinuousIndexToPhysicalPoint([c * (n - 1) for c, n in zip(corner, size)])
+               for corner in np.ndindex(2, 2, 2)]
+    return max(float(np.linalg.norm(np.subtract(transform.TransformPoint(p), p))) for p in corners)
+
+
+def align_freesurfer_labels(fs_labels: sitk.Image, reference_labels: sitk.Image):
+    """FreeSurfer labels (BrainMesh values, own grid) onto BrainMesh's label grid, registered when needed.
+
+    The two label maps, as smooth pseudo-T1 images at 2 mm, are registered rigidly (mean
+    squares, centred by their moments); a transform that moves the brain's box by under
+    :data:`ALIGNED_WITHIN_MM` means the labels were already in place (same scanner space)
+    and they are resampled through physical space alone, otherwise through the transform
+    (an aseg of another scan of the subject).
+
+    Returns
+    -------
+    (labels on *reference_labels*' grid, uint8; dict with "registered", "shift_mm" and
+    "fraction_inside_cavity": the share of FreeSurfer's brain inside BrainMesh's cavity)
+    """
+    fixed, moving = _pseudo_t1(reference_labels), _pseudo_t1(fs_labels)
+    start = sitk.CenteredTransformInitializer(fixed, moving, sitk.Euler3DTransform(),
+                                              sitk.CenteredTransformInitializerFilter.MOMENTS)
+    reg = sitk.ImageRegistrationMethod()
+    reg.SetMetricAsMeanSquares()
+    reg.SetInterpolator(sitk.sitkLinear)
+    reg.SetOptimizerAsRegularStepGradientDescent(learningRate=1.0, minStep=1e-4, numberOfIterations=300,
+                                                 relaxationFactor=0.7)
+    reg.SetOptimizerScalesFromPhysicalShift()
+    reg.SetShrinkFactorsPerLevel([2, 1])
+    reg.SetSmoothingSigmasPerLevel([2.0, 0.0])
+    reg.SmoothingSigmasAreSpecifiedInPhysicalUnitsOn()
+    reg.SetInitialTransform(sitk.Euler3DTransform(start), inPlace=False)
+    transform = reg.Execute(fixed, moving)
+    shift = _largest_shift_mm(transform, moving)
+    registered = shift > ALIGNED_WITHIN_MM
+    moved = sitk.Resample(fs_labels, reference_labels, transform if registered else sitk.Transform(),
+                          sitk.sitkNearestNeighbor, 0, sitk.sitkUInt8)
+    cav = np.isin(sitk.GetArrayViewFromImage(reference_labels), L.INTRACRANIAL)
+    return moved, {"registered": registered, "shift_mm": round(shift, 2),
+                   "fraction_inside_cavity": round(_brain_overlap(moved, cav), 4)}

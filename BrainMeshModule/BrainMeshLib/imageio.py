@@ -2,7 +2,8 @@
 
 Every command and the Slicer logic read their images through :func:`read_image`, so the
 same bad input gives the same one-line :class:`~BrainMeshLib.errors.InputError` everywhere.
-Readable: whatever SimpleITK reads (NIfTI, NRRD, MHA/MHD, ...) and a DICOM series folder.
+Readable: whatever SimpleITK reads (NIfTI, NRRD, MHA/MHD, ...), a DICOM series folder, and
+FreeSurfer's .mgz/.mgh (through nibabel, which SimpleITK does not read).
 """
 
 import gzip
@@ -17,6 +18,7 @@ import SimpleITK as sitk
 
 from .atomic import atomic_path
 from .errors import InputError
+from .headgate import check_grid
 
 PathLike = Union[str, os.PathLike]
 
@@ -39,6 +41,42 @@ def _read_dicom_series(folder: Path) -> sitk.Image:
         series = sorted(series, key=lambda s: -len(reader.GetGDCMSeriesFileNames(str(folder), s)))
     reader.SetFileNames(reader.GetGDCMSeriesFileNames(str(folder), series[0]))
     return reader.Execute()
+
+
+#: suffixes read through nibabel: FreeSurfer's volume format
+NIBABEL_SUFFIXES = (".mgz", ".mgh")
+
+
+def read_nibabel(path: PathLike, what: str = "image") -> sitk.Image:
+    """A volume nibabel reads (.mgz/.mgh) as a SimpleITK image in LPS, values as stored.
+
+    nibabel's affine maps voxel (i, j, k) to RAS mm; LPS = diag(-1, -1, 1) RAS.
+    """
+    import nibabel as nib
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{what}: {p}: no such file")
+    try:
+        img = nib.load(str(p))
+        data = np.asanyarray(img.dataobj)
+    except Exception as exc:  # nibabel raises several types for unreadable files
+        raise InputError(f"{what}: {p}: not a volume nibabel can read ({type(exc).__name__})") from None
+    if data.ndim == 4 and data.shape[3] == 1:
+        data = data[..., 0]
+    if data.ndim != 3:
+        raise InputError(f"{what}: {p}: {data.ndim}D data; a 3D volume is needed")
+    affine = np.diag([-1.0, -1.0, 1.0, 1.0]) @ img.affine
+    spacing = np.linalg.norm(affine[:3, :3], axis=0)
+    if not np.all(np.isfinite(affine)) or np.any(spacing <= 0):
+        raise InputError(f"{what}: {p}: degenerate voxel-to-world matrix")
+    data = data.astype(data.dtype.newbyteorder("="), copy=False)  # MGH files are big-endian
+    if data.dtype == np.float64:
+        data = data.astype(np.float32)
+    out = sitk.GetImageFromArray(np.ascontiguousarray(np.transpose(data, (2, 1, 0))))
+    out.SetSpacing(tuple(float(s) for s in spacing))
+    out.SetOrigin(tuple(float(o) for o in affine[:3, 3]))
+    out.SetDirection(tuple(float(d) for d in (affine[:3, :3] / spacing).ravel()))
+    return out
 
 
 def _spacing_in_header(p: Path) -> Optional[list]:
@@ -146,6 +184,8 @@ def read_image(path: PathLike, what: str = "image", *, scalar: bool = True,
     try:
         if p.is_dir():
             image = _read_dicom_series(p)
+        elif p.name.lower().endswith(NIBABEL_SUFFIXES):
+            image = read_nibabel(p, what)
         else:
             image = sitk.ReadImage(str(p))
     except InputError:
@@ -161,8 +201,10 @@ def read_image(path: PathLike, what: str = "image", *, scalar: bool = True,
                          + (f" ({detail})" if detail else "")) from None
     finally:
         sitk.ProcessObject.SetGlobalWarningDisplay(warnings)
-    return validate_image(image, what=f"{what}: {p}", scalar=scalar, max_voxels=max_voxels,
-                          allow_constant=allow_constant, pixel_type=pixel_type)
+    image = validate_image(image, what=f"{what}: {p}", scalar=scalar, max_voxels=max_voxels,
+                           allow_constant=allow_constant, pixel_type=pixel_type)
+    check_grid(image, f"{what}: {p}")
+    return image
 
 
 def validate_image(image: sitk.Image, what: str = "image", *, scalar: bool = True,

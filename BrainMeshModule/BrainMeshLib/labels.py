@@ -1,4 +1,4 @@
-"""The label table of DESIGN.md: values, names, colors and Slicer terminology codes.
+"""The label table of docs/DESIGN.md: values, names, colors and Slicer terminology codes.
 
 One label per voxel; compartments never overlap. Colors are RGB 0-255.
 Terminology entries follow Slicer's format

@@ -4,7 +4,7 @@ Radius-edge ratio (circumradius over shortest edge; TetGen's own quality bound, 
 for the regular tetrahedron) and minimum dihedral angle (VTK's mesh-quality filter; 70.5
 degrees for the regular tetrahedron) per tetrahedron, with the fraction that meets the
 bounds; the volume of each label against the label map; and, for surfaces, the checks of
-:mod:`BrainMeshLib.surface_checks`. Rows follow DESIGN.md: ``mesh measure min mean max
+:mod:`BrainMeshLib.surface_checks`. Rows follow docs/DESIGN.md: ``mesh measure min mean max
 fraction_ok``.
 
 References
@@ -144,7 +144,7 @@ def _row(mesh, measure, values, ok) -> dict:
 
 def mesh_quality(grid: vtk.vtkUnstructuredGrid, labels: Optional[sitk.Image] = None,
                  mesh: str = "head_mesh") -> List[dict]:
-    """Rows for mesh_quality.tsv (DESIGN.md columns: mesh measure min mean max fraction_ok).
+    """Rows for mesh_quality.tsv (docs/DESIGN.md columns: mesh measure min mean max fraction_ok).
 
     Parameters
     ----------
@@ -212,7 +212,7 @@ def surface_quality(check_report: dict) -> List[dict]:
 
 
 def write_quality_tsv(rows: List[dict], path) -> "Path":
-    """Write mesh_quality.tsv (tab-separated, header row, DESIGN.md columns) atomically."""
+    """Write mesh_quality.tsv (tab-separated, header row, docs/DESIGN.md columns) atomically."""
     from .atomic import write_text
     lines = ["\t".join(COLUMNS)]
     for r in rows:

@@ -6,7 +6,7 @@ provides the same MRML classes without Qt.
 
 A scene is built from files the pipeline already wrote (volumes, the .seg.nrrd, .vtp
 surfaces, the centerline .mrk.json, .tsv tables, .tfm transforms): each becomes a real
-MRML node with its storage node (the reader Slicer will use) and display node (the DESIGN.md
+MRML node with its storage node (the reader Slicer will use) and display node (the docs/DESIGN.md
 colors), all under one subject-hierarchy folder per run, and the scene is written by MRML
 itself (``vtkMRMLScene.Commit``), so it is what Slicer writes. A .mrb is the same scene
 zipped with every file it references, as Slicer bundles it.
@@ -181,7 +181,7 @@ def nodes_by_class(scene, class_name: str) -> list:
 #
 # In memory, for the Slicer modules' Logic: SimpleITK images (LPS) <-> volume nodes (RAS),
 # label maps <-> segmentation nodes, LPS polydata <-> model nodes, centerlines -> curves,
-# tables -> table nodes. Every node gets a display node with the DESIGN.md colors.
+# tables -> table nodes. Every node gets a display node with the docs/DESIGN.md colors.
 
 _LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 
@@ -275,7 +275,7 @@ def segmentation_node_from_labels(scene, labels, name: str, reference_volume_nod
 
 
 def labels_from_segmentation_node(node, reference):
-    """Label map (uint8, values of the DESIGN.md table) of a segmentation node on the grid
+    """Label map (uint8, values of the docs/DESIGN.md table) of a segmentation node on the grid
     of the SimpleITK image *reference*; segments are matched to labels by name or
     terminology code, as :func:`segio.read_seg_nrrd` does."""
     import vtk
@@ -1068,7 +1068,8 @@ class SceneBuilder:
 
 
 def _commit(scene, path: Path) -> None:
-    scene.SetVersion(MRML_VERSION)
+    version = scene.GetVersion()
+    scene.SetVersion(MRML_VERSION)   # the written file's stamp only: the scene keeps its own (restored below)
     scene.SetRootDirectory(str(path.parent.resolve()))
     # MRML refuses a hidden file name (atomic_path's ".tmp-" prefix), so use a visible one
     tmp = path.with_name(f"{path.name[:-len(path.suffix)]}-writing-{os.getpid()}{path.suffix}")
@@ -1080,6 +1081,7 @@ def _commit(scene, path: Path) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
+        scene.SetVersion(version or "")
     scene.SetURL(str(path.resolve()))
 
 
@@ -1167,6 +1169,9 @@ def _save_live_scene_bundle(scene, top: Path) -> None:
         node_ids.add(node.GetID())
         if node.IsA("vtkMRMLStorageNode"):
             storage_files[node.GetID()] = node.GetFileName()
+    # the bundle's .mrml carries the stamp; the live scene gets its own version back (else Slicer
+    # would save it later as a legacy 4.4 scene and read it back through the old-scene conversions)
+    version = scene.GetVersion()
     scene.SetVersion(MRML_VERSION)
     if scene is getattr(slicer, "mrmlScene", None) and hasattr(slicer, "app"):
         app_logic = slicer.app.applicationLogic()  # inside Slicer: the application's own
@@ -1193,6 +1198,7 @@ def _save_live_scene_bundle(scene, top: Path) -> None:
                 node.SetFileName(file_name if file_name is not None else "")
         scene.SetURL(url or "")
         scene.SetRootDirectory(root or "")
+        scene.SetVersion(version or "")
 
 
 # ---------------------------------------------------------------- the demo scene
@@ -1217,7 +1223,7 @@ def write_rigid_tfm(matrix, path: PathLike) -> Path:
 
 def demo_scene(phantom_dir: PathLike, out_dir: PathLike, mrb: bool = True,
                flow_dir: Optional[PathLike] = None) -> Dict[str, Path]:
-    """The scene of issue 2's demo: phantom volumes (each under its true transform to the
+    """The phantom's demo scene: phantom volumes (each under its true transform to the
     T1, so they show aligned), truth labels as a segmentation, true centerlines as curves
     (and as a model), written into *out_dir*; with *flow_dir*, the flow run on them too.
 

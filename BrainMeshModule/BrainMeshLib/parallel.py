@@ -83,8 +83,16 @@ def map_items(work: Callable, items: Iterable[Hashable], *, cost: Optional[Calla
 
 def can_fork() -> bool:
     """Whether :func:`map_items` may run work in forked children: on Linux (fork is the
-    platform's own way there; macOS system libraries are not fork-safe, Windows has none)."""
-    return sys.platform.startswith("linux")
+    platform's own way there; macOS system libraries are not fork-safe, Windows has none), and
+    never inside the 3D Slicer application (a forked copy of its Qt and OpenGL state is unsafe;
+    Slicer's modules run the work in a child process, where forking is fine)."""
+    return sys.platform.startswith("linux") and not in_slicer_application()
+
+
+def in_slicer_application() -> bool:
+    """Whether this process is the 3D Slicer application (its ``slicer`` module has ``app``),
+    which must never be forked."""
+    return getattr(sys.modules.get("slicer"), "app", None) is not None
 
 
 def _run_in_child(work: Callable, item, conn) -> None:

@@ -11,13 +11,17 @@ from .progress import Progress, silent
 
 
 def run_compartments(t1, t2, out_dir: Path, progress: Optional[Progress] = None,
-                     t2_transform=None, biometrics_name: str = "biometrics.tsv") -> dict:
-    """T1 (and T2) -> out_dir/labels.nii.gz, compartments.seg.nrrd, biometrics.tsv.
+                     t2_transform=None, biometrics_name: str = "biometrics.tsv",
+                     aseg=None, ribbon=None) -> dict:
+    """T1 (and T2) -> out_dir/labels.nii.gz, compartments.seg.nrrd, biometrics.tsv, quality.json.
 
     *t2_transform* (optional): rigid transform or .tfm path mapping T1 points to T2 points
     (``brainmesh register`` output); without it a T2 on another grid is registered here.
     *biometrics_name*: file name of the volume biometrics (``run`` keeps them apart and
     merges them with the surface biometrics into biometrics.tsv).
+    *aseg* (optional): FreeSurfer aseg.mgz / aparc+aseg.mgz (and *ribbon*, ribbon.mgz) whose
+    brain labels replace BrainMesh's inside the cranial cavity (:mod:`.freesurfer`); scalp,
+    skull and the cavity stay BrainMesh's.
     """
     from .biometrics import volume_biometrics, write_biometrics_tsv
     from .compartments import segment_compartments
@@ -28,20 +32,45 @@ def run_compartments(t1, t2, out_dir: Path, progress: Optional[Progress] = None,
     # every input is read and validated before anything is written
     t1_img = read_image(t1, "T1")
     t2_img = read_image(t2, "T2") if t2 is not None else None
+    fs_labels = None
+    if aseg is not None:
+        from .freesurfer import read_freesurfer_labels
+        fs_labels = read_freesurfer_labels(aseg, ribbon)
+    elif ribbon is not None:
+        from .errors import InputError
+        raise InputError("--ribbon: needs --aseg (the ribbon refines an aseg's cortex)")
     if isinstance(t2_transform, (str, Path)):
         import SimpleITK as sitk
         t2_transform = sitk.ReadTransform(str(t2_transform))
     result = segment_compartments(t1_img, t2_img, t2_to_t1=t2_transform,
                                   progress=progress.sub("compartments", 0.0, 0.9))
+    labels, quality = result.labels, dict(result.quality)
+    if fs_labels is not None:
+        from .freesurfer import align_freesurfer_labels, with_freesurfer_brain
+        progress(0.9, "FreeSurfer labels onto the T1")
+        fs_on_t1, fs_quality = align_freesurfer_labels(fs_labels, labels)
+        labels = with_freesurfer_brain(labels, fs_on_t1)
+        quality["brain_labels"] = dict(fs_quality, source="FreeSurfer", aseg=str(aseg),
+                                       ribbon=str(ribbon) if ribbon else None)
     out = Path(out_dir)
-    rows = volume_biometrics(result.labels)
+    rows = volume_biometrics(labels)
+    quality["flags"] = [f"{r['structure']} {r['quantity']} {r['value']} {r['unit']} outside "
+                        f"{r['reference_low']}-{r['reference_high']}" for r in rows if r["status"] == "out-of-range"]
     paths = {
-        "labels": write_image(result.labels, out / "labels.nii.gz"),
-        "segmentation": write_label_seg_nrrd(result.labels, out / "compartments.seg.nrrd"),
+        "labels": write_image(labels, out / "labels.nii.gz"),
+        "segmentation": write_label_seg_nrrd(labels, out / "compartments.seg.nrrd"),
         "biometrics": write_biometrics_tsv(rows, out / biometrics_name),
+        "quality": write_quality(quality, out / "quality.json"),
     }
     progress(1.0, f"compartments written to {out}")
     return paths
+
+
+def write_quality(quality: dict, path: Path) -> Path:
+    """The run's quality record (head gate, brain extraction, atlas, flags) as JSON, atomically."""
+    import json
+    from .atomic import write_text
+    return write_text(Path(path), json.dumps(quality, indent=2, sort_keys=True, default=str) + "\n")
 
 
 def run_surfaces(labels, out_dir: Path, progress: Optional[Progress] = None) -> dict:
@@ -74,7 +103,7 @@ def run_surfaces(labels, out_dir: Path, progress: Optional[Progress] = None) -> 
     values = set(int(v) for v in np.unique(sitk.GetArrayViewFromImage(image)))
     unknown = sorted(values - set(L.BY_VALUE) - {0})
     if unknown:
-        raise InputError(f"--labels: values {unknown} are not BrainMesh labels (0-10, DESIGN.md)")
+        raise InputError(f"--labels: values {unknown} are not BrainMesh labels (0-10, docs/DESIGN.md)")
     if L.SCALP not in values and not (values & set(L.INTRACRANIAL)):
         raise InputError("--labels: no compartment label (1-8) to build surfaces from")
     surfaces = extract_surfaces(image, progress=progress.sub("surfaces", 0.0, 0.45))
@@ -134,7 +163,8 @@ def _written(result) -> List[Path]:
     return [Path(p) for p in result]
 
 
-def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[Progress] = None) -> dict:
+def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[Progress] = None,
+            aseg=None, ribbon=None) -> dict:
     """Every stage on one subject, into *out_dir*; stages whose inputs did not change are reused.
 
     Stages (each keyed by the content of its inputs, see :mod:`.cache`): registration of
@@ -150,20 +180,35 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
         only stages whose input files or options changed run again.
     t1 : path of the T1 (the reference grid and physical frame of every output);
     t2, mra, mrv : optional paths (any grid; registered to the T1).
+    aseg, ribbon : optional FreeSurfer aseg.mgz (and ribbon.mgz): the brain labels inside the
+        cranial cavity (see :func:`run_compartments`).
 
     Returns
     -------
     dict: "log" (list of (stage, "ran" | "reused")).
     """
     from .cache import StageCache
+    from .errors import InputError
+    from .headgate import check_head
     from .imageio import read_image
 
     progress = progress or silent()
     out_dir = Path(out_dir)
     given = {k: Path(v) for k, v in {"T1": t1, "T2": t2, "MRA": mra, "MRV": mrv}.items() if v is not None}
     for name, path in given.items():  # every input validated before anything is written
-        read_image(path, name)
+        image = read_image(path, name)
+        if name == "T1":
+            check_head(image, name)
+    if aseg is not None:
+        from .freesurfer import read_freesurfer_labels
+        read_freesurfer_labels(aseg, ribbon)
+    elif ribbon is not None:
+        raise InputError("--ribbon: needs --aseg (the ribbon refines an aseg's cortex)")
+    if "MRA" in given:   # the vessel stage's VMTK, before hours of the other stages
+        from VesselLib.vmtk_shim import require_vmtk
+        require_vmtk()
     out_dir.mkdir(parents=True, exist_ok=True)
+    given = _readable_copies(given, out_dir)
     cache = StageCache(out_dir)
     t1_path = given["T1"]
     reg = out_dir / "registration"
@@ -190,9 +235,11 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
 
     p = sub("compartments")
     t2_tfm = reg / "T2.tfm" if "T2" in given else None
-    cache.run("compartments", [t1_path, given.get("T2"), t2_tfm], {},
+    fs_inputs = [Path(x) for x in (aseg, ribbon) if x is not None]
+    cache.run("compartments", [t1_path, given.get("T2"), t2_tfm] + fs_inputs, {},
               lambda: _written(run_compartments(t1_path, given.get("T2"), out_dir, progress=p,
-                                                t2_transform=t2_tfm, biometrics_name="volume_biometrics.tsv")))
+                                                t2_transform=t2_tfm, biometrics_name="volume_biometrics.tsv",
+                                                aseg=aseg, ribbon=ribbon)))
 
     if "MRA" in given:
         from VesselLib.pipeline import run_vessels
@@ -210,6 +257,17 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
     progress(1.0, f"done in {out_dir}: ran {', '.join(ran) or 'nothing'}"
              + (f"; reused {', '.join(reused)}" if reused else ""))
     return {"log": cache.log}
+
+
+def _readable_copies(given: dict, out_dir: Path) -> dict:
+    """Inputs only nibabel reads (FreeSurfer .mgz) as NIfTI copies in out_dir/inputs/, so that
+    every stage, the report and Slicer's storage nodes read them as they read any volume."""
+    from .imageio import NIBABEL_SUFFIXES, read_image, write_image
+    out = dict(given)
+    for name, path in given.items():
+        if path.name.lower().endswith(NIBABEL_SUFFIXES):
+            out[name] = write_image(read_image(path, name, pixel_type=None), out_dir / "inputs" / f"{name}.nii.gz")
+    return out
 
 
 def _downstream_plan(vessels: bool, scene: bool, compartments: bool = True) -> List[str]:
@@ -485,12 +543,14 @@ def _merge_biometrics(out_dir: Path, progress: Progress) -> Path:
 
 
 def _report_inputs(out_dir: Path) -> List[Path]:
-    names = ["labels.nii.gz", "biometrics.tsv", "mesh_quality.tsv"]
+    names = ["labels.nii.gz", "biometrics.tsv", "mesh_quality.tsv", "quality.json"]
     files = [out_dir / n for n in names if (out_dir / n).is_file()]
     return files + sorted((out_dir / "surfaces").glob("*.vtp"))
 
 
 def _write_run_report(out_dir: Path, t1_path: Path, progress: Progress) -> List[Path]:
+    import json
+
     import SimpleITK as sitk
 
     from .report import write_report
@@ -505,8 +565,10 @@ def _write_run_report(out_dir: Path, t1_path: Path, progress: Progress) -> List[
         labels = sitk.Mask(labels, sitk.Equal(v, 0)) + v
     surfaces = {p.stem: read_mesh(p) for p in sorted((out_dir / "surfaces").glob("*.vtp"))}
     rows = lambda name: read_table_tsv(out_dir / name).rows() if (out_dir / name).is_file() else []  # noqa: E731
+    quality = out_dir / "quality.json"
     html = write_report(out_dir, sitk.ReadImage(str(t1_path), sitk.sitkFloat32), labels, surfaces,
-                        rows("biometrics.tsv"), rows("mesh_quality.tsv"))
+                        rows("biometrics.tsv"), rows("mesh_quality.tsv"),
+                        run_quality=json.loads(quality.read_text(encoding="utf-8")) if quality.is_file() else None)
     progress(1.0, f"wrote {html}")
     return [html] + sorted((out_dir / "report_files").glob("*"))
 

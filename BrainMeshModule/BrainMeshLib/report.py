@@ -174,20 +174,40 @@ def _table(rows: List[dict], columns: List[str], status_col: Optional[str] = Non
     return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
 
 
+def _quality_section(quality: Optional[dict]) -> str:
+    """The quality record as a short list: what ran, how well the atlas registered, the flags."""
+    if not quality:
+        return ""
+    items = []
+    for key, value in sorted(quality.items()):
+        if key == "flags":
+            continue
+        if isinstance(value, dict):
+            value = ", ".join(f"{k} {v}" for k, v in sorted(value.items()))
+        items.append(f"<li>{html.escape(key.replace('_', ' '))}: {html.escape(str(value))}</li>")
+    flags = quality.get("flags") or []
+    flag_html = ("<p class='bad'>Look here first: " + "; ".join(html.escape(f) for f in flags) + "</p>"
+                 if flags else "<p class='ok'>Every compartment within its reference range.</p>")
+    return f"<h2>Quality record</h2>\n{flag_html}\n<ul>{''.join(items)}</ul>"
+
+
 def write_report(out_dir: PathLike, t1: Optional[sitk.Image], labels: sitk.Image,
                  surfaces: Dict[str, vtk.vtkPolyData], biometrics_rows: List[dict],
-                 quality_rows: List[dict], title: str = "BrainMesh report") -> Path:
+                 quality_rows: List[dict], title: str = "BrainMesh report",
+                 run_quality: Optional[dict] = None) -> Path:
     """Write out_dir/report.html with its pictures (report_files/*.png) next to it.
 
     Parameters
     ----------
     out_dir : folder of the run.
     t1 : the T1 (any grid); None draws the overlays on a blank background.
-    labels : label map (DESIGN.md values).
+    labels : label map (docs/DESIGN.md values).
     surfaces : name -> surface (mm), as from :func:`surfaces.extract_surfaces`.
     biometrics_rows : rows of biometrics.tsv (structure quantity value unit reference_low
         reference_high status ...).
     quality_rows : rows of mesh_quality.tsv (mesh measure min mean max fraction_ok).
+    run_quality : optional quality record of the compartments (quality.json): shown first,
+        with its flags, so that a reviewer knows where to look.
 
     Returns
     -------
@@ -213,10 +233,11 @@ def write_report(out_dir: PathLike, t1: Optional[sitk.Image], labels: sitk.Image
 body {{ font-family: sans-serif; margin: 1.5em; color: #222; }}
 figure {{ display: inline-block; margin: 0.4em; }} img {{ max-width: 420px; border: 1px solid #ccc; }}
 table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }} td, th {{ border: 1px solid #bbb; padding: 2px 8px; }}
-th {{ background: #eee; }} td.ok {{ color: #176317; }} td.bad {{ color: #a01010; font-weight: bold; }}
+th {{ background: #eee; }} .ok {{ color: #176317; }} .bad {{ color: #a01010; font-weight: bold; }}
 .sw {{ display: inline-block; width: 1em; height: 1em; border: 1px solid #888; margin: 0 4px 0 10px; vertical-align: middle; }}
 </style></head><body>
 <h1>{html.escape(title)}</h1>
+{_quality_section(run_quality)}
 <h2>Label map on the T1</h2>
 <p>Radiological orientation (the patient's right on the left). {legend}</p>
 {''.join(img(p, f'{k} slice') for k, p in slices.items())}

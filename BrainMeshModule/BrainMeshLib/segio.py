@@ -1,6 +1,6 @@
 """Label maps <-> Slicer segmentations (.seg.nrrd) and the label color table (.ctbl).
 
-A label map holds one compartment value per voxel (DESIGN.md label table). Slicer's
+A label map holds one compartment value per voxel (docs/DESIGN.md label table). Slicer's
 segmentation file stores the same voxels as a "Binary labelmap" representation in a NRRD
 file whose header describes each segment: name, color, LabelValue, layer, extent and a
 terminology tag (standard SNOMED CT codes, so Slicer shows "Skull", not "Segment_2").
@@ -94,7 +94,7 @@ def segmentation_dict(labels: sitk.Image, label_values: Optional[Iterable[int]] 
 
     Parameters
     ----------
-    labels : 3D label map, values of the DESIGN.md table (0 background).
+    labels : 3D label map, values of the docs/DESIGN.md table (0 background).
     label_values : write only these labels (default: every label present); other voxels
         become background.
     what : the role of the image in error messages.
@@ -147,7 +147,7 @@ def write_label_seg_nrrd(labels: sitk.Image, path: PathLike,
 
     Parameters
     ----------
-    labels : 3D label map (values of the DESIGN.md table), any geometry; the file keeps
+    labels : 3D label map (values of the docs/DESIGN.md table), any geometry; the file keeps
         the image's grid (origin, spacing in mm, direction) in LPS.
     path : output file, normally ending in ``.seg.nrrd``; written atomically.
     label_values : write only these labels (default: every label present).
@@ -204,7 +204,7 @@ def read_seg_nrrd(path: PathLike, reference: Optional[sitk.Image] = None,
 
     Returns
     -------
-    (labels, segments) : uint8 label map (values of the DESIGN.md table) on the file's grid
+    (labels, segments) : uint8 label map (values of the docs/DESIGN.md table) on the file's grid
     (or *reference*'s) and the segment metadata dicts as slicerio reads them.
     """
     import slicerio
@@ -242,7 +242,7 @@ def read_seg_nrrd(path: PathLike, reference: Optional[sitk.Image] = None,
 
 def color_table_text(table: Sequence[label_table.Label] = label_table.LABELS) -> str:
     """Slicer color table (.ctbl) text of the label table: ``value name R G B A`` per line."""
-    lines = ["# BrainMesh label table (DESIGN.md), generated from BrainMeshLib/labels.py",
+    lines = ["# BrainMesh label table (docs/DESIGN.md), generated from BrainMeshLib/labels.py",
              f"# {len(table) + 1} values",
              "0 background 0 0 0 0"]
     lines += [f"{lab.value} {lab.name} {lab.color[0]} {lab.color[1]} {lab.color[2]} 255"

@@ -1364,7 +1364,7 @@ def extract_surfaces(labels: sitk.Image, *, gap_mm: float = 0.2, target_edge_mm:
 
     Parameters
     ----------
-    labels : label map (values of DESIGN.md), any grid and orientation.
+    labels : label map (values of docs/DESIGN.md), any grid and orientation.
     gap_mm : minimum distance kept between nested surfaces and between siblings (mm).
     target_edge_mm : edge length of the output triangles (mm; half of it where the surface
         is thin or near a problem).

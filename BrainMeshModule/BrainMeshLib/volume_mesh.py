@@ -21,15 +21,8 @@ same; :func:`mesh_quality.bad_tetrahedra_causes` splits the bad tetrahedra so. M
 the latter are not forced, though: HXT sizes a surface node by the mean of its edges, so
 next to a short edge the interior tetrahedra are too large. Sizes graded from the short
 surface edges (:func:`short_edge_sizes`, Gmsh distance fields as the background size)
-lift the 1.5 mm phantom truth (session 5 surfaces) from 99.66 % of 1.98 M tetrahedra
-within both bounds to 99.90 % of 2.32 M (HXT optimisation threshold 0.2, Gmsh 35 s CPU).
-Gmsh options tried instead (HXT threshold 0.15-0.45, Netgen optimiser, Relocate3D, smaller
-sizes everywhere) and MMG3D around the bad tetrahedra changed the share by at most 0.07 %.
-Earlier figures (session 4): on the isotropic surfaces TetGen ``-pq2/10`` 98.25 % of
-1.5 M; on the marching-tetrahedra surfaces of 5831e5c (0.3 % of triangles under 10 degrees, edges down
-to 0.06 mm) TetGen 95.5 % of 4.2 M (its subface splitting and refinement multiply the
-tetrahedra on short edges; ``-O7/7`` changed nothing, ``-q1.8/12`` +0.6 % for +10 %
-tetrahedra and +40 % time), Gmsh 94.2 %.
+raise the share of tetrahedra within both quality bounds (figures and the options tried:
+docs/validation.md, "Tetrahedral mesh: trials").
 
 TetGen remains the fallback and the start of the optional MMG3D improvement (``improve``):
 TetGen ``-pY``, then the bad tetrahedra and two rings of neighbours remeshed with MMG3D
@@ -68,30 +61,13 @@ from .surfaces import SURFACE_TREE, polydata_arrays, tissue_map
 TETGEN_RADIUS_EDGE = 2.0
 TETGEN_MIN_DIHEDRAL_DEG = 10.0
 #: HXT optimises the tetrahedra with an aspect ratio under this (Gmsh's default 0.3).
-#: Measured on the 1.5 mm phantom truth (session 5 surfaces, 1.94-2.0 M tetrahedra, load 6):
-#: 0.3: 99.52 % within both bounds, 22.5 s CPU; 0.25: 99.54 %, 20.5 s; 0.2: 99.55 %, 17.0 s
-#: (as many as without optimisation: 17.2 s, 98.24 %); 0.15: 99.33 %, 15.1 s (slivers left).
+#: 0.2 keeps the quality of 0.3 at three quarters of its CPU time (docs/validation.md, "Tetrahedral mesh: trials").
 GMSH_OPTIMIZE_THRESHOLD = 0.2
 #: Graded interior: sizes grow by this many mm per mm of distance from the nearest surface
 #: triangle and from the nearest short surface edge, up to INTERIOR_MAX_MM (None: the sizes HXT
 #: interpolates from the surface triangles, about the surface edge throughout, and the
-#: short-edge ramps of session 5). Measured on the phantom truth surfaces of this session
-#: (tetrahedra; share within both bounds; wall / CPU s of the tetrahedra step on 2 cores
-#: shared with other jobs, load 1.5-4; 1 mm: benchmarks/meshing.py --surfaces, side by side):
-#:   growth  1.5 mm phantom                     1 mm phantom
-#:   None    2.29 M  99.938 %  29 / 30-33 s     2.47 M  99.884 %  36 / 42 s
-#:   0.2     2.23 M  99.934 %                   2.40 M  99.857 %
-#:   0.25    2.02 M  99.928 %                   2.09 M  99.861 %
-#:   0.3     1.85 M  99.913 %  16 / 17 s        1.87 M  99.846 %  19 / 25 s
-#:   0.4     1.63 M  99.835 %  (misses the 99.9 % bound)
-#:   0.5     1.49 M  99.584 %
-#: (the 1 mm phantom misses the 99.9 % bound with or without the grading).
-#: The number of bad tetrahedra hardly changes with the grading (1 mm: 2868 without, 2849 at
-#: 0.3; most sit on short surface edges or small surface angles); the share falls because the
-#: good ones are fewer. The growth from the short edges sets the quality: it is the one of the
-#: Extend fields that binds almost everywhere (a third of the surface nodes are short).
-#: Default 0.25, not 0.3: it keeps the 1.5 mm phantom 0.028 % above the 99.9 % bound (640
-#: tetrahedra) rather than 0.013 %, for 12 % fewer tetrahedra than without the grading.
+#: short-edge ramps alone). 0.25 keeps the 1.5 mm phantom above the 99.9 % bound for fewer tetrahedra
+#: than no grading (docs/validation.md, "Tetrahedral mesh: trials").
 INTERIOR_GROWTH: Optional[float] = 0.25
 INTERIOR_MAX_MM = 6.0
 
@@ -135,7 +111,7 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
     Returns
     -------
     vtkUnstructuredGrid of linear tetrahedra (LPS mm) with cell data "label" (uint8,
-    DESIGN.md values).
+    docs/DESIGN.md values).
 
     Raises
     ------
@@ -635,7 +611,8 @@ def _in_child(worker, *args, crashed: str, meanwhile: Optional[Callable[[], None
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
-    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    from .parallel import in_slicer_application
+    method = "fork" if "fork" in mp.get_all_start_methods() and not in_slicer_application() else "spawn"
     with tempfile.TemporaryDirectory(prefix="brainmesh_mesher_") as tmp:
         log = os.path.join(tmp, "child.log")
         try:

@@ -9,14 +9,18 @@ Every picture is a rendering of real geometry:
   (r_parent^3 = sum r_child^3), or the phantom's true centerlines when ``--centerlines``
   names a ``truth/centerlines.vtp`` (point data "Radius" in mm, cell data "Type");
 - with ``--phantom DIR`` a second screenshot shows the digital phantom's truth (scalp and
-  skull cut away, grey matter, arteries and veins as tubes of their true radius).
+  skull cut away, grey matter, arteries and veins as tubes of their true radius);
+- with ``--slicer-scene RESULTS`` (a folder of ``brainmesh run``) only the picture of the
+  results as Slicer's 3D view shows them is made (docs/slicer.md): Slicer's background
+  gradient, the surface models in the label table's colors (scalp and skull at the lowered
+  opacity the guide suggests), the centerlines as tubes of their radius, seen from the front.
 
 Run from the project root (needs an off-screen OpenGL, e.g. EGL)::
 
     VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow .venv/bin/python Resources/Screenshots/render_artwork.py \
         --centerlines PHANTOM/truth/centerlines.vtp --phantom PHANTOM
 
-Colors are those of the label table (:mod:`BrainMeshLib.labels`, DESIGN.md).
+Colors are those of the label table (:mod:`BrainMeshLib.labels`, docs/DESIGN.md).
 """
 
 import argparse
@@ -271,13 +275,96 @@ def phantom_actors(phantom_dir: Path):
             _actor(vessel_tubes(centerlines, 1), VEIN, specular=0.4)]
 
 
+#: Slicer's default 3D view background (qMRMLThreeDView): light blue-grey at the bottom, darker above
+SLICER_BACKGROUND = ((0.7568627, 0.7647059, 0.9098039), (0.4549020, 0.4705882, 0.7450980))
+#: surface file -> opacity in the Slicer picture (outer layers lowered and CSF, grey matter hidden, as a user
+#: does in the Segmentations module to see the white matter, ventricles and vessels inside)
+SLICER_OPACITY = {"scalp": 0.15, "skull": 0.25, "csf": 0.0, "grey_matter": 0.0}
+
+
+def slicer_scene_actors(results: Path):
+    """The surface models and centerline tubes of a results folder, in the label table's colors."""
+    sys.path.insert(0, str(ROOT / "BrainMeshModule"))
+    from BrainMeshLib import labels as label_table
+    actors = []
+    for path in sorted((results / "surfaces").glob("*.vtp")):
+        name = path.stem
+        label = label_table.BY_NAME.get(name)
+        opacity = SLICER_OPACITY.get(name, 1.0)
+        if label is None or opacity == 0.0:
+            continue
+        reader = vtk.vtkXMLPolyDataReader()
+        reader.SetFileName(str(path))
+        reader.Update()
+        actors.append(_actor(reader.GetOutput(), label.color_float, opacity=opacity, specular=0.3))
+    centerlines = results / "centerlines.vtp"
+    if centerlines.is_file():
+        reader = vtk.vtkXMLPolyDataReader()
+        reader.SetFileName(str(centerlines))
+        reader.Update()
+        actors += [_actor(vessel_tubes(reader.GetOutput(), 0), ARTERY, specular=0.4),
+                   _actor(vessel_tubes(reader.GetOutput(), 1), VEIN, specular=0.4)]
+    return actors
+
+
+def _slicer_front(camera):
+    """Slicer's default 3D view direction (from the front: LPS -y), turned a little to the left and raised."""
+    focal = np.array(camera.GetFocalPoint())
+    direction = np.array([0.8, -1.0, 0.35])
+    camera.SetPosition(*(focal + camera.GetDistance() * direction / np.linalg.norm(direction)))
+    camera.SetViewUp(0, 0, 1)
+    camera.Zoom(1.35)
+
+
+def render_slicer_view(results: Path, path: Path, size=(640, 480)) -> Path:
+    """:func:`render` with Slicer's 3D-view background gradient and depth peeling (its translucency)."""
+    renderer = vtk.vtkRenderer()
+    renderer.GradientBackgroundOn()
+    renderer.SetBackground(*SLICER_BACKGROUND[0])
+    renderer.SetBackground2(*SLICER_BACKGROUND[1])
+    renderer.SetUseDepthPeeling(1)
+    renderer.SetMaximumNumberOfPeels(8)
+    for a in slicer_scene_actors(results):
+        renderer.AddActor(a)
+    window = vtk.vtkRenderWindow()
+    window.SetOffScreenRendering(1)
+    window.SetAlphaBitPlanes(1)
+    window.SetMultiSamples(0)   # depth peeling needs it off
+    window.SetSize(*size)
+    window.AddRenderer(renderer)
+    renderer.ResetCamera()
+    _slicer_front(renderer.GetActiveCamera())
+    renderer.ResetCameraClippingRange()
+    window.Render()
+    grab = vtk.vtkWindowToImageFilter()
+    grab.SetInput(window)
+    grab.ReadFrontBufferOff()
+    grab.Update()
+    quantize = vtk.vtkImageShiftScale()   # fewer distinct shades of the gradient: a smaller PNG
+    quantize.SetInputData(grab.GetOutput())
+    quantize.SetOutputScalarTypeToUnsignedChar()
+    writer = vtk.vtkPNGWriter()
+    writer.SetCompressionLevel(9)
+    writer.SetFileName(str(path))
+    writer.SetInputConnection(quantize.GetOutputPort())
+    writer.Write()
+    return path
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--centerlines", default=None,
                         help="truth/centerlines.vtp of a phantom for the VesselModule icon (default: a Murray tree)")
     parser.add_argument("--phantom", default=None,
                         help="a phantom folder (brainmesh phantom --spacing 1.5) for the second screenshot")
+    parser.add_argument("--slicer-scene", default=None,
+                        help="a results folder of brainmesh run: make only the picture of Slicer's 3D view")
     args = parser.parse_args(argv)
+    if args.slicer_scene:
+        path = render_slicer_view(Path(args.slicer_scene),
+                                  ROOT / "Resources" / "Screenshots" / "BrainMesh_slicer_3d_view.png")
+        print(path.relative_to(ROOT))
+        return
     if not DATA.exists():
         sys.exit(f"the Seg3D head is not available at {DATA}")
 

@@ -5,7 +5,7 @@ The centerlines (one polyline per segment, node to node) become a graph
 between them. Each segment is described by its length, its length-weighted mean and
 minimum radius (maximal inscribed sphere), its tortuosity (arc length over chord) and its
 kind: bifurcation-bifurcation, bifurcation-terminal or terminal-terminal. These are the
-rows of branches.tsv (DESIGN.md). Hsu et al. (2015) measured about 36 mL of arteries and
+rows of branches.tsv (docs/DESIGN.md). Hsu et al. (2015) measured about 36 mL of arteries and
 36 mL of veins in their subject (45 and 70 mL reported in the literature).
 
 References
@@ -28,7 +28,7 @@ from BrainMeshLib import labels as L
 
 from .graph import VesselGraph
 
-#: branches.tsv columns of DESIGN.md, in order
+#: branches.tsv columns of docs/DESIGN.md, in order
 COLUMNS = ("branch_id", "system", "start_node", "end_node", "kind", "length_mm",
            "mean_radius_mm", "min_radius_mm", "tortuosity")
 
@@ -68,7 +68,7 @@ def system_volumes_ml(labels: sitk.Image) -> Dict[str, float]:
 
 
 def write_branches_tsv(rows: List[Dict[str, object]], path: Path) -> Path:
-    """Write branches.tsv (DESIGN.md columns, units in the Slicer schema) atomically."""
+    """Write branches.tsv (docs/DESIGN.md columns, units in the Slicer schema) atomically."""
     from BrainMeshLib.tables import write_table_tsv
     table = [{k: r[k] for k in COLUMNS} for r in rows] if rows else {k: [] for k in COLUMNS}
     return write_table_tsv(table, path)

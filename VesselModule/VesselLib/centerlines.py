@@ -384,7 +384,7 @@ def split_into_branches(centerlines: vtk.vtkPolyData) -> Tuple[List[np.ndarray],
 
 
 def branches_to_polydata(systems: List[Tuple[int, list]]) -> vtk.vtkPolyData:
-    """Centerline polydata of DESIGN.md from branch lists, one polyline cell per branch.
+    """Centerline polydata of docs/DESIGN.md from branch lists, one polyline cell per branch.
 
     *systems* holds (type, [(branches, radii, ends, node_points, node_radius), ...]) with
     type 0 artery, 1 vein. Each cell runs node to node; branches meeting at a node share
@@ -487,6 +487,8 @@ def extract_centerlines(surface: vtk.vtkPolyData, mask: sitk.Image, step_mm: Opt
             cl = vmtk_centerlines(piece, ends_lps[src], ends_lps[tg], step_mm=step)
             results.append(split_into_branches(cl))
             report.pieces_done += 1
+        except ImportError:  # VMTK missing is no bad piece: every piece would fail the same way
+            raise
         except Exception as exc:  # one bad piece never stops the run
             report.failures.append(f"piece {k + 1} ({piece.GetNumberOfPoints()} surface points): {exc}")
     # the parts of the mask no centerline reaches (loops, untraced targets, failed pieces)

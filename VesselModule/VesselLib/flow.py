@@ -384,7 +384,7 @@ FLOW_COLUMNS = ["branch_id", "start_node", "end_node", "length_mm", "radius_mm",
 
 
 def flow_table(result: FlowResult) -> str:
-    """flow.tsv text (DESIGN.md columns first, then system, velocity, volume)."""
+    """flow.tsv text (docs/DESIGN.md columns first, then system, velocity, volume)."""
     rows = ["\t".join(FLOW_COLUMNS)]
     p = result.pressure_mmhg
     for k, s in enumerate(result.graph.segments):

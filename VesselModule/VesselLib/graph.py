@@ -1,6 +1,6 @@
 """The vessel graph: nodes (junctions and terminals) joined by segments (centerline polylines).
 
-A centerline model (``centerlines.vtp``, DESIGN.md) holds one polyline cell per vessel
+A centerline model (``centerlines.vtp``, docs/DESIGN.md) holds one polyline cell per vessel
 segment from node to node, with point data ``Radius`` (mm) and cell data ``Type``
 (0 artery, 1 vein), ``BranchId`` and optionally a string ``Name``. :class:`VesselGraph`
 turns it into nodes and segments: segment ends that share a point id, or lie within
@@ -201,7 +201,7 @@ class VesselGraph:
     @classmethod
     def from_polydata(cls, polydata, merge_tolerance_mm: float = 1e-3,
                       merge_within_radius: bool = False, what: str = "centerlines") -> "VesselGraph":
-        """Build the graph from a centerline vtkPolyData (DESIGN.md contract).
+        """Build the graph from a centerline vtkPolyData (docs/DESIGN.md contract).
 
         Parameters
         ----------
@@ -419,7 +419,7 @@ class VesselGraph:
     def to_polydata(self, point_data: Optional[Mapping[str, Sequence[np.ndarray]]] = None,
                     cell_data: Optional[Mapping[str, Sequence]] = None,
                     node_data: Optional[Mapping[str, Sequence[float]]] = None):
-        """The centerline model back as vtkPolyData (DESIGN.md contract), with extra data.
+        """The centerline model back as vtkPolyData (docs/DESIGN.md contract), with extra data.
 
         Node *i* is point *i* (shared by every segment that meets there); interior points
         follow. Point data ``Radius``; cell data ``Type``, ``BranchId``, ``Name`` (when any).

@@ -39,7 +39,9 @@ def run_vessels(mra, mrv, out_dir: Path, reference=None, progress: Optional[Prog
     from BrainMeshLib.progress import silent
 
     from .vessel_segmentation import segment_arteries_and_veins
+    from .vmtk_shim import require_vmtk
 
+    require_vmtk()   # before any work: without it every centerline would fail, one by one
     progress = progress or silent()
     out_dir = Path(out_dir)
 
@@ -151,6 +153,9 @@ def run_vessels_from_labels(labels, out_dir: Path, reference=None, progress: Opt
     from BrainMeshLib.imageio import read_image, validate_image
     from BrainMeshLib.progress import silent
 
+    from .vmtk_shim import require_vmtk
+
+    require_vmtk()
     progress = progress or silent()
     what = "vessel labels"
     if isinstance(labels, sitk.Image):

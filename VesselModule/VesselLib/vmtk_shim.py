@@ -38,6 +38,9 @@ _REQUIRED_KITS = SLICER_VMTK_KITS[:2]
 
 MISSING_MESSAGE = ("VMTK is not available: outside Slicer `pip install vmtk` (Python 3.12), "
                    "inside Slicer install the SlicerVMTK extension")
+#: the one line the vessel stage stops with when VMTK is missing (the CLI's exit 2)
+REFUSAL = ("the vessel stage needs VMTK's centerlines: inside 3D Slicer install the SlicerVMTK extension "
+           "(Extensions Manager) and restart Slicer; outside Slicer `pip install vmtk`")
 
 
 def _from_wheel():
@@ -106,3 +109,16 @@ def vmtk_available() -> bool:
     except ImportError:
         return False
     return True
+
+
+def require_vmtk() -> None:
+    """Stop before any vessel work when VMTK is missing, with one line naming SlicerVMTK.
+
+    Raises
+    ------
+    BrainMeshLib.errors.InputError
+        Neither the wheel nor SlicerVMTK's kits import.
+    """
+    from BrainMeshLib.errors import InputError
+    if not vmtk_available():
+        raise InputError(REFUSAL)
