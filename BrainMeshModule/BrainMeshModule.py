@@ -4,14 +4,14 @@ The Slicer face of the BrainMesh core (:mod:`BrainMeshLib`), after Hsu et al., T
 2015, 3(2):126 (doi:10.3390/technologies3020126). This file holds only Slicer's scripted-module
 template: the Module (title, help), a parameter node (the user's choices, saved with the
 scene), the Widget (the .ui in Resources/UI, bound to the parameter node), the Logic (all the
-work, callable without the GUI; it calls :mod:`BrainMeshLib.pipeline` and leaves node creation
-to :mod:`BrainMeshLib.mrml`) and the Test (self-tests on a small digital phantom).
+work, callable without the GUI; it calls :mod:`BrainMeshLib.workflow.pipeline` and leaves node creation
+to :mod:`BrainMeshLib.slicer.mrml`) and the Test (self-tests on a small digital phantom).
 
 Long work: the buttons (Apply, Run all, Update) and the self-tests run the ``brainmesh``
 command line of the same core in a child process with Slicer's Python
-(:class:`BrainMeshSlicer.background.BackgroundRun`), polled by a QTimer, so the GUI never
+(:class:`BrainMeshLib.slicer.background.BackgroundRun`), polled by a QTimer, so the GUI never
 freezes and Slicer's process is never forked; Cancel ends the child's whole process tree.
-The first run offers the install of what Slicer lacks (:mod:`BrainMeshSlicer.install`).
+The first run offers the install of what Slicer lacks (:mod:`BrainMeshLib.slicer.install`).
 Scripts may call the Logic in-process (:meth:`BrainMeshModuleLogic.process`). Either way
 results reach the scene only after every stage has finished, so Cancel or an error leaves
 the scene as it was.
@@ -39,9 +39,9 @@ from slicer.ScriptedLoadableModule import (
 )
 from slicer.util import VTKObservationMixin
 
-from BrainMeshSlicer.background import BackgroundRun, raiseIfFailed
-from BrainMeshSlicer.controls import RunControls, fitViews
-from BrainMeshSlicer.scene import (
+from BrainMeshLib.slicer.background import BackgroundRun, raiseIfFailed
+from BrainMeshLib.slicer.controls import RunControls, fitViews
+from BrainMeshLib.slicer.scene import (
     VOLUME_NAMES_FILE,
     addResultFilesToScene,
     rereadChangedFiles,
@@ -92,7 +92,7 @@ class BrainMeshModuleParameterNode:
 
     t1Volume..mrvVolume - the input volumes (T1 required; each other one optional).
     runRegistration - co-register T2, MRA, MRV to the T1 (rigid, Mattes MI).
-    registrationOptimizer - "auto", "gradient" or "oneplusone" (BrainMeshLib.registration).
+    registrationOptimizer - "auto", "gradient" or "oneplusone" (BrainMeshLib.registration.rigid).
     registerAllLoaded - also register every other scalar volume of the scene to the T1.
     hardenTransforms - harden each registration transform into its moved volume.
     runCompartments, runSurfaces, runVessels, runHexMesh, runFlow - the stages Apply runs.
@@ -255,10 +255,10 @@ class BrainMeshModuleWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
 class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
     """All the work of the module, callable without the GUI (scripts, self-tests).
 
-    Every stage is a function of :mod:`BrainMeshLib.pipeline` (or :mod:`VesselLib.pipeline`)
+    Every stage is a function of :mod:`BrainMeshLib.workflow.pipeline` (or :mod:`BrainMeshLib.workflow.vessel_stage`)
     that reads files and writes files in the results folder; this class exports the input
     nodes to files, calls those functions, and hands the written files to
-    :mod:`BrainMeshLib.mrml`, which makes the nodes. Nodes are added only after every stage
+    :mod:`BrainMeshLib.slicer.mrml`, which makes the nodes. Nodes are added only after every stage
     has finished, so a cancelled or failed run leaves the scene as it was.
     """
 
@@ -322,7 +322,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
     # ---- running
 
     def _reporter(self, progressCallback):
-        from BrainMeshLib.progress import Progress
+        from BrainMeshLib.core.progress import Progress
 
         def callback(stage, fraction, message):
             logging.info("[%s] %5.1f%% %s", stage or "brainmesh", 100 * fraction, message)
@@ -336,7 +336,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         (:func:`volumesToRegister`) is written too, as inputs/<file stem>.nrrd, and
         inputs/volume-names.json maps each such stem to its node's name.
         """
-        from BrainMeshLib.errors import InputError
+        from BrainMeshLib.core.errors import InputError
         if not parameters.t1Volume:
             raise InputError("T1 volume: none selected")
         chosen = [(name, getattr(parameters, field)) for name, field in (("T1", "t1Volume"),) + self.MOVING]
@@ -355,7 +355,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
                 raise InputError(f"{name} volume '{node.GetName()}': could not be written to {path}")
             paths[name] = path
         if extra:
-            from BrainMeshLib.atomic import write_text
+            from BrainMeshLib.core.atomic import write_text
             write_text(outDir / "inputs" / VOLUME_NAMES_FILE,
                        json.dumps({name: node.GetName() for name, node in extra}, indent=2, sort_keys=True) + "\n")
         return paths
@@ -367,7 +367,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         {stage: the pipeline function's result}; raises Cancelled or InputError (the scene
         is then unchanged).
         """
-        from BrainMeshLib import pipeline
+        from BrainMeshLib.workflow import pipeline
         order = [s for s, _switch in self.STAGES]
         stages = sorted(set(stages), key=order.index)
         outDir = self.resultsDirectory(parameters)
@@ -385,8 +385,8 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         return results
 
     def runAll(self, parameters, progressCallback=None) -> dict:
-        """Every stage the inputs allow, in one call of :func:`BrainMeshLib.pipeline.run_all`."""
-        from BrainMeshLib import pipeline
+        """Every stage the inputs allow, in one call of :func:`BrainMeshLib.workflow.pipeline.run_all`."""
+        from BrainMeshLib.workflow import pipeline
         outDir = self.resultsDirectory(parameters)
         progress = self._reporter(progressCallback)
         inputs = self.exportInputs(parameters, outDir)
@@ -408,9 +408,9 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
 
     def _runStage(self, stage, p, inputs, outDir, progress):
         """One stage through the core; inputs are files, outputs are files in outDir."""
-        from BrainMeshLib import pipeline
+        from BrainMeshLib.workflow import pipeline
         if stage == "registration":
-            from BrainMeshLib.registration import register_files
+            from BrainMeshLib.registration.rigid import register_files
             moving = [name for name in inputs if name != "T1"]   # T2, MRA, MRV, then the other loaded volumes
             done = {}
             for j, name in enumerate(moving):
@@ -429,7 +429,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
             return pipeline.run_compartments(inputs["T1"], t2, outDir, progress=progress, aseg=self.asegPath(p))
         if stage == "surfaces":
             return pipeline.run_surfaces(outDir / "labels.nii.gz", outDir, progress=progress)
-        from VesselLib import pipeline as vessel_pipeline
+        from BrainMeshLib.workflow import vessel_stage as vessel_pipeline
         if stage == "vessels":
             return vessel_pipeline.run_vessels(inputs.get("MRA"), inputs.get("MRV"), outDir,
                                                reference=inputs["T1"], progress=progress)
@@ -510,7 +510,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
 
     def _exportEdit(self, parameters) -> tuple:
         """(results folder, review/compartments.seg.nrrd written from the output segmentation)."""
-        from BrainMeshLib.errors import InputError
+        from BrainMeshLib.core.errors import InputError
         segmentation = parameters.outputSegmentation
         if segmentation is None or not self.hasResults(parameters):
             raise InputError("no compartments to update from: run the compartments first")
@@ -536,7 +536,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         """Review loop: the edited compartments segmentation -> only the stages downstream of it.
 
         The segmentation node is written to review/compartments.seg.nrrd and handed to
-        :func:`BrainMeshLib.pipeline.run_update` (the same as ``brainmesh update``): the edit
+        :func:`BrainMeshLib.workflow.pipeline.run_update` (the same as ``brainmesh update``): the edit
         becomes the folder's compartments (a later run keeps it), and through the core's stage
         cache (keyed by the content of each stage's inputs) only what depends on it runs again:
         surfaces and the tetrahedral mesh, biometrics (and report and scene for a folder of
@@ -544,7 +544,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         re-read it. :attr:`stageLog` holds (stage, seconds) of the stages that ran,
         :attr:`cacheLog` (stage, "edited" | "unchanged" | "ran" | "reused") of every stage considered.
         """
-        from BrainMeshLib import pipeline
+        from BrainMeshLib.workflow import pipeline
         outDir, edited = self._exportEdit(parameters)
         result = pipeline.run_update(outDir, labels=edited, progress=self._reporter(progressCallback))
         self.cacheLog = list(result["log"])
@@ -613,8 +613,8 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
 
     def _phantom(self):
         """Write the 3 mm phantom once per Slicer session and load its volumes."""
-        from BrainMeshLib.phantom import write_phantom
-        from BrainMeshLib.progress import silent
+        from BrainMeshLib.phantom.writer import write_phantom
+        from BrainMeshLib.core.progress import silent
         folder = pathlib.Path(slicer.app.temporaryPath) / "BrainMeshSelfTest" / "phantom"
         if not (folder / "truth" / "labels.nii.gz").exists():
             write_phantom(folder, seed=0, spacing_mm=3.0, progress=silent())
@@ -652,7 +652,7 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
 
     def test_a_missing_t1_is_refused_in_one_line_and_the_scene_is_unchanged(self):
         """Without a T1 nothing can be computed: the user must get one clear line, not a traceback."""
-        from BrainMeshLib.errors import InputError
+        from BrainMeshLib.core.errors import InputError
         self.delayDisplay("A run without a T1 is refused")
         logic = BrainMeshModuleLogic()
         p = logic.getParameterNode()
@@ -666,7 +666,7 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
 
     def test_cancel_leaves_the_scene_as_it_was(self):
         """A user who presses Cancel must find the scene exactly as before the run, and no process left working."""
-        from BrainMeshLib.errors import Cancelled
+        from BrainMeshLib.core.errors import Cancelled
         self.delayDisplay("Cancel leaves the scene as it was")
         _folder, _volumes, logic, p, _outDir = self._prepared()
         before = self._nodeIds()
@@ -679,7 +679,7 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
         and agree with the phantom's truth (Dice of the brain >= 0.8 at 3 mm)."""
         import numpy as np
         import SimpleITK as sitk
-        from BrainMeshLib import labels as label_table
+        from BrainMeshLib.core import labels as label_table
         self.delayDisplay("Compartments of the 3 mm phantom")
         folder, _volumes, logic, p, outDir = self._prepared()
         logic.processInBackground(p, ["compartments", "surfaces"], self._idle)
@@ -712,7 +712,7 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
         skull volume the user sees must change; a second Update without an edit must reuse everything."""
         import numpy as np
         from scipy import ndimage
-        from BrainMeshLib.tables import read_table_tsv
+        from BrainMeshLib.io.tables import read_table_tsv
         self.delayDisplay("Update after editing the skull")
         _folder, volumes, logic, p, outDir = self._prepared()
         logic.processInBackground(p, ["compartments", "surfaces"], self._idle)
@@ -762,7 +762,7 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
     def test_the_results_come_back_after_saving_the_scene_as_mrb(self):
         """The user saves the scene with the run as a .mrb and opens it later: every result node (segmentation,
         models, tables, transform and moved volume) must come back with its data."""
-        from BrainMeshLib import mrml
+        from BrainMeshLib.slicer import mrml
         self.delayDisplay("Save as .mrb and reopen")
         _folder, _volumes, logic, p, outDir = self._prepared()
         logic.processInBackground(p, ["registration", "compartments"], self._idle)

@@ -2,60 +2,87 @@
 set(MODULE_NAME BrainMeshModule)
 
 #-----------------------------------------------------------------------------
-# Every .py of the module, of its core package and of the Slicer side both modules share
-# (BrainMeshSlicer), and every file under Resources/:
+# Every .py of the module and of the core package (BrainMeshLib, with its Slicer side in
+# BrainMeshLib/slicer), and every file under Resources/:
 # Testing/test_slicer_module_static.py fails when a file is missing from these lists.
 set(MODULE_PYTHON_SCRIPTS
   ${MODULE_NAME}.py
   BrainMeshLib/__init__.py
-  BrainMeshLib/atlas.py
-  BrainMeshLib/atomic.py
-  BrainMeshLib/bias.py
-  BrainMeshLib/biometrics.py
-  BrainMeshLib/brain.py
-  BrainMeshLib/cache.py
   BrainMeshLib/cli.py
-  BrainMeshLib/compartments.py
-  BrainMeshLib/csf.py
-  BrainMeshLib/errors.py
-  BrainMeshLib/exports.py
-  BrainMeshLib/freesurfer.py
-  BrainMeshLib/headgate.py
-  BrainMeshLib/imageio.py
-  BrainMeshLib/labels.py
-  BrainMeshLib/learned_brain.py
-  BrainMeshLib/markups.py
-  BrainMeshLib/masks.py
-  BrainMeshLib/kernels.py
-  BrainMeshLib/mesh_quality.py
-  BrainMeshLib/mrml.py
-  BrainMeshLib/parallel.py
-  BrainMeshLib/phantom.py
-  BrainMeshLib/phantom_anatomy.py
-  BrainMeshLib/phantom_mri.py
-  BrainMeshLib/phantom_vessels.py
-  BrainMeshLib/pipeline.py
-  BrainMeshLib/progress.py
-  BrainMeshLib/registration.py
-  BrainMeshLib/report.py
-  BrainMeshLib/segio.py
-  BrainMeshLib/separation.py
-  BrainMeshLib/skull_scalp.py
-  BrainMeshLib/stitching.py
-  BrainMeshLib/surface_checks.py
-  BrainMeshLib/surface_metrics.py
-  BrainMeshLib/surface_polish.py
-  BrainMeshLib/surfaces.py
-  BrainMeshLib/tables.py
-  BrainMeshLib/tissues.py
-  BrainMeshLib/ventricles.py
-  BrainMeshLib/volume_mesh.py
-  BrainMeshLib/vtkio.py
-  BrainMeshSlicer/__init__.py
-  BrainMeshSlicer/background.py
-  BrainMeshSlicer/controls.py
-  BrainMeshSlicer/install.py
-  BrainMeshSlicer/scene.py
+  BrainMeshLib/core/__init__.py
+  BrainMeshLib/core/atomic.py
+  BrainMeshLib/core/errors.py
+  BrainMeshLib/core/labels.py
+  BrainMeshLib/core/masks.py
+  BrainMeshLib/core/parallel.py
+  BrainMeshLib/core/progress.py
+  BrainMeshLib/flow/__init__.py
+  BrainMeshLib/flow/dye.py
+  BrainMeshLib/flow/network.py
+  BrainMeshLib/hexmesh/__init__.py
+  BrainMeshLib/hexmesh/bezier.py
+  BrainMeshLib/hexmesh/builder.py
+  BrainMeshLib/hexmesh/quality.py
+  BrainMeshLib/io/__init__.py
+  BrainMeshLib/io/freesurfer.py
+  BrainMeshLib/io/headgate.py
+  BrainMeshLib/io/imageio.py
+  BrainMeshLib/io/markups.py
+  BrainMeshLib/io/segio.py
+  BrainMeshLib/io/tables.py
+  BrainMeshLib/io/vtkio.py
+  BrainMeshLib/phantom/__init__.py
+  BrainMeshLib/phantom/anatomy.py
+  BrainMeshLib/phantom/mri.py
+  BrainMeshLib/phantom/vessels.py
+  BrainMeshLib/phantom/writer.py
+  BrainMeshLib/registration/__init__.py
+  BrainMeshLib/registration/atlas.py
+  BrainMeshLib/registration/rigid.py
+  BrainMeshLib/registration/stitching.py
+  BrainMeshLib/segmentation/__init__.py
+  BrainMeshLib/segmentation/bias.py
+  BrainMeshLib/segmentation/brain.py
+  BrainMeshLib/segmentation/compartments.py
+  BrainMeshLib/segmentation/csf.py
+  BrainMeshLib/segmentation/learned_brain.py
+  BrainMeshLib/segmentation/skull_scalp.py
+  BrainMeshLib/segmentation/sulcal_seam.py
+  BrainMeshLib/segmentation/tissues.py
+  BrainMeshLib/segmentation/ventricles.py
+  BrainMeshLib/slicer/__init__.py
+  BrainMeshLib/slicer/background.py
+  BrainMeshLib/slicer/controls.py
+  BrainMeshLib/slicer/install.py
+  BrainMeshLib/slicer/mrml.py
+  BrainMeshLib/slicer/scene.py
+  BrainMeshLib/surfaces/__init__.py
+  BrainMeshLib/surfaces/checks.py
+  BrainMeshLib/surfaces/extraction.py
+  BrainMeshLib/surfaces/kernels.py
+  BrainMeshLib/surfaces/metrics.py
+  BrainMeshLib/surfaces/polish.py
+  BrainMeshLib/vessels/__init__.py
+  BrainMeshLib/vessels/branches.py
+  BrainMeshLib/vessels/centerline_recovery.py
+  BrainMeshLib/vessels/centerlines.py
+  BrainMeshLib/vessels/graph.py
+  BrainMeshLib/vessels/seeds.py
+  BrainMeshLib/vessels/segmentation.py
+  BrainMeshLib/vessels/sinuses.py
+  BrainMeshLib/vessels/surfaces.py
+  BrainMeshLib/vessels/vesselness.py
+  BrainMeshLib/vessels/vmtk_shim.py
+  BrainMeshLib/volume_mesh/__init__.py
+  BrainMeshLib/volume_mesh/exports.py
+  BrainMeshLib/volume_mesh/quality.py
+  BrainMeshLib/volume_mesh/tetrahedra.py
+  BrainMeshLib/workflow/__init__.py
+  BrainMeshLib/workflow/biometrics.py
+  BrainMeshLib/workflow/cache.py
+  BrainMeshLib/workflow/pipeline.py
+  BrainMeshLib/workflow/report.py
+  BrainMeshLib/workflow/vessel_stage.py
   )
 
 set(MODULE_PYTHON_RESOURCES

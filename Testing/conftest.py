@@ -38,8 +38,8 @@ def output_dir() -> Path:
 @pytest.fixture(scope="session")
 def phantom_dir(tmp_path_factory) -> Path:
     """The digital head phantom (seed 0, default noise and bias) at SMALL_PHANTOM_SPACING_MM."""
-    from BrainMeshLib.phantom import write_phantom
-    from BrainMeshLib.progress import silent
+    from BrainMeshLib.phantom.writer import write_phantom
+    from BrainMeshLib.core.progress import silent
     out = tmp_path_factory.mktemp("phantom")
     write_phantom(out, seed=0, spacing_mm=SMALL_PHANTOM_SPACING_MM, progress=silent())
     return out
@@ -60,8 +60,8 @@ def segmented_phantom(phantom_dir):
     and T2 (true T2 transform): the labels a user of the demo gets, shared by the
     compartment tests and the meshing tests of segmented labels."""
     import SimpleITK as sitk
-    from BrainMeshLib.compartments import segment_compartments
-    from BrainMeshLib.progress import silent
+    from BrainMeshLib.segmentation.compartments import segment_compartments
+    from BrainMeshLib.core.progress import silent
     t1 = sitk.ReadImage(str(phantom_dir / "T1.nii.gz"), sitk.sitkFloat32)
     t2 = sitk.ReadImage(str(phantom_dir / "T2.nii.gz"), sitk.sitkFloat32)
     result = segment_compartments(t1, t2, t2_to_t1=true_t2_transform(phantom_dir), progress=silent())

@@ -36,13 +36,13 @@ import vtk
 #: the repository root (the module folders are under it)
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
-#: what is compiled from BrainMeshModule.py (the rest of what the Logic uses comes from BrainMeshSlicer)
+#: what is compiled from BrainMeshModule.py (the rest of what the Logic uses comes from BrainMeshLib.slicer)
 BRAINMESH_NAMES = ["BrainMeshModuleLogic"]
 #: the same for VesselModuleLogic
 VESSEL_NAMES = ["VesselModuleLogic", "writeSeedPoints"]
 #: what both module files import from the shared Slicer-side package (their load-time imports)
-SHARED_NAMES = {"BrainMeshSlicer.background": ["BackgroundRun", "raiseIfFailed"],
-                "BrainMeshSlicer.scene": ["CREATED_BY_RUN", "VOLUME_NAMES_FILE", "addResultFilesToScene",
+SHARED_NAMES = {"BrainMeshLib.slicer.background": ["BackgroundRun", "raiseIfFailed"],
+                "BrainMeshLib.slicer.scene": ["CREATED_BY_RUN", "VOLUME_NAMES_FILE", "addResultFilesToScene",
                                           "rereadChangedFiles", "resultFiles", "showResults", "volumesToRegister"]}
 #: the phantom the Logic tests run on (mm): the coarsest the phantom allows, to stay within the test budget
 PHANTOM_SPACING_MM = 4.0
@@ -187,7 +187,7 @@ def parameters(module: str, **values) -> types.SimpleNamespace:
 def new_scene():
     """An empty scene with the view nodes Slicer's default layout has (Red, Yellow, Green slice views with
     their composite nodes; 3D view "1" with its camera), so that what a run shows can be checked."""
-    from BrainMeshLib import mrml
+    from BrainMeshLib.slicer import mrml
     slicer = _slicer()
     factory = slicer.vtkSegmentationConverterFactory.GetInstance()
     if not factory.GetConverterRules():   # what Slicer's Segmentations module registers at start-up
@@ -218,7 +218,7 @@ def new_scene():
 def volume_nodes(scene, phantom: pathlib.Path, modalities=("T1", "T2", "MRA", "MRV")) -> dict:
     """Volume nodes of the phantom's images (named T1, T2, ...), as "Add data" would make them."""
     import SimpleITK as sitk
-    from BrainMeshLib import mrml
+    from BrainMeshLib.slicer import mrml
     return {m: mrml.volume_node_from_image(scene, sitk.ReadImage(str(phantom / f"{m}.nii.gz"), sitk.sitkFloat32), m)
             for m in modalities}
 
@@ -239,8 +239,8 @@ def shared_run(name: str, tmp_path_factory, make):
 def phantom(tmp_path_factory) -> pathlib.Path:
     """The digital head phantom (seed 0) at :data:`PHANTOM_SPACING_MM`, written once per session."""
     def make(folder):
-        from BrainMeshLib.phantom import write_phantom
-        from BrainMeshLib.progress import silent
+        from BrainMeshLib.phantom.writer import write_phantom
+        from BrainMeshLib.core.progress import silent
         write_phantom(folder, seed=0, spacing_mm=PHANTOM_SPACING_MM, progress=silent())
         return folder
     return shared_run("phantom 4 mm", tmp_path_factory, make)
@@ -330,7 +330,7 @@ def segment_array(segmentation_node, segment_name: str, reference_image):
     as the Segment Editor holds it (Slicer's own export)."""
     import SimpleITK as sitk
     from vtk.util.numpy_support import vtk_to_numpy
-    from BrainMeshLib import mrml
+    from BrainMeshLib.slicer import mrml
     slicer = _slicer()
     scene = segmentation_node.GetScene()
     grid = sitk.Image(reference_image.GetSize(), sitk.sitkUInt8)
@@ -353,7 +353,7 @@ def set_segment_array(segmentation_node, segment_name: str, mask, reference_imag
     """Replace the segment's binary labelmap by *mask* ((k, j, i) on *reference_image*'s grid), as the Segment
     Editor's effects do (vtkSlicerSegmentationsModuleLogic.SetBinaryLabelmapToSegment, mode replace)."""
     import SimpleITK as sitk
-    from BrainMeshLib import mrml
+    from BrainMeshLib.slicer import mrml
     slicer = _slicer()
     scene = segmentation_node.GetScene()
     image = sitk.GetImageFromArray(np.asarray(mask, np.uint8))

@@ -1,6 +1,6 @@
 """The stage cache recomputes exactly what depends on a changed input (the review loop's basis)."""
 
-from BrainMeshLib.cache import StageCache
+from BrainMeshLib.workflow.cache import StageCache
 
 
 def _pipeline(out, calls):

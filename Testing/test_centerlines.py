@@ -98,7 +98,7 @@ def test_each_cell_runs_node_to_node_and_carries_radius_type_and_branch_id(phant
     assert cl.GetPointData().GetArray("Radius") is not None, "the centerline carries no radius"
     for name in ("Type", "BranchId"):
         assert cl.GetCellData().GetArray(name) is not None, f"the centerline has no cell data {name!r}"
-    from VesselLib.graph import VesselGraph
+    from BrainMeshLib.vessels.graph import VesselGraph
     g = VesselGraph.from_polydata(cl)
     shared = sum(1 for n in g.nodes if n.degree >= 3)
     assert shared >= 5, f"only {shared} bifurcation nodes: branches do not share their junction points"
@@ -175,9 +175,9 @@ def test_a_branch_no_centerline_reaches_is_recovered_and_joined_to_the_tree():
     A T of tubes (radius 1.5 mm): the given centerline runs along the bar only; the stem must
     come back as a branch from a new bifurcation on the bar to the stem's tip, along its axis.
     """
-    from VesselLib.centerline_recovery import recover_uncovered_branches
-    from VesselLib.centerlines import branches_to_polydata
-    from VesselLib.graph import VesselGraph
+    from BrainMeshLib.vessels.centerline_recovery import recover_uncovered_branches
+    from BrainMeshLib.vessels.centerlines import branches_to_polydata
+    from BrainMeshLib.vessels.graph import VesselGraph
     r = 1.5
     mask = _tube_mask([((3, 10.2, 10.1), (37, 10.2, 10.1)), ((20.15, 10.2, 10.1), (20.15, 27, 10.1))], r)
     pieces, notes = recover_uncovered_branches([_straight_piece((4.5, 10.2, 10.1), (35.5, 10.2, 10.1), r)], mask)
@@ -201,9 +201,9 @@ def test_the_missing_edge_of_a_loop_is_recovered_and_closes_the_loop():
     A square ring of tubes: the given centerline runs along three sides, the fourth side
     (no skeleton end point on it) must be added between the two existing ends, making a loop.
     """
-    from VesselLib.centerline_recovery import recover_uncovered_branches
-    from VesselLib.centerlines import branches_to_polydata
-    from VesselLib.graph import VesselGraph
+    from BrainMeshLib.vessels.centerline_recovery import recover_uncovered_branches
+    from BrainMeshLib.vessels.centerlines import branches_to_polydata
+    from BrainMeshLib.vessels.graph import VesselGraph
     r = 1.2
     c = [(5, 5, 10), (35, 5, 10), (35, 25, 10), (5, 25, 10)]
     mask = _tube_mask([(c[k], c[(k + 1) % 4]) for k in range(4)], r)

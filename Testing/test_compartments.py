@@ -12,10 +12,10 @@ import pytest
 import SimpleITK as sitk
 
 from conftest import true_t2_transform
-from BrainMeshLib import labels as L
-from BrainMeshLib.compartments import merge_disjoint, segment_compartments
-from BrainMeshLib.errors import InputError
-from BrainMeshLib.progress import silent
+from BrainMeshLib.core import labels as L
+from BrainMeshLib.segmentation.compartments import merge_disjoint, segment_compartments
+from BrainMeshLib.core.errors import InputError
+from BrainMeshLib.core.progress import silent
 
 COMPARTMENTS = {"scalp": (L.SCALP,), "skull": (L.SKULL,), "all CSF": L.ALL_CSF,
                 "grey matter": (L.GREY_MATTER,), "white matter": (L.WHITE_MATTER,)}
@@ -40,7 +40,7 @@ def phantom(segmented_phantom):
 
 @pytest.fixture(scope="module")
 def noisy_phantom(tmp_path_factory):
-    from BrainMeshLib.phantom import write_phantom
+    from BrainMeshLib.phantom.writer import write_phantom
     out = tmp_path_factory.mktemp("noisy_phantom")
     write_phantom(out, seed=1, spacing_mm=1.5, noise=0.09, bias=0.40, progress=silent())
     return _segment_phantom(out)
@@ -57,7 +57,7 @@ def _phantom_dices(result, truth):
 
 def _named_csf(labels: sitk.Image) -> sitk.Image:
     """The CSF of a label map named again by split_ventricles (grey + white as parenchyma)."""
-    from BrainMeshLib.csf import split_ventricles
+    from BrainMeshLib.segmentation.csf import split_ventricles
     arr = sitk.GetArrayFromImage(labels)
     csf = np.isin(arr, L.ALL_CSF)
     named = split_ventricles(csf, np.isin(arr, (L.GREY_MATTER, L.WHITE_MATTER)),
@@ -73,7 +73,7 @@ def _named_csf(labels: sitk.Image) -> sitk.Image:
 def phantom_tissue(phantom_dir):
     """The phantom's true labels with the vessel voxels given to the tissue around them, as
     the compartments stage sees the head (it labels no vessels)."""
-    from BrainMeshLib.surfaces import tissue_map
+    from BrainMeshLib.surfaces.extraction import tissue_map
     truth = sitk.ReadImage(str(phantom_dir / "truth" / "labels.nii.gz"), sitk.sitkUInt8)
     out = sitk.GetImageFromArray(tissue_map(sitk.GetArrayFromImage(truth), np.array(truth.GetSpacing())[::-1]))
     out.CopyInformation(truth)
@@ -106,7 +106,7 @@ def test_a_deep_interhemispheric_fissure_is_not_taken_for_the_lateral_ventricles
     the Seg3D head, which more than doubled its lateral ventricles). A synthetic cavity with
     two lateral ventricles and such a fissure: the fissure stays subarachnoid CSF, the
     ventricles are named."""
-    from BrainMeshLib.csf import split_ventricles
+    from BrainMeshLib.segmentation.csf import split_ventricles
     h = 1.25                                                       # mm
     z, y, x = np.mgrid[-64:64:h, -90:90:h, -74:74:h]
     cavity = (x / 70) ** 2 + (y / 86) ** 2 + (z / 60) ** 2 <= 1
@@ -179,7 +179,7 @@ def test_a_partial_volume_lining_goes_to_the_ventricle_or_the_white_matter_it_is
     """A one-voxel grey sheet between a ventricle and white matter whose T1 says how much of
     each it holds goes to the one filling more than half of it; a thick grey nucleus beside
     the ventricle (a caudate) stays grey."""
-    from BrainMeshLib.csf import resolve_ventricle_lining
+    from BrainMeshLib.segmentation.csf import resolve_ventricle_lining
     rng = np.random.default_rng(0)
     z, y, x = np.mgrid[:40, :40, :60]
     vent = ((x - 30) / 8.0) ** 2 + ((y - 20) / 5.0) ** 2 + ((z - 20) / 5.0) ** 2 <= 1
@@ -277,7 +277,7 @@ def head_with_a_sinus():
     opens into the soft tissue below (as the sphenoid sinus does, and the ethmoid cells
     between the orbits, into the nasal cavity), then the T1-only cavity and outer skull drawn
     from it."""
-    from BrainMeshLib.skull_scalp import head_mask, skull_from_t1
+    from BrainMeshLib.segmentation.skull_scalp import head_mask, skull_from_t1
     sp, n = 1.5, 120
     ax = (np.arange(n) - n / 2 + 0.5) * sp
     z, y, x = np.meshgrid(ax, ax, ax, indexing="ij")
@@ -351,7 +351,7 @@ def test_tissues_survive_strong_noise_and_bias(noisy_phantom, name):
 def test_bad_inputs_are_refused_in_one_line_and_nothing_is_written(tmp_path):
     """A wrong file must give the user one clear line (CLI exit 2) and leave no partial
     output behind."""
-    from BrainMeshLib.pipeline import run_compartments
+    from BrainMeshLib.workflow.pipeline import run_compartments
     flat = sitk.Image([8, 8, 8], sitk.sitkFloat32)
     sitk.WriteImage(flat, str(tmp_path / "flat.nii.gz"))
     two_d = sitk.Image([8, 8], sitk.sitkFloat32)
@@ -407,7 +407,7 @@ def test_grey_matter_of_opposite_sulcal_banks_keeps_a_csf_layer():
     a layer of at least one voxel is cut out of the grey matter (and becomes CSF), so the two
     banks are separate components."""
     from scipy import ndimage as ndi
-    from BrainMeshLib.separation import sulcal_seam
+    from BrainMeshLib.segmentation.sulcal_seam import sulcal_seam
     grey, white, evidence = _touching_banks()
     seam = sulcal_seam(grey, white, (1.0, 1.0, 1.0), csf_evidence=evidence)
     assert seam.any(), "no seam found between touching sulcal banks"
@@ -420,7 +420,7 @@ def test_grey_matter_of_opposite_sulcal_banks_keeps_a_csf_layer():
 def test_deep_grey_between_white_matter_walls_is_not_cut():
     """Deep grey nuclei lie between white matter like a fused sulcus but hold no CSF: without
     CSF evidence nothing may be cut, or the thalamus would be split."""
-    from BrainMeshLib.separation import sulcal_seam
+    from BrainMeshLib.segmentation.sulcal_seam import sulcal_seam
     grey, white, _ = _touching_banks()
     seam = sulcal_seam(grey, white, (1.0, 1.0, 1.0), csf_evidence=np.zeros(grey.shape, np.float32))
     assert not seam.any(), f"{int(seam.sum())} grey voxels were cut without any CSF signal"
@@ -433,7 +433,7 @@ def noisy_blade():
     """A 2-voxel white-matter blade (T1 1200, T2 700) in grey matter (1000, 1000) at 1.5 mm,
     with noise as at 9 % (T1 sigma 100: a grey/white CNR of 2; T2 sigma 60), and both images
     denoised by non-local means: the T1 alone and T1 with T2 together."""
-    from BrainMeshLib.bias import denoise_nonlocal, denoise_nonlocal_joint
+    from BrainMeshLib.segmentation.bias import denoise_nonlocal, denoise_nonlocal_joint
     rng = np.random.default_rng(0)
     shape = (24, 40, 40)
     blade = np.zeros(shape, bool)

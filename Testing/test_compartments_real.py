@@ -10,9 +10,9 @@ import pytest
 import SimpleITK as sitk
 
 from conftest import real_data
-from BrainMeshLib import labels as L
-from BrainMeshLib.compartments import segment_compartments
-from BrainMeshLib.progress import silent
+from BrainMeshLib.core import labels as L
+from BrainMeshLib.segmentation.compartments import segment_compartments
+from BrainMeshLib.core.progress import silent
 
 
 def dice(a: np.ndarray, b: np.ndarray) -> float:
@@ -100,8 +100,8 @@ def test_the_seg3d_ventricle_surfaces_keep_the_ventricles_volumes(seg3d):
     matter (partial volume) or mixed with the fissure lost its outer layer there (lateral
     -27 %, third -56 %, fourth -35 % on this head). The brain around the ventricles of the
     Seg3D segmentation, meshed: each ventricle surface encloses its label volume within 3 %."""
-    from BrainMeshLib.masks import bounding_box
-    from BrainMeshLib.surfaces import extract_surfaces, signed_volume_mm3
+    from BrainMeshLib.core.masks import bounding_box
+    from BrainMeshLib.surfaces.extraction import extract_surfaces, signed_volume_mm3
     result, _ = seg3d
     lab = sitk.GetArrayFromImage(result.labels)
     box, _ = bounding_box(np.isin(lab, L.VENTRICLES), 12)
@@ -161,7 +161,7 @@ def test_csf_of_the_stroke_brain_is_a_plausible_volume(stroke):
 @pytest.fixture(scope="module")
 def mni_run(tmp_path_factory):
     """The CLI's pipeline on the MNI templates (T1 and T2 on one grid)."""
-    from BrainMeshLib.pipeline import run_compartments
+    from BrainMeshLib.workflow.pipeline import run_compartments
     folder = real_data("spm12_mni")
     out = tmp_path_factory.mktemp("mni")
     paths = run_compartments(folder / "avg152T1.nii", folder / "avg152T2.nii", out, progress=silent())
@@ -184,7 +184,7 @@ def test_grey_and_white_matter_match_the_spm_priors(mni_run, prior, value):
 def test_the_pipeline_writes_labels_segmentation_and_sourced_biometrics(mni_run):
     """A user gets the label map on the T1 grid, a Slicer segmentation and a biometrics table
     whose every reference value names its source."""
-    from BrainMeshLib.tables import read_table_tsv
+    from BrainMeshLib.io.tables import read_table_tsv
     paths, folder = mni_run
     t1 = sitk.ReadImage(str(folder / "avg152T1.nii"))
     labels = sitk.ReadImage(str(paths["labels"]))

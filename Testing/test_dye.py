@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from VesselLib.dye import dye_polydata, run_dye
-from VesselLib.flow import solve_flow
-from VesselLib.graph import VesselGraph, polydata_from_segments, synthetic_tree
+from BrainMeshLib.flow.dye import dye_polydata, run_dye
+from BrainMeshLib.flow.network import solve_flow
+from BrainMeshLib.vessels.graph import VesselGraph, polydata_from_segments, synthetic_tree
 
 
 @pytest.fixture(scope="module")

@@ -8,10 +8,10 @@ import pytest
 from scipy.integrate import quad
 
 from BrainMeshLib.cli import main
-from BrainMeshLib.vtkio import read_mesh, write_mesh
-from VesselLib.flow import (BLOOD_VISCOSITY_PA_S, MMHG_PA, ML_MIN_M3_S, flow_polydata,
+from BrainMeshLib.io.vtkio import read_mesh, write_mesh
+from BrainMeshLib.flow.network import (BLOOD_VISCOSITY_PA_S, MMHG_PA, ML_MIN_M3_S, flow_polydata,
                             pries_relative_viscosity, solve_flow)
-from VesselLib.graph import VesselGraph, polydata_from_segments, read_graph, synthetic_tree
+from BrainMeshLib.vessels.graph import VesselGraph, polydata_from_segments, read_graph, synthetic_tree
 
 
 def poiseuille_drop_mmhg(q_ml_min, length_mm, radius_mm, mu=BLOOD_VISCOSITY_PA_S):
@@ -218,8 +218,8 @@ def test_a_bad_centerlines_file_makes_the_flow_command_exit_2_with_one_line(tmp_
 
 @pytest.fixture(scope="module")
 def phantom_flow(request):
-    if importlib.util.find_spec("BrainMeshLib.phantom") is None:
-        pytest.skip("the phantom (BrainMeshLib.phantom) has not landed yet")
+    if importlib.util.find_spec("BrainMeshLib.phantom.writer") is None:
+        pytest.skip("the phantom (BrainMeshLib.phantom.writer) has not landed yet")
     g = read_graph(request.getfixturevalue("phantom_dir") / "truth" / "centerlines.vtp")
     return solve_flow(g)
 

@@ -16,11 +16,11 @@ from vtk.util import numpy_support
 
 slicer = pytest.importorskip("slicer")
 
-from BrainMeshLib import mrml  # noqa: E402
-from BrainMeshLib.errors import InputError  # noqa: E402
-from BrainMeshLib.vtkio import read_mesh  # noqa: E402
+from BrainMeshLib.slicer import mrml  # noqa: E402
+from BrainMeshLib.core.errors import InputError  # noqa: E402
+from BrainMeshLib.io.vtkio import read_mesh  # noqa: E402
 
-#: the defaults of VesselLib.dye.run_dye: 0.1 s steps over 10 s
+#: the defaults of BrainMeshLib.flow.dye.run_dye: 0.1 s steps over 10 s
 EXPECTED_TIMES_S = np.arange(101) * 0.1
 #: sample times (s) at which items are compared with dye.tsv
 SAMPLE_TIMES_S = (0.5, 3.0, 8.0)
@@ -44,7 +44,7 @@ def array_of(dataset, name, cell=False) -> np.ndarray:
 @pytest.fixture(scope="module")
 def flow_run(phantom_dir, tmp_path_factory):
     """``brainmesh flow`` on the phantom's true centerlines: flow.tsv, dye.tsv, centerlines_flow.vtp, dye.vtp."""
-    from VesselLib.pipeline import run_flow
+    from BrainMeshLib.workflow.vessel_stage import run_flow
     out = tmp_path_factory.mktemp("flow")
     result = run_flow(phantom_dir / "truth" / "centerlines.vtp", out)
     flow = read_tsv(out / "flow.tsv")
@@ -205,7 +205,7 @@ def test_moving_the_time_slider_changes_the_shown_model(live):
 def test_the_in_memory_dye_run_gives_the_same_sequence_as_its_files(flow_run):
     """The Slicer module holds the dye run in memory (no files yet): built from it, the
     sequence must show what dye.tsv says."""
-    from VesselLib.dye import dye_polydata
+    from BrainMeshLib.flow.dye import dye_polydata
     scene = mrml.new_scene()
     dye = flow_run["result"]["dye"]
     made = mrml.dye_sequence_node(scene, dye_polydata(dye), dye, name="dye in memory")

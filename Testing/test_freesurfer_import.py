@@ -10,9 +10,9 @@ import SimpleITK as sitk
 
 nib = pytest.importorskip("nibabel")
 
-from BrainMeshLib import labels as L
-from BrainMeshLib.errors import InputError
-from BrainMeshLib.freesurfer import (map_freesurfer_codes, read_freesurfer_labels, read_mgz,
+from BrainMeshLib.core import labels as L
+from BrainMeshLib.core.errors import InputError
+from BrainMeshLib.io.freesurfer import (map_freesurfer_codes, read_freesurfer_labels, read_mgz,
                                      with_freesurfer_brain)
 
 N = 64

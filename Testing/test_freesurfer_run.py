@@ -13,10 +13,10 @@ import SimpleITK as sitk
 
 nib = pytest.importorskip("nibabel")
 
-from BrainMeshLib import labels as L
-from BrainMeshLib.imageio import read_image
-from BrainMeshLib.pipeline import run_compartments
-from BrainMeshLib.progress import silent
+from BrainMeshLib.core import labels as L
+from BrainMeshLib.io.imageio import read_image
+from BrainMeshLib.workflow.pipeline import run_compartments
+from BrainMeshLib.core.progress import silent
 
 #: BrainMesh label -> a FreeSurfer code of that compartment (extra-cerebral CSF is unlabelled in an aseg)
 TO_FREESURFER = {L.GREY_MATTER: 3, L.WHITE_MATTER: 2, L.LATERAL_VENTRICLES: 4, L.THIRD_VENTRICLE: 14,
@@ -106,7 +106,7 @@ def test_the_aseg_replaces_the_brain_labels_where_the_anatomy_is(phantom_dir, tr
 
 def test_a_ribbon_without_an_aseg_is_refused(phantom_dir, tmp_path):
     """--ribbon only refines an aseg: alone it is a mistake the user must hear about."""
-    from BrainMeshLib.errors import InputError
+    from BrainMeshLib.core.errors import InputError
     with pytest.raises(InputError, match="needs --aseg"):
         run_compartments(phantom_dir / "T1.nii.gz", None, tmp_path / "o", progress=silent(),
                          ribbon=tmp_path / "ribbon.mgz")
@@ -116,7 +116,7 @@ def test_a_ribbon_without_an_aseg_is_refused(phantom_dir, tmp_path):
 def test_a_run_reads_an_mgz_t1_through_a_nifti_copy_every_stage_and_slicer_can_load(phantom_dir, tmp_path):
     """`brainmesh run --t1 T1.mgz`: the report and Slicer's storage nodes read NIfTI, not .mgz;
     the run works on a NIfTI copy in inputs/ with the same voxels and geometry."""
-    from BrainMeshLib.pipeline import _readable_copies
+    from BrainMeshLib.workflow.pipeline import _readable_copies
     nifti = read_image(phantom_dir / "T1.nii.gz", "T1")
     given = {"T1": _save_mgz(nifti, tmp_path / "T1.mgz"), "T2": phantom_dir / "T2.nii.gz"}
     copies = _readable_copies(given, tmp_path / "out")

@@ -7,9 +7,9 @@ import pytest
 import vtk
 from vtk.util import numpy_support
 
-from BrainMeshLib.errors import InputError
-from BrainMeshLib.vtkio import write_mesh
-from VesselLib.graph import VesselGraph, polydata_from_segments, read_graph, synthetic_tree
+from BrainMeshLib.core.errors import InputError
+from BrainMeshLib.io.vtkio import write_mesh
+from BrainMeshLib.vessels.graph import VesselGraph, polydata_from_segments, read_graph, synthetic_tree
 
 
 def _tree_segments(gap_mm=0.0):
@@ -153,7 +153,7 @@ def test_the_graph_round_trips_through_a_vtp_file(tmp_path, binary_tree):
 
 
 def h_poly_array(path, name):
-    from BrainMeshLib.vtkio import read_mesh
+    from BrainMeshLib.io.vtkio import read_mesh
     return read_mesh(path).GetPointData().GetArray(name)
 
 
@@ -183,8 +183,8 @@ def test_unusable_centerlines_raise_one_clear_input_error(tmp_path, case):
 
 @pytest.fixture(scope="module")
 def phantom_graph(request):
-    if importlib.util.find_spec("BrainMeshLib.phantom") is None:
-        pytest.skip("the phantom (BrainMeshLib.phantom) has not landed yet")
+    if importlib.util.find_spec("BrainMeshLib.phantom.writer") is None:
+        pytest.skip("the phantom (BrainMeshLib.phantom.writer) has not landed yet")
     phantom_dir = request.getfixturevalue("phantom_dir")
     return read_graph(phantom_dir / "truth" / "centerlines.vtp")
 

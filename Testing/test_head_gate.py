@@ -10,8 +10,8 @@ import pytest
 import SimpleITK as sitk
 
 from conftest import ROOT, real_data
-from BrainMeshLib.errors import InputError
-from BrainMeshLib.headgate import (MIN_AUTOCORRELATION, MIN_FOREGROUND_ML, MIN_HEAD_EXTENT_MM, MIN_STRUCTURE,
+from BrainMeshLib.core.errors import InputError
+from BrainMeshLib.io.headgate import (MIN_AUTOCORRELATION, MIN_FOREGROUND_ML, MIN_HEAD_EXTENT_MM, MIN_STRUCTURE,
                                    check_head, measure_head)
 
 RNG = np.random.default_rng(7)

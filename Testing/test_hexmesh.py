@@ -8,13 +8,13 @@ import vtk
 from vtk.util.numpy_support import vtk_to_numpy
 
 from BrainMeshLib.cli import main
-from BrainMeshLib.vtkio import read_mesh, write_mesh
-from VesselLib.bezier import bezier_pieces, fit_segment
-from VesselLib.graph import VesselGraph, polydata_from_segments, read_graph, synthetic_tree
-from VesselLib.hex_quality import MIN_SCALED_JACOBIAN, corner_scaled_jacobian, improve_hex_quality, scaled_jacobian
-from VesselLib.hexmesh import (INLET, LUMEN_WALL, OPEN, OUTLET, _inside_swept_disks, build_hexmesh,
+from BrainMeshLib.io.vtkio import read_mesh, write_mesh
+from BrainMeshLib.hexmesh.bezier import bezier_pieces, fit_segment
+from BrainMeshLib.vessels.graph import VesselGraph, polydata_from_segments, read_graph, synthetic_tree
+from BrainMeshLib.hexmesh.quality import MIN_SCALED_JACOBIAN, corner_scaled_jacobian, improve_hex_quality, scaled_jacobian
+from BrainMeshLib.hexmesh.builder import (INLET, LUMEN_WALL, OPEN, OUTLET, _inside_swept_disks, build_hexmesh,
                                trim_terminal_hooks, tube_union_volume_mm3)
-from VesselLib.pipeline import run_hexmesh
+from BrainMeshLib.workflow.vessel_stage import run_hexmesh
 
 from test_vessel_segmentation import chris_vessels  # noqa: F401  (session fixture: vessel stage on chris_MRA)
 
@@ -29,8 +29,8 @@ def synthetic():
 @pytest.fixture(scope="module")
 def phantom_run(request, tmp_path_factory):
     """run_hexmesh on the phantom's true centerlines (files and result)."""
-    if importlib.util.find_spec("BrainMeshLib.phantom") is None:
-        pytest.skip("the phantom (BrainMeshLib.phantom) has not landed yet")
+    if importlib.util.find_spec("BrainMeshLib.phantom.writer") is None:
+        pytest.skip("the phantom (BrainMeshLib.phantom.writer) has not landed yet")
     centerlines = request.getfixturevalue("phantom_dir") / "truth" / "centerlines.vtp"
     out = tmp_path_factory.mktemp("hexmesh_phantom")
     return read_graph(centerlines), run_hexmesh(centerlines, out), out
@@ -339,7 +339,7 @@ def test_meshio_reads_the_chris_mra_gmsh_file_back_with_the_same_cells(chris_run
 
 def test_cross_sections_do_not_twist_along_a_bent_vessel():
     """Twisted sections shear the cells; rotation-minimizing frames keep them from turning about the axis."""
-    from VesselLib.bezier import rotation_minimizing_frames
+    from BrainMeshLib.hexmesh.bezier import rotation_minimizing_frames
     t = np.linspace(0, 1, 400)
     # a planar S-bend: a frame that starts normal to the plane must stay normal to it
     pts = np.c_[20 * t, 4 * np.sin(2 * np.pi * t), np.zeros_like(t)]

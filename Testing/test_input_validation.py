@@ -1,6 +1,6 @@
 """Bad input gives one clear line and exit 2, the inputs stay untouched, nothing half-written.
 
-Every command and the Slicer logic read volumes through BrainMeshLib.imageio.read_image,
+Every command and the Slicer logic read volumes through BrainMeshLib.io.imageio.read_image,
 so these checks cover all of them; the CLI checks go through ``brainmesh info``, which
 reads exactly as the stages do.
 """
@@ -14,9 +14,9 @@ import pytest
 import SimpleITK as sitk
 
 from BrainMeshLib import cli
-from BrainMeshLib.atomic import atomic_path, write_text
-from BrainMeshLib.errors import InputError
-from BrainMeshLib.imageio import read_image, validate_image, write_image
+from BrainMeshLib.core.atomic import atomic_path, write_text
+from BrainMeshLib.core.errors import InputError
+from BrainMeshLib.io.imageio import read_image, validate_image, write_image
 
 
 def _volume(shape=(8, 9, 10), seed=0):

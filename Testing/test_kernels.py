@@ -1,4 +1,4 @@
-"""The compiled kernels of the surfaces stage (BrainMeshLib.kernels) against plain NumPy/SciPy
+"""The compiled kernels of the surfaces stage (BrainMeshLib.surfaces.kernels) against plain NumPy/SciPy
 references written here: marching tetrahedra gives the same triangles (points, order of
 corners, orientation) as the vectorised NumPy implementation it replaced, its volume-only sum
 is the volume of that surface, the tangential relaxation step equals its sparse-matrix form,
@@ -9,8 +9,8 @@ import itertools
 import numpy as np
 import pytest
 
-from BrainMeshLib.kernels import edge_neighbours, kuhn_volume, tangential_step, vertex_components
-from BrainMeshLib.surfaces import marching_tetrahedra, polydata_from_arrays, signed_volume_mm3
+from BrainMeshLib.surfaces.kernels import edge_neighbours, kuhn_volume, tangential_step, vertex_components
+from BrainMeshLib.surfaces.extraction import marching_tetrahedra, polydata_from_arrays, signed_volume_mm3
 
 
 def _numpy_marching_tetrahedra(field, min_abs=0.0):
@@ -207,7 +207,7 @@ def _numpy_ray_votes(point, triangles, lo=None, hi=None):
 
 
 def test_the_ray_votes_are_those_of_the_numpy_code():
-    from BrainMeshLib.kernels import ray_votes
+    from BrainMeshLib.surfaces.kernels import ray_votes
     points, tris = marching_tetrahedra(_fields()[1], min_abs=0.05)
     tri = points[tris]
     lo, hi = tri.min(axis=1).T, tri.max(axis=1).T

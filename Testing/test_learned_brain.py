@@ -13,8 +13,8 @@ from scipy import ndimage
 
 from conftest import real_data
 
-from BrainMeshLib import learned_brain as lb
-from BrainMeshLib.errors import InputError
+from BrainMeshLib.segmentation import learned_brain as lb
+from BrainMeshLib.core.errors import InputError
 
 
 @pytest.fixture(scope="module")

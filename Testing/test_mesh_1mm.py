@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 
-from BrainMeshLib.mesh_quality import mesh_quality
-from BrainMeshLib.phantom import make_phantom
-from BrainMeshLib.progress import silent
-from BrainMeshLib.surface_checks import check_surfaces
-from BrainMeshLib.surfaces import (_contour, clean_triangles, extract_surfaces, point_to_surface_mm,
+from BrainMeshLib.volume_mesh.quality import mesh_quality
+from BrainMeshLib.phantom.writer import make_phantom
+from BrainMeshLib.core.progress import silent
+from BrainMeshLib.surfaces.checks import check_surfaces
+from BrainMeshLib.surfaces.extraction import (_contour, clean_triangles, extract_surfaces, point_to_surface_mm,
                                    polydata_arrays, signed_volume_mm3, surface_label_sets, tissue_map)
-from BrainMeshLib.volume_mesh import tetrahedralize
+from BrainMeshLib.volume_mesh.tetrahedra import tetrahedralize
 
 GAP_MM = 0.2
 

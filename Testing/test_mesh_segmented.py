@@ -13,10 +13,10 @@ import pytest
 import SimpleITK as sitk
 from vtk.util import numpy_support as nps
 
-from BrainMeshLib import labels as L
-from BrainMeshLib.pipeline import run_surfaces
-from BrainMeshLib.progress import silent
-from BrainMeshLib.surfaces import tissue_map
+from BrainMeshLib.core import labels as L
+from BrainMeshLib.workflow.pipeline import run_surfaces
+from BrainMeshLib.core.progress import silent
+from BrainMeshLib.surfaces.extraction import tissue_map
 
 GAP_MM = 0.2
 

@@ -1,4 +1,4 @@
-"""Per-surface work in threads (BrainMeshLib.parallel): same results in the items' order, the
+"""Per-surface work in threads (BrainMeshLib.core.parallel): same results in the items' order, the
 costliest started first, progress on the caller's thread, errors raised, the thread count
 settable; and the surfaces stage gives the same surfaces on one thread and on two."""
 
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 
-from BrainMeshLib import labels as L
-from BrainMeshLib.parallel import map_items, thread_count
+from BrainMeshLib.core import labels as L
+from BrainMeshLib.core.parallel import map_items, thread_count
 
 
 def test_results_come_back_for_every_item_in_the_items_order():
@@ -82,8 +82,8 @@ def _nested_and_touching_labels() -> sitk.Image:
 
 
 def test_the_surfaces_are_the_same_on_one_thread_and_on_two(monkeypatch):
-    from BrainMeshLib.surface_checks import check_surfaces
-    from BrainMeshLib.surfaces import extract_surfaces, polydata_arrays
+    from BrainMeshLib.surfaces.checks import check_surfaces
+    from BrainMeshLib.surfaces.extraction import extract_surfaces, polydata_arrays
     labels = _nested_and_touching_labels()
     runs = {}
     for threads in ("1", "2"):
@@ -102,7 +102,7 @@ def test_the_surfaces_are_the_same_on_one_thread_and_on_two(monkeypatch):
 
 def test_work_in_processes_runs_in_children_and_comes_back_in_the_items_order():
     import os
-    if not __import__("BrainMeshLib.parallel", fromlist=["can_fork"]).can_fork():
+    if not __import__("BrainMeshLib.core.parallel", fromlist=["can_fork"]).can_fork():
         pytest.skip("no fork on this platform: threads are used")
     parent = os.getpid()
     seen = []
@@ -158,7 +158,7 @@ def test_an_error_or_a_crash_in_a_child_is_raised_and_no_child_is_left():
 
 def test_a_cancel_from_progress_stops_the_other_children():
     import multiprocessing as mp
-    from BrainMeshLib.errors import Cancelled
+    from BrainMeshLib.core.errors import Cancelled
 
     def work(k):
         time.sleep(0.05 if k == 1 else 30)
@@ -182,7 +182,7 @@ def test_one_thread_runs_work_in_processes_in_the_callers_process(monkeypatch):
 
 
 def test_background_work_comes_back_in_submission_order_and_raises_errors(monkeypatch):
-    from BrainMeshLib.parallel import Background
+    from BrainMeshLib.core.parallel import Background
     for threads in ("1", "2"):
         monkeypatch.setenv("BRAINMESH_THREADS", threads)
         names = []

@@ -13,8 +13,8 @@ import pytest
 import SimpleITK as sitk
 from scipy import ndimage
 
-from BrainMeshLib import labels as L
-from BrainMeshLib.errors import InputError
+from BrainMeshLib.core import labels as L
+from BrainMeshLib.core.errors import InputError
 
 MODALITIES = ("T1", "T2", "MRA", "MRV")
 
@@ -39,7 +39,7 @@ def images(phantom_dir):
 
 @pytest.fixture(scope="module")
 def centerlines(phantom_dir):
-    from BrainMeshLib.vtkio import read_mesh
+    from BrainMeshLib.io.vtkio import read_mesh
     from vtk.util.numpy_support import vtk_to_numpy
     pd = read_mesh(phantom_dir / "truth" / "centerlines.vtp")
     pts = vtk_to_numpy(pd.GetPoints().GetData()).astype(float)
@@ -153,7 +153,7 @@ def test_the_cortex_is_equally_thick_everywhere_on_a_fine_grid():
     """Cortical thickness 2.5-3.5 mm not only on average: measured at 0.4 mm over a block of
     the lateral convexity (crowns, walls and fundi of many sulci), nearly every point of the pial
     surface lies 2.5-3.5 mm from white matter. Cortical-thickness checks rely on it."""
-    from BrainMeshLib.phantom_anatomy import Grid, draw_anatomy, label_map
+    from BrainMeshLib.phantom.anatomy import Grid, draw_anatomy, label_map
     an = draw_anatomy(np.random.default_rng(0))
     h = 0.4
     lo, hi = np.array([25.0, -25.0, -5.0]), np.array([75.0, 15.0, 35.0])
@@ -550,7 +550,7 @@ def test_each_modality_has_its_own_grid_and_a_rigid_misalignment(images, transfo
 
 def test_bad_arguments_are_refused_with_one_clear_line(tmp_path):
     """Out-of-range noise, bias, spacing or seed: InputError, and nothing is written."""
-    from BrainMeshLib.phantom import write_phantom
+    from BrainMeshLib.phantom.writer import write_phantom
     out = tmp_path / "never"
     for kw in (dict(noise=-0.01), dict(noise=0.5), dict(bias=0.9), dict(bias=-0.1),
                dict(spacing_mm=0.1), dict(spacing_mm=float("nan")), dict(seed=-1), dict(seed=1.5)):
@@ -563,9 +563,9 @@ def test_bad_arguments_are_refused_with_one_clear_line(tmp_path):
 def test_progress_is_reported_and_cancelling_writes_nothing(tmp_path):
     """The Slicer logic shows the phantom's progress and may cancel it: fractions rise, and a
     cancelled phantom leaves no files behind."""
-    from BrainMeshLib.errors import Cancelled
-    from BrainMeshLib.phantom import write_phantom
-    from BrainMeshLib.progress import Progress
+    from BrainMeshLib.core.errors import Cancelled
+    from BrainMeshLib.phantom.writer import write_phantom
+    from BrainMeshLib.core.progress import Progress
     seen = []
 
     def callback(stage, fraction, message):
@@ -621,7 +621,7 @@ def test_a_person_can_check_the_phantom_in_a_picture(images, truth, output_dir):
 def two_runs(tmp_path_factory):
     """The same small phantom written by the CLI and by the API."""
     from BrainMeshLib.cli import main
-    from BrainMeshLib.phantom import write_phantom
+    from BrainMeshLib.phantom.writer import write_phantom
     a = tmp_path_factory.mktemp("cli")
     b = tmp_path_factory.mktemp("api")
     rc = main(["phantom", "--out", str(a), "--spacing", "2", "--seed", "3", "--quiet"])

@@ -4,8 +4,8 @@ import io
 
 import pytest
 
-from BrainMeshLib.errors import Cancelled
-from BrainMeshLib.progress import Progress
+from BrainMeshLib.core.errors import Cancelled
+from BrainMeshLib.core.progress import Progress
 
 
 def test_progress_of_sub_stages_reaches_the_callback_in_order():

@@ -10,10 +10,10 @@ import pytest
 import SimpleITK as sitk
 
 from conftest import real_data
-from BrainMeshLib import labels as L
-from BrainMeshLib.compartments import segment_compartments
-from BrainMeshLib.learned_brain import learned_brain_available
-from BrainMeshLib.progress import silent
+from BrainMeshLib.core import labels as L
+from BrainMeshLib.segmentation.compartments import segment_compartments
+from BrainMeshLib.segmentation.learned_brain import learned_brain_available
+from BrainMeshLib.core.progress import silent
 
 pytestmark = pytest.mark.realdata
 

@@ -1,4 +1,4 @@
-"""Rigid co-registration (BrainMeshLib.registration): accuracy against known transforms.
+"""Rigid co-registration (BrainMeshLib.registration.rigid): accuracy against known transforms.
 
 Every later stage reads the T2, MRA and MRV on the T1 grid: a registration error of 2 mm
 moves a 1 mm vessel out of its place. Accuracy is the target registration error (TRE):
@@ -13,9 +13,9 @@ import pytest
 import SimpleITK as sitk
 
 from conftest import real_data
-from BrainMeshLib import registration as reg
+from BrainMeshLib.registration import rigid as reg
 from BrainMeshLib.cli import main as cli_main
-from BrainMeshLib.errors import InputError
+from BrainMeshLib.core.errors import InputError
 
 BRAIN_LABELS = (3, 4, 5, 6, 7, 8)
 

@@ -14,7 +14,7 @@ import SimpleITK as sitk
 
 from test_surfaces import phantom_run, phantom_truth  # noqa: F401  (module fixtures)
 
-from BrainMeshLib.report import write_report
+from BrainMeshLib.workflow.report import write_report
 
 CHROMIUM = next((p for p in ("/usr/bin/chromium", "/usr/bin/chromium-browser", "/usr/bin/google-chrome")
                  if Path(p).exists()), None)

@@ -13,11 +13,11 @@ import pytest
 import SimpleITK as sitk
 
 from BrainMeshLib import cli
-from BrainMeshLib.cache import RECORD
-from BrainMeshLib.phantom import write_phantom
-from BrainMeshLib.pipeline import run_all
-from BrainMeshLib.progress import silent
-from BrainMeshLib.tables import read_table_tsv
+from BrainMeshLib.workflow.cache import RECORD
+from BrainMeshLib.phantom.writer import write_phantom
+from BrainMeshLib.workflow.pipeline import run_all
+from BrainMeshLib.core.progress import silent
+from BrainMeshLib.io.tables import read_table_tsv
 
 #: the files docs/DESIGN.md promises for `brainmesh run` with T1, T2, MRA and MRV
 PROMISED = ["registration/T2.tfm", "registration/MRA.tfm", "registration/MRV.tfm",
@@ -105,7 +105,7 @@ def test_the_demo_command_writes_the_phantom_and_the_scene(tmp_path, capsys):
 
 def test_the_run_scene_opens_in_slicer_with_the_results(coarse_run):
     """The scene of a run is what a neurosurgeon opens: volumes, segmentations, models, curves, tables."""
-    from BrainMeshLib import mrml
+    from BrainMeshLib.slicer import mrml
     scene = mrml.load_scene(coarse_run["out"] / "scene.mrml")
     count = {c: len(mrml.nodes_by_class(scene, c)) for c in
              ("vtkMRMLScalarVolumeNode", "vtkMRMLSegmentationNode", "vtkMRMLModelNode",
@@ -124,7 +124,7 @@ def _volume_ml(rows, structure):
 
 def _thin_the_skull(labels_path, out_path):
     """A reviewer's edit: the skull's outer layer over the top of the head becomes scalp."""
-    from BrainMeshLib import labels as L
+    from BrainMeshLib.core import labels as L
     image = sitk.ReadImage(str(labels_path), sitk.sitkUInt8)
     arr = sitk.GetArrayFromImage(image)
     skull = arr == L.SKULL
@@ -149,7 +149,7 @@ def test_an_edited_skull_reruns_only_what_depends_on_it_and_keeps_the_edit(coars
     """The review loop: a reviewer corrects the skull; surfaces, tetrahedra, biometrics,
     report and scene follow the edit, the registrations and the vessel tree stay as they were,
     and a later `brainmesh run` on the folder keeps the edit instead of recomputing it."""
-    from BrainMeshLib.pipeline import run_update
+    from BrainMeshLib.workflow.pipeline import run_update
     out = tmp_path / "run"
     shutil.copytree(coarse_run["out"], out)
     edited = tmp_path / "edited_labels.nii.gz"
@@ -183,7 +183,7 @@ def test_an_edited_skull_reruns_only_what_depends_on_it_and_keeps_the_edit(coars
 def test_the_update_command_takes_a_slicer_segmentation_and_refuses_foreign_labels(coarse_run, tmp_path, capsys):
     """`brainmesh update` reads the .seg.nrrd Slicer saves; a label map with values that are
     not compartments is refused in one line, exit 2, and nothing in the folder changes."""
-    from BrainMeshLib.segio import write_label_seg_nrrd
+    from BrainMeshLib.io.segio import write_label_seg_nrrd
     out = tmp_path / "run"
     shutil.copytree(coarse_run["out"], out)
     bad = sitk.ReadImage(str(out / "labels.nii.gz"), sitk.sitkUInt8)
@@ -210,8 +210,8 @@ def test_the_update_command_takes_a_slicer_segmentation_and_refuses_foreign_labe
 def test_an_erased_artery_reruns_the_vessel_tree_hex_mesh_and_flow_only(coarse_run, tmp_path):
     """The vessel half of the review loop: the reviewer erases arteries on one side; the
     centerlines, graph, hex mesh and flow follow, the compartments and their meshes do not move."""
-    from BrainMeshLib import labels as L
-    from BrainMeshLib.pipeline import run_update
+    from BrainMeshLib.core import labels as L
+    from BrainMeshLib.workflow.pipeline import run_update
     out = tmp_path / "run"
     shutil.copytree(coarse_run["out"], out)
     vessels = sitk.ReadImage(str(out / "vessel_labels.nii.gz"), sitk.sitkUInt8)

@@ -20,9 +20,13 @@ from conftest import real_data
 
 slicer = pytest.importorskip("slicer")
 
-from BrainMeshLib import labels as label_table  # noqa: E402
-from BrainMeshLib import markups, mrml, segio, tables, vtkio  # noqa: E402
-from BrainMeshLib.errors import InputError  # noqa: E402
+from BrainMeshLib.core import labels as label_table  # noqa: E402
+from BrainMeshLib.io import markups  # noqa: E402
+from BrainMeshLib.slicer import mrml
+from BrainMeshLib.io import segio
+from BrainMeshLib.io import tables
+from BrainMeshLib.io import vtkio
+from BrainMeshLib.core.errors import InputError  # noqa: E402
 from test_slicer_formats import BRANCH_ROWS, synthetic_centerlines, vtk_matrix  # noqa: E402
 
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0])
@@ -240,7 +244,7 @@ def test_a_missing_file_is_refused_before_any_scene_is_written(tmp_path):
 
 @pytest.fixture(scope="module")
 def phantom(request):
-    pytest.importorskip("BrainMeshLib.phantom", reason="the phantom has not landed yet")
+    pytest.importorskip("BrainMeshLib.phantom.writer", reason="the phantom has not landed yet")
     return request.getfixturevalue("phantom_dir")
 
 

@@ -60,7 +60,7 @@ def _env_with_core() -> dict:
 def test_every_run_button_of_both_modules_goes_through_the_one_install_step(module):
     """A first Apply in either module must offer the install of what Slicer lacks: the Vessel module that
     skipped it failed with "No module named 'skimage'". Apply, Run all and Update each go through the shared
-    step (BrainMeshSlicer's RunControls.runAfterInstall), which installs from the one list."""
+    step (BrainMeshLib.slicer's RunControls.runAfterInstall), which installs from the one list."""
     widget = _class(module, "Widget")
     for handler in ("onApplyButton", "onRunAllButton", "onUpdateButton"):
         calls = _called_attributes(_method(widget, handler))
@@ -71,22 +71,22 @@ def test_the_install_list_covers_every_package_the_cores_import_and_never_slicer
     """A package the core imports that the list lacks fails in the middle of a run; one that Slicer ships
     (numpy, scipy, vtk, SimpleITK) or VMTK's wheel (its own VTK) would break Slicer if pip installed it."""
     from importlib.metadata import packages_distributions
-    from BrainMeshSlicer.install import requirementName, requirements
+    from BrainMeshLib.slicer.install import requirementName, requirements
     listed = {requirementName(r) for r in requirements()}
     assert not listed & {"numpy", "scipy", "vtk", "simpleitk", "vmtk"}, f"the list names Slicer's own: {listed}"
     distributions = packages_distributions()
     optional = {"vmtk", "mmgpy"}   # SlicerVMTK inside Slicer; mmgpy only on request (volume_mesh.improve_quality)
     host = {"numpy", "scipy", "SimpleITK", "vtk", "vtkmodules"}
     imported = set()
-    for core in (ROOT / "BrainMeshModule" / "BrainMeshLib", ROOT / "VesselModule" / "VesselLib"):
-        for path in core.glob("*.py"):
+    for core in (ROOT / "BrainMeshModule" / "BrainMeshLib",):
+        for path in core.rglob("*.py"):
             for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
                 if isinstance(node, ast.Import):
                     imported |= {a.name.split(".")[0] for a in node.names}
                 elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
                     imported.add(node.module.split(".")[0])
     third_party = imported - set(sys.stdlib_module_names) - host - optional - {
-        "BrainMeshLib", "VesselLib", "slicer"}
+        "BrainMeshLib", "slicer", "qt", "ctk"}
     missing = sorted(m for m in third_party
                      if not {d.lower() for d in distributions.get(m, [m])} & listed)
     assert not missing, f"the cores import {missing}, which Resources/slicer-requirements.txt does not install"
@@ -95,7 +95,7 @@ def test_the_install_list_covers_every_package_the_cores_import_and_never_slicer
 def test_a_list_naming_slicers_own_package_is_refused(tmp_path):
     """Installing numpy or vtk from the registry into Slicer breaks Slicer and every extension built against
     its versions: a list that names one must be refused before pip runs."""
-    from BrainMeshSlicer.install import requirements
+    from BrainMeshLib.slicer.install import requirements
     bad = tmp_path / "requirements.txt"
     bad.write_text("meshio>=5\nvtk>=9.3\n", encoding="utf-8")
     with pytest.raises(ValueError, match="vtk"):
@@ -116,7 +116,7 @@ def test_the_install_holds_slicers_own_versions(tmp_path):
     """pip must be told the host's numpy, scipy, vtk and SimpleITK as constraints, so that no package's own
     pins (numba's numpy ceiling) move them, and be asked for exactly the missing requirements."""
     from importlib.metadata import version
-    from BrainMeshSlicer.install import InstallRun
+    from BrainMeshLib.slicer.install import InstallRun
     run = InstallRun(["meshio>=5.3", "numba>=0.61"], tmp_path / "constraints.txt", python=sys.executable)
     pins = (tmp_path / "constraints.txt").read_text(encoding="utf-8").split()
     for name in ("numpy", "scipy", "vtk", "SimpleITK"):
@@ -128,7 +128,7 @@ def test_the_install_holds_slicers_own_versions(tmp_path):
 def test_a_failing_install_ends_in_the_background_with_pips_own_message(tmp_path):
     """Offline or behind a proxy, pip fails: the user must get pip's own message for the error dialog, and
     the GUI must go on drawing while pip works (no call of the GUI thread waits)."""
-    from BrainMeshSlicer.install import InstallRun
+    from BrainMeshLib.slicer.install import InstallRun
     missing = tmp_path / "brainmesh_missing_wheel-1.0-py3-none-any.whl"
     run = InstallRun([str(missing)], tmp_path / "constraints.txt", python=sys.executable).start()
     slowest = 0.0
@@ -168,7 +168,7 @@ def test_cancel_through_the_launcher_ends_the_real_python_and_nothing_is_written
     """In Slicer, ending PythonSlicer alone left python-real writing results seconds after Cancel, and the
     poll that waited for its output froze the GUI. Cancel must end the whole process tree at once: no
     process left, no file written after, and no call from the GUI thread waiting."""
-    from BrainMeshSlicer.background import BackgroundRun
+    from BrainMeshLib.slicer.background import BackgroundRun
     pids = tmp_path / "child.pid"
     monkeypatch.setenv("LAUNCHER_CHILD_PID_FILE", str(pids))
     out = tmp_path / "phantom"
@@ -203,7 +203,7 @@ def test_cancel_through_the_launcher_ends_the_real_python_and_nothing_is_written
 def test_each_command_starts_in_a_process_group_of_its_own_without_a_console_window(monkeypatch):
     """The group is what Cancel ends (POSIX: a new session); on Windows the child must not pop up a console
     window for each command (CREATE_NO_WINDOW) and must be its own group for taskkill /T."""
-    from BrainMeshSlicer import background
+    from BrainMeshLib.slicer import background
     assert background.popenOptions() == {"start_new_session": True} or os.name == "nt"
     monkeypatch.setattr(background.os, "name", "nt")
     monkeypatch.setattr(subprocess, "CREATE_NO_WINDOW", 0x08000000, raising=False)
@@ -236,7 +236,7 @@ def test_the_core_never_forks_the_slicer_application(tmp_path):
     """A forked copy of the Slicer application (its Qt objects, its OpenGL context) is not safe: inside the
     application the per-surface work must use threads, while the command line (the background process)
     may still fork."""
-    code = ("import sys, types; from BrainMeshLib.parallel import can_fork; before = can_fork(); "
+    code = ("import sys, types; from BrainMeshLib.core.parallel import can_fork; before = can_fork(); "
             "sys.modules['slicer'] = types.SimpleNamespace(app=object()); "
             "print(before, can_fork())")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=_env_with_core(),
@@ -253,7 +253,7 @@ def test_saving_a_bundle_leaves_the_live_scene_its_own_version(tmp_path):
     """The bundle writer stamped the live scene "Slicer4.4.0" and never restored it: the user's next save
     reloads as a legacy scene. The stamp may go into the written file only."""
     pytest.importorskip("slicer")
-    from BrainMeshLib import mrml
+    from BrainMeshLib.slicer import mrml
     scene = mrml.new_scene()
     scene.SetVersion("Slicer5.10.0 34045")
     mrml.save_mrb(scene, tmp_path / "review.mrb")
@@ -266,8 +266,8 @@ def test_the_vessel_stage_without_vmtk_is_refused_in_one_line_naming_slicer_vmtk
     """Without SlicerVMTK the vessel stage swallowed the ImportError and said "no vessels found", sending the
     user to look for a fault in the images. It must stop before any work with one line that names SlicerVMTK,
     exit 2, and write nothing."""
-    from BrainMeshLib.phantom import write_phantom
-    from BrainMeshLib.progress import silent
+    from BrainMeshLib.phantom.writer import write_phantom
+    from BrainMeshLib.core.progress import silent
     phantom = tmp_path / "phantom"
     write_phantom(phantom, seed=0, spacing_mm=4.0, progress=silent())
     out = tmp_path / "vessels"
@@ -292,7 +292,7 @@ def test_every_slicer_util_function_the_modules_call_exists_in_slicers_util():
     """The dialogs, views and exports go through slicer.util: a name Slicer's util.py lacks fails only when the
     user presses the button. Checked against the util.py that the slicer-core wheel ships (Slicer's own)."""
     util = pytest.importorskip("slicer.util")
-    files = [ROOT / m / f"{m}.py" for m in MODULES] + sorted((ROOT / "BrainMeshModule" / "BrainMeshSlicer").glob("*.py"))
+    files = [ROOT / m / f"{m}.py" for m in MODULES] + sorted((ROOT / "BrainMeshModule" / "BrainMeshLib" / "slicer").glob("*.py"))
     used = set()
     for path in files:
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
@@ -307,7 +307,7 @@ def test_weight_packages_install_without_their_requirements(tmp_path):
     """deepbet's metadata pulls PyTorch and its CUDA libraries (GBs, and a second numpy pin inside Slicer):
     its model files must come from the no-deps list, in a second pip call with --no-deps, and the main
     list must carry the runtime (ONNX Runtime) that runs them."""
-    from BrainMeshSlicer.install import NO_DEPS_FILE, InstallRun, requirementName, requirements
+    from BrainMeshLib.slicer.install import NO_DEPS_FILE, InstallRun, requirementName, requirements
     assert "deepbet" in {requirementName(r) for r in requirements(NO_DEPS_FILE)}
     assert {"onnxruntime", "onnx"} <= {requirementName(r) for r in requirements()}
     run = InstallRun(["meshio>=5.3"], tmp_path / "constraints.txt", python=sys.executable, noDeps=["deepbet==1.0.2"])

@@ -19,9 +19,13 @@ from conftest import ROOT, real_data
 
 slicer = pytest.importorskip("slicer")
 
-from BrainMeshLib import labels as label_table  # noqa: E402
-from BrainMeshLib import markups, mrml, segio, tables, vtkio  # noqa: E402
-from BrainMeshLib.errors import InputError  # noqa: E402
+from BrainMeshLib.core import labels as label_table  # noqa: E402
+from BrainMeshLib.io import markups  # noqa: E402
+from BrainMeshLib.slicer import mrml
+from BrainMeshLib.io import segio
+from BrainMeshLib.io import tables
+from BrainMeshLib.io import vtkio
+from BrainMeshLib.core.errors import InputError  # noqa: E402
 
 LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0])
 
@@ -293,7 +297,7 @@ def lps_surface(labels: sitk.Image, value: int) -> vtk.vtkPolyData:
 @pytest.fixture(params=["seg3d mask grid", "seg3d T1 grid", "phantom"])
 def skull_labels(request):
     if request.param == "phantom":
-        pytest.importorskip("BrainMeshLib.phantom", reason="the phantom has not landed yet")
+        pytest.importorskip("BrainMeshLib.phantom.writer", reason="the phantom has not landed yet")
         return sitk.ReadImage(str(request.getfixturevalue("phantom_dir") / "truth" / "labels.nii.gz"), sitk.sitkUInt8)
     return request.getfixturevalue("seg3d_mask_grid_labels" if request.param == "seg3d mask grid"
                                    else "seg3d_t1_grid_labels")
@@ -513,7 +517,7 @@ def test_every_label_has_the_terminology_code_slicer_lists():
 
 @pytest.fixture(scope="module")
 def phantom(request):
-    pytest.importorskip("BrainMeshLib.phantom", reason="the phantom has not landed yet")
+    pytest.importorskip("BrainMeshLib.phantom.writer", reason="the phantom has not landed yet")
     return request.getfixturevalue("phantom_dir")
 
 

@@ -73,7 +73,7 @@ def test_one_segmentation_referenced_to_the_t1_with_named_colored_tagged_segment
     """The compartments reach the user as one segmentation on the T1's grid (so the Segment Editor edits on
     it), its segments named and colored as the label table says and tagged with their terminology (so
     Slicer's terminology-aware tools know what each segment is)."""
-    from BrainMeshLib import labels as label_table
+    from BrainMeshLib.core import labels as label_table
     segmentations = _added(brainmesh, "vtkMRMLSegmentationNode")
     assert len(segmentations) == 1, f"expected one segmentation, got {sorted(segmentations)}"
     node = next(iter(segmentations.values()))
@@ -127,7 +127,7 @@ def test_the_user_sees_the_t1_the_moved_t2_and_the_segmentation_in_every_view(br
 def test_each_surface_is_a_model_in_its_label_color(brainmesh):
     """Every surface file becomes one model (no second copy from the STL export) in the label table's
     color, so the 3D view matches the segmentation; the tetrahedral mesh is a model of tetrahedra."""
-    from BrainMeshLib import labels as label_table
+    from BrainMeshLib.core import labels as label_table
     written = sorted(p.stem for p in (brainmesh["out"] / "surfaces").glob("*.vtp"))
     models = _added(brainmesh, "vtkMRMLModelNode")
     names = [n.GetName() for n in brainmesh["added"] if n.IsA("vtkMRMLModelNode")]
@@ -168,7 +168,7 @@ def test_the_surface_models_lie_on_their_label_boundary_in_physical_space(brainm
     """A model must sit where its compartment is in the T1: points of each main surface, taken from the scene
     (RAS) back to LPS, lie within one voxel of the boundary of the labels it encloses. The same points read
     without the RAS-to-LPS flip must not (the check sees a mix-up of the two frames)."""
-    from BrainMeshLib.surfaces import SURFACE_TREE
+    from BrainMeshLib.surfaces.extraction import SURFACE_TREE
     labels = sitk.ReadImage(str(brainmesh["out"] / "labels.nii.gz"), sitk.sitkUInt8)
     voxel_mm = max(labels.GetSpacing())
     children = {}
@@ -196,7 +196,7 @@ def test_the_surface_models_lie_on_their_label_boundary_in_physical_space(brainm
 def test_the_biometrics_and_mesh_quality_are_tables_with_the_file_rows(brainmesh):
     """The biometrics and the mesh quality reach the user as table nodes with the rows of the .tsv files and
     the docs/DESIGN.md columns (a table that lost rows would hide a compartment)."""
-    from BrainMeshLib.tables import read_table_tsv
+    from BrainMeshLib.io.tables import read_table_tsv
     tables = _added(brainmesh, "vtkMRMLTableNode")
     for name, columns in (("biometrics", ("structure", "quantity", "value", "unit", "reference_low",
                                           "reference_high", "status")),
@@ -259,7 +259,7 @@ def _scene_summary(scene):
 
 
 def _save_and_reload(run, tmp_path):
-    from BrainMeshLib import mrml
+    from BrainMeshLib.slicer import mrml
     bundle = mrml.save_mrb(run["scene"], tmp_path / "scene.mrb")
     return mrml.load_scene(bundle)
 
@@ -292,7 +292,7 @@ def test_the_vessel_run_made_vessels_hexmesh_and_flow(vessels):
 def test_the_vessels_are_one_segmentation_and_two_models_in_their_colors(vessels):
     """Arteries and veins reach the user as one segmentation on the reference (T1) grid, named and colored as
     the label table says, and as two surface models in the same colors."""
-    from BrainMeshLib import labels as label_table
+    from BrainMeshLib.core import labels as label_table
     segmentations = _added(vessels, "vtkMRMLSegmentationNode")
     assert len(segmentations) == 1, f"expected one vessel segmentation, got {sorted(segmentations)}"
     node = next(iter(segmentations.values()))
@@ -313,8 +313,8 @@ def test_the_centerlines_are_curves_with_radius_on_the_true_vessels_in_their_fol
     (>= 90 % of the control points within 1.5 voxels, 6 mm), read from the scene's RAS back to LPS."""
     from scipy.spatial import cKDTree
     from vtk.util.numpy_support import vtk_to_numpy
-    from BrainMeshLib.tables import read_table_tsv
-    from BrainMeshLib.vtkio import read_mesh
+    from BrainMeshLib.io.tables import read_table_tsv
+    from BrainMeshLib.io.vtkio import read_mesh
     curves = [n for n in vessels["added"] if n.IsA("vtkMRMLMarkupsCurveNode")]
     branches = read_table_tsv(vessels["out"] / "branches.tsv").rows()
     assert len(curves) == len(branches) > 0, f"{len(curves)} curves for {len(branches)} branches"
@@ -354,7 +354,7 @@ def test_the_vessel_curves_and_models_are_shown(vessels):
 def test_the_hex_mesh_and_the_flow_reach_the_scene(vessels):
     """The hexahedral vessel mesh is a model of hexahedra; branches, flow and hex quality are tables with the
     rows of their files."""
-    from BrainMeshLib.tables import read_table_tsv
+    from BrainMeshLib.io.tables import read_table_tsv
     models = _added(vessels, "vtkMRMLModelNode")
     assert "hexmesh" in models, f"no hex mesh model (models: {sorted(models)})"
     grid = models["hexmesh"].GetMesh()
@@ -408,7 +408,7 @@ def test_a_seed_here_point_list_reaches_the_vessel_stage_in_lps(vessels, tmp_pat
     """"Seed here": a point the reviewer places (RAS, in Slicer's world, under a transform) must reach the
     vessel stage as the same physical point in LPS, as a vein seed when its label says so, on both paths
     the Apply button may take (in process and the command line of the background run)."""
-    from VesselLib.seeds import read_seed_points
+    from BrainMeshLib.vessels.seeds import read_seed_points
     scene = vessels["scene"]
     seeds = scene.AddNewNodeByClass("vtkMRMLMarkupsFiducialNode", "vessel seeds")
     seeds.AddControlPoint(vtk.vtkVector3d(12.0, -30.0, 25.0), "artery seed")

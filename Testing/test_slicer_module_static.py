@@ -27,16 +27,16 @@ import vtk
 ROOT = Path(__file__).resolve().parents[1]
 
 #: module folder -> (module file stem, core package)
-MODULES = {"BrainMeshModule": "BrainMeshLib", "VesselModule": "VesselLib"}
-CORES = [ROOT / "BrainMeshModule" / "BrainMeshLib", ROOT / "VesselModule" / "VesselLib"]
-#: the only core file that may import slicer, and only inside functions
-MRML_ADAPTER = ROOT / "BrainMeshModule" / "BrainMeshLib" / "mrml.py"
+MODULES = {"BrainMeshModule": "BrainMeshLib", "VesselModule": None}
+CORES = [ROOT / "BrainMeshModule" / "BrainMeshLib"]
+#: the only core package that may import slicer, and only inside functions
+SLICER_SIDE = ROOT / "BrainMeshModule" / "BrainMeshLib" / "slicer"
 #: names that mean "the Slicer application": never imported by the cores
 SLICER_NAMES = {"slicer", "qt", "ctk", "__main__", "MRMLCorePython", "vtkSegmentationCorePython"}
 #: what a module file may import when Slicer loads it (anything else must be imported lazily)
 LOAD_TIME_IMPORTS = SLICER_NAMES | {"vtk"} | set(getattr(sys, "stdlib_module_names", ()))
-#: the Slicer side both modules share (a package in BrainMeshModule; itself held to LOAD_TIME_IMPORTS)
-SHARED_PACKAGE = ROOT / "BrainMeshModule" / "BrainMeshSlicer"
+#: the Slicer side both module files import when Slicer loads them (held to LOAD_TIME_IMPORTS)
+SHARED_PACKAGE_FILES = [SLICER_SIDE / f for f in ("__init__.py", "background.py", "controls.py", "install.py", "scene.py")]
 
 PYTHONS = {
     "3.9": Path(os.popen("pyenv root 2>/dev/null").read().strip() or "/nonexistent") / "versions" / "3.9.18" / "bin" / "python3",
@@ -158,12 +158,12 @@ def test_the_module_file_compiles_on_the_python_of_each_supported_slicer(module,
     python = PYTHONS[version]
     if not python.exists():
         pytest.skip(f"no Python {version} interpreter at {python}")
-    files = [module_file(module)] + (sorted(SHARED_PACKAGE.glob("*.py")) if module == "BrainMeshModule" else [])
+    files = [module_file(module)] + (SHARED_PACKAGE_FILES if module == "BrainMeshModule" else [])
     run = subprocess.run([str(python), "-c", "import py_compile, sys; "
                           "[py_compile.compile(f, cfile=sys.argv[1], doraise=True) for f in sys.argv[2:]]",
                           str(tmp_path / "module.pyc")] + [str(f) for f in files],
                          capture_output=True, text=True, encoding="utf-8", errors="replace", timeout=60)
-    assert run.returncode == 0, f"{module}.py (or BrainMeshSlicer) does not compile on Python {version}: {run.stderr.strip()}"
+    assert run.returncode == 0, f"{module}.py (or BrainMeshLib.slicer) does not compile on Python {version}: {run.stderr.strip()}"
 
 
 @pytest.mark.parametrize("module", sorted(MODULES))
@@ -192,9 +192,9 @@ def test_every_widget_the_code_uses_exists_in_its_ui(module):
 
 
 def test_both_modules_have_the_controls_the_shared_run_controls_drive():
-    """BrainMeshSlicer's RunControls drives the progress bar and status line of both modules: a .ui without them
+    """BrainMeshLib.slicer's RunControls drives the progress bar and status line of both modules: a .ui without them
     breaks either module the moment a run starts."""
-    tree = ast.parse((SHARED_PACKAGE / "controls.py").read_text(encoding="utf-8"))
+    tree = ast.parse((SLICER_SIDE / "controls.py").read_text(encoding="utf-8"))
     controls = next(c for c in tree.body if isinstance(c, ast.ClassDef) and c.name == "RunControls")
     used = {n.attr for n in ast.walk(controls) if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Attribute)
             and n.value.attr == "ui"}
@@ -334,26 +334,42 @@ def test_the_test_class_runs_every_test_from_run_test(module):
 def test_the_module_files_load_without_the_optional_packages(module):
     """Slicer imports every module file at start-up: importing the core or scikit-image there would break
     start-up on a fresh Slicer; they are imported inside the Logic, after the user agreed to install them."""
-    late = [(line, name) for line, name in module_level_imports(module_tree(module))
-            if name not in LOAD_TIME_IMPORTS | {"BrainMeshSlicer"}]
+    shared = {"BrainMeshLib.slicer." + f.stem for f in SHARED_PACKAGE_FILES}
+    late = [(node.lineno, node.module) for node in module_tree(module).body
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("BrainMeshLib")
+            and node.module not in shared]
+    late += [(line, name) for line, name in module_level_imports(module_tree(module))
+             if name not in LOAD_TIME_IMPORTS | {"BrainMeshLib"}]
     assert not late, f"{module}.py imports at load time what it must import lazily: {late}"
 
 
 def test_the_shared_slicer_package_loads_without_the_optional_packages_and_the_cores_never_import_it():
-    """Both module files import BrainMeshSlicer when Slicer starts: it may itself load only what Slicer ships.
-    The cores must run as the command line without it."""
+    """Both module files import BrainMeshLib.slicer's GUI side when Slicer starts: it may itself load only what
+    Slicer ships (and the package's own dependency-free files). The computing layers must run as the command line
+    without it."""
     late = []
-    for path in sorted(SHARED_PACKAGE.glob("*.py")):
+    shared = {"BrainMeshLib.slicer." + f.stem for f in SHARED_PACKAGE_FILES} | {"BrainMeshLib", "BrainMeshLib.slicer"}
+    for path in SHARED_PACKAGE_FILES:
         tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
-        late += [(path.name, line, name) for line, name in module_level_imports(tree) if name not in LOAD_TIME_IMPORTS]
-    assert not late, f"BrainMeshSlicer imports at load time what it must import lazily: {late}"
-    users = [str(path.relative_to(ROOT)) for core in CORES for path in core.rglob("*.py")
-             if "BrainMeshSlicer" in {name for _line, name in all_imports(ast.parse(path.read_text(encoding="utf-8")))}]
-    assert not users, f"core files import the Slicer side: {users}"
+        late += [(path.name, node.lineno, node.module) for node in tree.body if isinstance(node, ast.ImportFrom)
+                 and node.module and node.module.startswith("BrainMeshLib") and node.module not in shared]
+        late += [(path.name, line, name) for line, name in module_level_imports(tree)
+                 if name not in LOAD_TIME_IMPORTS | {"BrainMeshLib"}]
+    assert not late, f"BrainMeshLib.slicer imports at load time what it must import lazily: {late}"
+    gui = {"BrainMeshLib.slicer." + f.stem for f in SHARED_PACKAGE_FILES if f.stem != "__init__"}
+    users = []
+    for path in sorted(CORES[0].rglob("*.py")):
+        if SLICER_SIDE in path.parents:
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            names = ([node.module] if isinstance(node, ast.ImportFrom) and node.module else []) + \
+                ([a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            users += [str(path.relative_to(ROOT)) for n in names if n in gui]
+    assert not users, f"core files import the Slicer GUI side: {users}"
 
 
 def test_no_core_file_imports_slicer_except_the_mrml_adapter_lazily():
-    """The cores must run as the `brainmesh` command without Slicer: only BrainMeshLib/mrml.py may import slicer,
+    """The cores must run as the `brainmesh` command without Slicer: only BrainMeshLib/slicer/ may import slicer,
     and only inside its functions, so that importing the core never needs the Slicer application."""
     offenders = []
     for core in CORES:
@@ -362,9 +378,9 @@ def test_no_core_file_imports_slicer_except_the_mrml_adapter_lazily():
             at_load = [(ln, n) for ln, n in module_level_imports(tree) if n in SLICER_NAMES]
             anywhere = [(ln, n) for ln, n in all_imports(tree) if n in SLICER_NAMES]
             rel = path.relative_to(ROOT)
-            if at_load:
+            if at_load and path != SLICER_SIDE / "controls.py":   # the shared widgets: loaded by module widgets only
                 offenders.append(f"{rel} imports {at_load} at module level")
-            elif anywhere and path != MRML_ADAPTER:
+            elif anywhere and SLICER_SIDE not in path.parents:
                 offenders.append(f"{rel} imports {anywhere} (only the MRML adapter may)")
     assert not offenders, "; ".join(offenders)
 
@@ -373,7 +389,7 @@ def test_no_core_file_imports_slicer_except_the_mrml_adapter_lazily():
 
 def _module_files_on_disk(module: str):
     base = ROOT / module
-    packages = [MODULES[module]] + (["BrainMeshSlicer"] if module == "BrainMeshModule" else [])
+    packages = [MODULES[module]] if MODULES[module] else []
     scripts = {f"{module}.py"} | {str(p.relative_to(base)) for lib in packages for p in (base / lib).rglob("*.py")
                                   if "__pycache__" not in p.parts}
     resources = {str(p.relative_to(base)) for p in (base / "Resources").rglob("*")
@@ -512,7 +528,7 @@ def test_the_icons_and_screenshot_are_real_pictures(path, size):
 def test_vmtk_is_found_through_the_shim_from_the_wheel():
     """Outside Slicer the vessel core gets VMTK's centerline filters from the pip wheel, through the shim."""
     pytest.importorskip("vmtk")
-    from VesselLib.vmtk_shim import import_vtkvmtk
+    from BrainMeshLib.vessels.vmtk_shim import import_vtkvmtk
     vtkvmtk = import_vtkvmtk()
     for name in ("vtkvmtkPolyDataCenterlines", "vtkvmtkCenterlineBranchExtractor", "vtkvmtkPolyBallLine"):
         assert hasattr(vtkvmtk, name), f"the shim gives no {name}"
@@ -525,7 +541,7 @@ def test_the_shim_finds_vmtk_in_the_slicer_vmtk_layout():
     vmtk = pytest.importorskip("vmtk")
     kits = Path(vmtk.__file__).parent
     code = ("import sys; sys.modules['vmtk'] = None; sys.path.insert(0, sys.argv[1]); "
-            "from VesselLib.vmtk_shim import import_vtkvmtk; v = import_vtkvmtk(); "
+            "from BrainMeshLib.vessels.vmtk_shim import import_vtkvmtk; v = import_vtkvmtk(); "
             "print(v.__name__); print(v.vtkvmtkPolyDataCenterlines().GetClassName())")
     env = dict(os.environ, PYTHONPATH=str(ROOT / "VesselModule") + os.pathsep + str(ROOT / "BrainMeshModule"))
     run = subprocess.run([sys.executable, "-c", code, str(kits)], capture_output=True, text=True, encoding="utf-8", errors="replace", env=env, timeout=60)
@@ -537,7 +553,7 @@ def test_the_shim_says_what_to_install_when_vmtk_is_missing():
     """Without VMTK the user must read what to install, not a bare ImportError of some kit."""
     code = ("import sys; sys.modules['vmtk'] = None\n"
             "for k in ('vtkvmtkCommonPython', 'vtkvmtkComputationalGeometryPython'): sys.modules[k] = None\n"
-            "from VesselLib.vmtk_shim import import_vtkvmtk, vmtk_available\n"
+            "from BrainMeshLib.vessels.vmtk_shim import import_vtkvmtk, vmtk_available\n"
             "assert not vmtk_available()\n"
             "try:\n    import_vtkvmtk()\nexcept ImportError as e:\n    print(e)\n")
     env = dict(os.environ, PYTHONPATH=str(ROOT / "VesselModule") + os.pathsep + str(ROOT / "BrainMeshModule"))
@@ -550,9 +566,9 @@ def test_the_shim_says_what_to_install_when_vmtk_is_missing():
 
 @pytest.fixture(scope="module")
 def scene_step():
-    """BrainMeshSlicer.scene (resultFiles / resultKind / addResultFilesToScene), on slicer-core's MRML."""
+    """BrainMeshLib.slicer.scene (resultFiles / resultKind / addResultFilesToScene), on slicer-core's MRML."""
     pytest.importorskip("slicer")
-    from BrainMeshSlicer import scene
+    from BrainMeshLib.slicer import scene
     return vars(scene)
 
 
@@ -563,11 +579,11 @@ def result_folder(tmp_path_factory):
     import numpy as np
     import SimpleITK as sitk
     import vtk
-    from BrainMeshLib.markups import write_centerlines_mrk_json
-    from BrainMeshLib.segio import write_label_seg_nrrd
-    from BrainMeshLib.tables import write_table_tsv
-    from BrainMeshLib.vtkio import write_mesh
-    from VesselLib.graph import synthetic_tree
+    from BrainMeshLib.io.markups import write_centerlines_mrk_json
+    from BrainMeshLib.io.segio import write_label_seg_nrrd
+    from BrainMeshLib.io.tables import write_table_tsv
+    from BrainMeshLib.io.vtkio import write_mesh
+    from BrainMeshLib.vessels.graph import synthetic_tree
 
     out = tmp_path_factory.mktemp("results")
     labels = np.zeros((20, 24, 28), np.uint8)
@@ -608,8 +624,8 @@ def test_the_results_reach_the_scene_as_slicers_own_nodes_in_one_folder(scene_st
     """What the user gets after a run: one segmentation with named segments, a model in the label color, one
     curve per branch with its radius, a table, the registration transform; all in one subject-hierarchy folder,
     with their data read; no node for the files that are not results (label map, schema, inputs)."""
-    from BrainMeshLib import mrml
-    from BrainMeshLib import labels as label_table
+    from BrainMeshLib.slicer import mrml
+    from BrainMeshLib.core import labels as label_table
     slicer = pytest.importorskip("slicer")
     scene = mrml.new_scene()
     volume = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "T1")
@@ -663,7 +679,7 @@ def test_the_results_reach_the_scene_as_slicers_own_nodes_in_one_folder(scene_st
 
 def test_a_result_slicer_cannot_read_leaves_the_scene_as_it_was(scene_step, result_folder, tmp_path):
     """If one file of a run cannot be read, the user must not be left with half a run in the data tree."""
-    from BrainMeshLib import mrml
+    from BrainMeshLib.slicer import mrml
     slicer = pytest.importorskip("slicer")
     broken = tmp_path / "results"
     shutil.copytree(result_folder, broken)
@@ -694,10 +710,10 @@ def test_only_result_files_become_nodes(scene_step, result_folder):
 def test_a_second_run_in_the_same_folder_updates_the_nodes_it_already_made(result_folder, tmp_path):
     """The review loop rewrites result files in place: the models the user already sees must show the new
     surface, and no second copy may appear in the data tree."""
-    from BrainMeshLib import mrml
-    from BrainMeshLib.vtkio import write_mesh
+    from BrainMeshLib.slicer import mrml
+    from BrainMeshLib.io.vtkio import write_mesh
     pytest.importorskip("slicer")
-    from BrainMeshSlicer import scene as shared_scene
+    from BrainMeshLib.slicer import scene as shared_scene
     ns = vars(shared_scene)
     folder = tmp_path / "results"
     shutil.copytree(result_folder, folder)
@@ -723,16 +739,16 @@ def test_a_second_run_in_the_same_folder_updates_the_nodes_it_already_made(resul
 
 @pytest.fixture(scope="module")
 def background():
-    """The modules' child-process runner (BrainMeshSlicer.background.BackgroundRun)."""
-    from BrainMeshSlicer.background import BackgroundRun
+    """The modules' child-process runner (BrainMeshLib.slicer.background.BackgroundRun)."""
+    from BrainMeshLib.slicer.background import BackgroundRun
     return BackgroundRun
 
 
 def test_a_background_run_shows_the_core_progress_and_its_one_line_error(background, tmp_path):
     """While the core works in a child process the user sees its stage and progress; when a command is refused
     the user reads the CLI's one line, and the commands after it do not run."""
-    from BrainMeshLib.vtkio import write_mesh
-    from VesselLib.graph import synthetic_tree
+    from BrainMeshLib.io.vtkio import write_mesh
+    from BrainMeshLib.vessels.graph import synthetic_tree
     tree = write_mesh(synthetic_tree(generations=2), tmp_path / "tree.vtp")
     out = tmp_path / "results"
     run = background([["flow", "--centerlines", str(tree), "--out", str(out)],

@@ -25,7 +25,7 @@ EXTRA = {"T2": "phantom T2", "MRA": "phantom MRA.nii"}
 
 def _scene_with_phantom(phantom):
     """A scene holding the phantom's T1 and, under other names, its T2 and MRA (nothing selected but the T1)."""
-    from BrainMeshLib import mrml
+    from BrainMeshLib.slicer import mrml
     scene = mrml.new_scene()
     volumes = {m: mrml.volume_node_from_image(scene, sitk.ReadImage(str(phantom / f"{m}.nii.gz"), sitk.sitkFloat32),
                                               EXTRA.get(m, m)) for m in ("T1", "T2", "MRA")}
@@ -48,7 +48,7 @@ def phantom(tmp_path_factory):
 def runs(phantom, tmp_path_factory):
     """One registration run with "Register all loaded volumes" through the Logic, its results added to two
     scenes: as they come (transforms kept) and with "Harden transforms"."""
-    from BrainMeshLib.progress import silent
+    from BrainMeshLib.core.progress import silent
     module = harness.brainmesh_module()
     out = tmp_path_factory.mktemp("results")
     found = {}

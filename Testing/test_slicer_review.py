@@ -35,7 +35,7 @@ def _load_as_apply_does(logic, p, folder):
 
 
 def _biometric(folder, structure, quantity="volume"):
-    from BrainMeshLib.tables import read_table_tsv
+    from BrainMeshLib.io.tables import read_table_tsv
     rows = [r for r in read_table_tsv(folder / "biometrics.tsv").rows()
             if r["structure"] == structure and r["quantity"] == quantity]
     assert len(rows) == 1, f"biometrics.tsv has {len(rows)} rows for the {structure} {quantity}"
@@ -122,7 +122,7 @@ def test_the_skull_surface_and_its_biometrics_follow_the_edit(skull_review):
     """What the reviewer erased must show: a new skull surface file and model (the one already in the 3D view,
     no second copy), and the skull volume in biometrics.tsv and its table node smaller by exactly the erased
     voxels."""
-    from BrainMeshLib.vtkio import read_mesh
+    from BrainMeshLib.io.vtkio import read_mesh
     folder, before, after = skull_review["folder"], skull_review["before"], skull_review["after"]
     for rel in DOWNSTREAM:
         assert after[rel] != before[rel], f"{rel} did not change after the skull was thinned"
@@ -169,7 +169,7 @@ def test_the_update_button_runs_in_the_background_process_with_the_same_result(s
     """The Update button runs `brainmesh update` in the background process (Slicer must not freeze or fork):
     from the same edit it must give what the in-process Update gave: the same skull volume, the skull model
     showing the new surface file, the registration untouched."""
-    from BrainMeshLib.vtkio import read_mesh
+    from BrainMeshLib.io.vtkio import read_mesh
     run = harness.brainmesh_run(tmp_path_factory)
     folder = harness.copy_results(run["out"], to=tmp_path_factory.mktemp("background_review") / "results")
     scene = harness.new_scene()
@@ -213,8 +213,8 @@ def _erase_branch(segmentation, labels, folder):
     within its radius plus one voxel of those centerline points). Returns (branch id, length_mm, voxels erased)."""
     from scipy.spatial import cKDTree
     from vtk.util.numpy_support import vtk_to_numpy
-    from BrainMeshLib.tables import read_table_tsv
-    from BrainMeshLib.vtkio import read_mesh
+    from BrainMeshLib.io.tables import read_table_tsv
+    from BrainMeshLib.io.vtkio import read_mesh
     rows = [r for r in read_table_tsv(folder / "branches.tsv").rows()
             if r["system"] == "artery" and r["kind"] == "bifurcation-terminal"]
     assert rows, "the phantom's arteries have no terminal branch to erase"
@@ -246,9 +246,9 @@ def _erase_branch(segmentation, labels, folder):
 def branch_review(tmp_path_factory):
     """The compartments and vessel runs in one results folder, the vessels loaded into a fresh scene as Apply
     loads them, one artery branch erased in the vessel segmentation node, then Update."""
-    from VesselLib import pipeline as vessel_pipeline
+    from BrainMeshLib.workflow import vessel_stage as vessel_pipeline
     if not hasattr(vessel_pipeline, "run_vessels_from_labels"):
-        pytest.skip("VesselLib.pipeline.run_vessels_from_labels is not in this core")
+        pytest.skip("BrainMeshLib.workflow.vessel_stage.run_vessels_from_labels is not in this core")
     compartments = harness.brainmesh_run(tmp_path_factory)
     vessels = harness.vessel_run(tmp_path_factory)
     folder = harness.copy_results(compartments["out"], vessels["out"],
@@ -264,7 +264,7 @@ def branch_review(tmp_path_factory):
                                referenceVolume=volumes["T1"], outputDirectory=folder)
         vessel_files = harness.result_files(vessels["out"])
         logic.addResultsToScene(p, {"files": [folder / f.relative_to(vessels["out"]) for f in vessel_files]}, folder)
-        from BrainMeshLib.tables import read_table_tsv
+        from BrainMeshLib.io.tables import read_table_tsv
         branches_before = read_table_tsv(folder / "branches.tsv").rows()
         before = harness.digests(folder, watched)
         branch, length_mm, erased = _erase_branch(p.vesselSegmentation, labels, folder)

@@ -1,4 +1,4 @@
-"""Multi-station stitching (BrainMeshLib.stitching): stations cut from a real T2 come back.
+"""Multi-station stitching (BrainMeshLib.registration.stitching): stations cut from a real T2 come back.
 
 A spine exam arrives as overlapping stations whose header positions are off by a few mm;
 the stitched volume is what the CSF segmentation of the spinal canal runs on, so a station
@@ -10,8 +10,8 @@ import pytest
 import SimpleITK as sitk
 
 from conftest import real_data
-from BrainMeshLib.errors import InputError
-from BrainMeshLib.stitching import stitch_stations
+from BrainMeshLib.core.errors import InputError
+from BrainMeshLib.registration.stitching import stitch_stations
 
 #: first slice and length (slices) of each station along the image's third axis
 STATION_STARTS, STATION_SLICES = (0, 30, 60, 90), 50

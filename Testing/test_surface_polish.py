@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import vtk
 
-from BrainMeshLib import surface_polish as SP
-from BrainMeshLib.surface_checks import self_intersecting_pairs
-from BrainMeshLib.surfaces import marching_tetrahedra, polydata_from_arrays, signed_volume_mm3
+from BrainMeshLib.surfaces import polish as SP
+from BrainMeshLib.surfaces.checks import self_intersecting_pairs
+from BrainMeshLib.surfaces.extraction import marching_tetrahedra, polydata_from_arrays, signed_volume_mm3
 
 MIN_ANGLE_DEG = 20.0
 MAX_SHIFT_MM = 0.25
@@ -244,7 +244,7 @@ def _bipyramid(sides: int, radius_mm: float = 10.0, height_mm: float = 10.0):
 def test_vertices_beyond_the_face_table_are_frozen_and_the_user_is_warned():
     """A vertex with more faces than the polish's table (VALENCE_CAP) is left as it was: the
     user must learn that part of a surface was not polished, not find it in the mesh."""
-    from BrainMeshLib.progress import Progress
+    from BrainMeshLib.core.progress import Progress
     sides = SP.VALENCE_CAP + 10
     points, tris = _bipyramid(sides)
     seeds = np.arange(len(tris))
@@ -274,9 +274,9 @@ import json, sys, time
 import numpy as np
 sys.path.insert(0, {testing!r})
 from test_surface_polish import _bipyramid
-from BrainMeshLib import surface_polish as SP
-from BrainMeshLib.progress import Progress
-from BrainMeshLib.surfaces import polydata_from_arrays
+from BrainMeshLib.surfaces import polish as SP
+from BrainMeshLib.core.progress import Progress
+from BrainMeshLib.surfaces.extraction import polydata_from_arrays
 events = []
 progress = Progress(lambda stage, f, m: events.append((time.perf_counter(), m)), quiet=True)
 before = SP.kernels_compiled()
@@ -355,8 +355,9 @@ _AFTER_SETUP = """
 import json, sys
 sys.path.insert(0, {module!r})
 import numpy as np, SimpleITK as sitk
-from BrainMeshLib import kernels, surface_polish
-from BrainMeshLib.surfaces import compile_kernels, extract_surfaces
+from BrainMeshLib.surfaces import kernels
+from BrainMeshLib.surfaces import polish as surface_polish
+from BrainMeshLib.surfaces.extraction import compile_kernels, extract_surfaces
 if sys.argv[1] == "setup":
     compile_kernels()
 else:       # another label map than the set-up's: a head of three shells at 1.2 mm

@@ -1,7 +1,7 @@
 """The review loop: an edited vessel label map -> surfaces, centerlines, graph, branch table again.
 
 In Slicer the user erases a false branch (or paints a missed one) in the vessel segmentation
-and presses Update; VesselLib.pipeline.run_vessels_from_labels redoes everything downstream
+and presses Update; BrainMeshLib.workflow.vessel_stage.run_vessels_from_labels redoes everything downstream
 of the segmentation. Measured on the phantom's own vessel labels (run_vessels output, MRA
 grid), cropped to the right middle cerebral territory to keep the test fast: one terminal
 branch is erased, and the new centerlines are compared with those of the full run.
@@ -17,7 +17,7 @@ from test_vessel_segmentation import phantom_vessels  # noqa: F401  (session fix
 
 
 def _artery_segments(centerlines):
-    from VesselLib.graph import VesselGraph
+    from BrainMeshLib.vessels.graph import VesselGraph
     return [s for s in VesselGraph.from_polydata(centerlines).segments if s.system == "artery"]
 
 
@@ -33,8 +33,8 @@ def _arclength(points):
 @pytest.fixture(scope="module")
 def review(phantom_vessels, tmp_path_factory):
     """Crop of the phantom vessel labels with one terminal artery erased, and the review run on it."""
-    from BrainMeshLib.progress import silent
-    from VesselLib.pipeline import run_vessels_from_labels
+    from BrainMeshLib.core.progress import silent
+    from BrainMeshLib.workflow.vessel_stage import run_vessels_from_labels
     labels = phantom_vessels["labels"]
     arr = sitk.GetArrayFromImage(labels)
     art_x = np.argwhere(arr == 9)[:, 2]
@@ -146,8 +146,8 @@ def test_the_review_writes_the_outputs_of_a_vessel_run(review, phantom_vessels):
 
 def test_a_label_map_without_vessels_is_refused_and_nothing_written(tmp_path):
     """Updating from an empty or wrong label map must say so in one line, not write an empty tree."""
-    from BrainMeshLib.errors import InputError
-    from VesselLib.pipeline import run_vessels_from_labels
+    from BrainMeshLib.core.errors import InputError
+    from BrainMeshLib.workflow.vessel_stage import run_vessels_from_labels
     img = sitk.Image(30, 30, 20, sitk.sitkUInt8)
     img[10:20, 10:20, 5:15] = 3                                          # a tissue label, no vessel
     path = tmp_path / "labels.nii.gz"

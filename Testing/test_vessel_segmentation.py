@@ -80,9 +80,9 @@ def phantom_vessels(phantom_dir, tmp_path_factory):
     """
     if "phantom" in _CACHE:
         return _CACHE["phantom"]
-    from BrainMeshLib.progress import silent
-    from BrainMeshLib.vtkio import read_mesh
-    from VesselLib.pipeline import run_vessels
+    from BrainMeshLib.core.progress import silent
+    from BrainMeshLib.io.vtkio import read_mesh
+    from BrainMeshLib.workflow.vessel_stage import run_vessels
     out = tmp_path_factory.mktemp("phantom_vessels")
     result = run_vessels(phantom_dir / "MRA.nii.gz", phantom_dir / "MRV.nii.gz", out, progress=silent())
     truth = read_mesh(phantom_dir / "truth" / "centerlines.vtp")
@@ -103,8 +103,8 @@ def chris_vessels(tmp_path_factory):
     """run_vessels on the real TOF-MRA (no MRV: sinuses found by size and position)."""
     if "chris" in _CACHE:
         return _CACHE["chris"]
-    from BrainMeshLib.progress import silent
-    from VesselLib.pipeline import run_vessels
+    from BrainMeshLib.core.progress import silent
+    from BrainMeshLib.workflow.vessel_stage import run_vessels
     mra = real_data("chris_ccbync", "chris_MRA.nii.gz")
     out = tmp_path_factory.mktemp("chris_vessels")
     result = run_vessels(mra, None, out, progress=silent())
@@ -138,7 +138,7 @@ def phantom_mra_on_t1(phantom_dir, tmp_path_factory):
     assert np.allclose(np.array(mra.GetDirection()), np.eye(3).ravel()), "the phantom MRA is expected axis-aligned"
     ci = (q - np.array(mra.GetOrigin())) / np.array(mra.GetSpacing())
     in_slab = np.all((ci >= 0) & (ci <= np.array(mra.GetSize()) - 1), axis=1).reshape(shape)
-    from BrainMeshLib.vtkio import read_mesh
+    from BrainMeshLib.io.vtkio import read_mesh
     result = dict(code=code, out=out, t1=t1, truth=truth, mra=mra, in_slab=in_slab,
                   truth_centerlines=read_mesh(phantom_dir / "truth" / "centerlines.vtp"),
                   labels=sitk.ReadImage(str(out / "vessel_labels.nii.gz")) if code == 0 else None)
@@ -192,7 +192,7 @@ def test_the_cli_writes_the_vessels_on_the_reference_grid(phantom_mra_on_t1):
     Centerlines: in T1 millimetres, on the true centerlines (drawn in the T1 frame).
     """
     from scipy.spatial import cKDTree
-    from BrainMeshLib.vtkio import read_mesh
+    from BrainMeshLib.io.vtkio import read_mesh
     r = phantom_mra_on_t1
     assert r["code"] == 0, f"brainmesh vessels --reference exited with {r['code']}"
     lab, t1 = r["labels"], r["t1"]
@@ -374,7 +374,7 @@ def seeded_tubes(tmp_path_factory):
 
 def test_a_seed_brings_in_a_vessel_the_automatic_seeding_missed(seeded_tubes):
     """"Seed here": a vessel the automatic seeds miss must join the arteries once the user seeds it."""
-    from BrainMeshLib.vtkio import read_mesh
+    from BrainMeshLib.io.vtkio import read_mesh
     from scipy.spatial import cKDTree
     assert seeded_tubes["codes"] == {"auto": 0, "seeded": 0}, f"exit codes {seeded_tubes['codes']}"
     truth = sitk.GetArrayViewFromImage(seeded_tubes["truth"]) > 0
@@ -407,7 +407,7 @@ def test_a_seed_outside_the_image_is_refused_with_exit_2(tmp_path, capsys):
 
 def test_seed_files_are_read_in_lps_whatever_frame_slicer_wrote(tmp_path):
     """Slicer writes fiducials in LPS or RAS; a RAS file read as LPS would put the seed in the mirror vessel."""
-    from VesselLib.seeds import read_seed_points
+    from BrainMeshLib.vessels.seeds import read_seed_points
     lps = read_seed_points(_fiducials(tmp_path / "a.mrk.json", [(1.0, 2.0, 3.0)]))
     ras = read_seed_points(_fiducials(tmp_path / "b.mrk.json", [(1.0, 2.0, 3.0)], coordinate_system="RAS"))
     vein = read_seed_points(_fiducials(tmp_path / "c.mrk.json", [(1.0, 2.0, 3.0)], labels=["vein 1"]), with_system=True)

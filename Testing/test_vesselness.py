@@ -28,7 +28,7 @@ def _tubes_image(spacing=(0.5, 0.5, 0.5), radii_mm=(0.6, 1.5, 3.0), noise=0.02, 
 
 @pytest.fixture(scope="module")
 def tubes():
-    from VesselLib.vesselness import vesselness
+    from BrainMeshLib.vessels.vesselness import vesselness
     im, centres = _tubes_image()
     return im, centres, vesselness(im, method="frangi"), vesselness(im, method="sato")
 
@@ -55,7 +55,7 @@ def test_flat_tissue_stays_dark(tubes, method):
 
 def test_the_vesselness_agrees_with_scikit_image_frangi(tubes):
     """Our candidate-voxel Frangi must find the same tubes as the reference implementation."""
-    from VesselLib.vesselness import skimage_frangi
+    from BrainMeshLib.vessels.vesselness import skimage_frangi
     im, centres, ours, _ = tubes
     ref = skimage_frangi(im)
     a = sitk.GetArrayViewFromImage(ours) > 0.2
@@ -66,6 +66,6 @@ def test_the_vesselness_agrees_with_scikit_image_frangi(tubes):
 
 def test_scales_cover_the_requested_radii_in_mm():
     """Scales are physical: 0.3 to 3 mm radius whatever the voxel size."""
-    from VesselLib.vesselness import scales_mm
+    from BrainMeshLib.vessels.vesselness import scales_mm
     s = scales_mm(0.3, 3.0, 5, spacing_mm=(0.5, 0.5, 0.8))
     assert s.min() >= 0.25 - 1e-9 and abs(s.max() - 3.0 / np.sqrt(2)) < 1e-3, f"scales {s} mm"

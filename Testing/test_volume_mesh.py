@@ -12,10 +12,10 @@ import SimpleITK as sitk
 
 from test_surfaces import phantom_run, phantom_truth  # noqa: F401  (module fixtures)
 
-from BrainMeshLib import labels as L
-from BrainMeshLib.mesh_quality import mesh_quality, radius_edge_ratios
-from BrainMeshLib.surfaces import tissue_map
-from BrainMeshLib.volume_mesh import grid_arrays, label_volumes_mm3, tet_volumes
+from BrainMeshLib.core import labels as L
+from BrainMeshLib.volume_mesh.quality import mesh_quality, radius_edge_ratios
+from BrainMeshLib.surfaces.extraction import tissue_map
+from BrainMeshLib.volume_mesh.tetrahedra import grid_arrays, label_volumes_mm3, tet_volumes
 
 
 #: just below the share measured on the phantom truth (99.90 %, session 5)
@@ -57,7 +57,7 @@ def test_the_mesher_itself_leaves_almost_no_bad_tetrahedron(phantom_run):
     """The surfaces set most of the bad tetrahedra (a small angle or a short edge of a surface
     triangle); the ones the mesher could have avoided (interior node placement, slivers) must
     stay rare, or a mesher setting has gone wrong whatever the surfaces do."""
-    from BrainMeshLib.mesh_quality import bad_tetrahedra_causes
+    from BrainMeshLib.volume_mesh.quality import bad_tetrahedra_causes
     nodes, elems, _ = grid_arrays(phantom_run["grid"])
     causes = bad_tetrahedra_causes(nodes, elems, phantom_run["surfaces"])
     share = causes["interior"].mean()
@@ -89,7 +89,7 @@ def test_the_mesh_conforms_to_every_compartment_surface(phantom_run):
     # the surface triangles of every compartment are faces of the mesh (TetGen may split them,
     # so test that every surface vertex is a mesh node)
     from scipy.spatial import cKDTree
-    from BrainMeshLib.surfaces import polydata_arrays
+    from BrainMeshLib.surfaces.extraction import polydata_arrays
     tree = cKDTree(nodes)
     for name in ("skull", "grey_matter", "white_matter"):
         pts, _ = polydata_arrays(phantom_run["surfaces"][name])
@@ -102,8 +102,8 @@ def test_every_surface_triangle_is_a_face_of_the_tetrahedral_mesh(phantom_run):
     of a tetrahedron, so the tissue interfaces a solver sees are the surfaces the user checked
     (the graded interior sizes and the extra size triangles must not change that)."""
     from scipy.spatial import cKDTree
-    from BrainMeshLib.surfaces import polydata_arrays
-    from BrainMeshLib.volume_mesh import _tet_faces
+    from BrainMeshLib.surfaces.extraction import polydata_arrays
+    from BrainMeshLib.volume_mesh.tetrahedra import _tet_faces
     nodes, elems, _ = grid_arrays(phantom_run["grid"])
     faces = _tet_faces(elems)
     n = len(nodes)
@@ -125,7 +125,7 @@ def test_the_tetrahedra_deep_in_the_white_matter_are_larger_than_at_its_surface(
     matter: the graded interior (sizes growing with the distance from the nearest surface) is
     what keeps the tetrahedron count, the solver's time and memory down."""
     from scipy.spatial import cKDTree
-    from BrainMeshLib.surfaces import polydata_arrays
+    from BrainMeshLib.surfaces.extraction import polydata_arrays
     nodes, elems, lab = grid_arrays(phantom_run["grid"])
     wm = elems[lab == L.WHITE_MATTER]
     surface = np.concatenate([polydata_arrays(phantom_run["surfaces"][n])[0]
@@ -164,7 +164,7 @@ def _icosphere(radius_mm, levels):
 def graded_and_ungraded():
     """Gmsh tetrahedra of a thick shell and the ball inside it (icospheres of 30 and 15 mm radius,
     edges about 2 mm), with the graded interior (default) and without (interior_growth=None)."""
-    from BrainMeshLib.volume_mesh import gmsh_tetrahedra
+    from BrainMeshLib.volume_mesh.tetrahedra import gmsh_tetrahedra
     polys = [_icosphere(30.0, 4), _icosphere(15.0, 3)]
     return {"polys": polys, "graded": gmsh_tetrahedra(polys),
             "ungraded": gmsh_tetrahedra(polys, interior_growth=None)}
@@ -173,8 +173,8 @@ def graded_and_ungraded():
 def test_the_graded_interior_needs_far_fewer_tetrahedra_and_keeps_quality_and_volumes(graded_and_ungraded):
     """Fewer, larger tetrahedra away from the surfaces must not cost what the solver needs: the
     quality bounds (99.9 % with radius-edge <= 2 and dihedral >= 10 deg) and each region's volume."""
-    from BrainMeshLib.volume_mesh import quality_ok
-    from BrainMeshLib.surfaces import polydata_arrays
+    from BrainMeshLib.volume_mesh.tetrahedra import quality_ok
+    from BrainMeshLib.surfaces.extraction import polydata_arrays
     g_nodes, g_elems, g_region = graded_and_ungraded["graded"]
     u_nodes, u_elems, u_region = graded_and_ungraded["ungraded"]
     assert len(g_elems) <= 0.6 * len(u_elems), \
@@ -210,7 +210,7 @@ def test_meshio_reads_back_the_msh_with_the_same_cells_and_labels(phantom_run):
 
 def test_the_vtu_on_disk_is_the_mesh_with_its_labels(phantom_run):
     """Slicer and ParaView open head_mesh.vtu; it must carry the "label" cell data."""
-    from BrainMeshLib.vtkio import read_mesh
+    from BrainMeshLib.io.vtkio import read_mesh
     grid = read_mesh(phantom_run["files"]["head_mesh.vtu"])
     assert grid.GetNumberOfCells() == phantom_run["grid"].GetNumberOfCells(), "cell count changed on disk"
     assert grid.GetCellData().GetArray("label") is not None, "no label cell data in head_mesh.vtu"
@@ -218,7 +218,7 @@ def test_the_vtu_on_disk_is_the_mesh_with_its_labels(phantom_run):
 
 def test_the_quality_measures_are_right_on_a_regular_tetrahedron():
     """The radius-edge ratio of the regular tetrahedron is sqrt(6)/4; its dihedral angle 70.53 deg."""
-    from BrainMeshLib.volume_mesh import tet_grid
+    from BrainMeshLib.volume_mesh.tetrahedra import tet_grid
     nodes = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], float)
     elems = np.array([[0, 1, 2, 3]])
     if tet_volumes(nodes, elems)[0] < 0:
@@ -240,9 +240,9 @@ def test_mesh_quality_tsv_has_the_design_columns(phantom_run):
 @pytest.fixture(scope="module")
 def coarse_run(tmp_path_factory, monkeypatch_module):
     """Surfaces and tet mesh of the 4 mm phantom truth labels, run from an empty directory."""
-    from BrainMeshLib.phantom import write_phantom
-    from BrainMeshLib.surfaces import extract_surfaces
-    from BrainMeshLib.volume_mesh import tetrahedralize
+    from BrainMeshLib.phantom.writer import write_phantom
+    from BrainMeshLib.surfaces.extraction import extract_surfaces
+    from BrainMeshLib.volume_mesh.tetrahedra import tetrahedralize
     folder = tmp_path_factory.mktemp("phantom4")
     write_phantom(folder, spacing_mm=4.0)
     truth = sitk.ReadImage(str(folder / "truth" / "labels.nii.gz"), sitk.sitkUInt8)
@@ -263,8 +263,8 @@ def monkeypatch_module():
 def test_the_4mm_phantom_gets_a_tetrahedral_mesh_that_conforms_to_its_surfaces(coarse_run):
     """Coarse label maps (quick previews, the 4 mm demo) must still give a head mesh, not an error."""
     from scipy.spatial import cKDTree
-    from BrainMeshLib.surfaces import polydata_arrays
-    from BrainMeshLib.volume_mesh import mesh_notes
+    from BrainMeshLib.surfaces.extraction import polydata_arrays
+    from BrainMeshLib.volume_mesh.tetrahedra import mesh_notes
     nodes, elems, lab = grid_arrays(coarse_run["grid"])
     assert len(elems) > 1000, f"only {len(elems)} tetrahedra"
     assert np.all(tet_volumes(nodes, elems) > 0), "inverted or flat tetrahedra"
@@ -314,7 +314,7 @@ def _nested_spheres():
 @pytest.fixture(scope="module")
 def improved_spheres():
     """TetGen mesh of two nested spheres with the surfaces kept, before and after improve_quality."""
-    from BrainMeshLib.volume_mesh import (_plc_arrays, _run_tetgen, improve_quality, quality_ok,
+    from BrainMeshLib.volume_mesh.tetrahedra import (_plc_arrays, _run_tetgen, improve_quality, quality_ok,
                                           tetgen_attempts)
     points, faces = _plc_arrays(_nested_spheres())
     kept = tetgen_attempts(2.0, 10.0, None, surface_kept_first=True)[0][1]
@@ -342,7 +342,7 @@ def test_quality_improvement_keeps_the_surfaces_and_each_region_volume(improved_
     """The surfaces are the anatomy: improving the tetrahedra must not move a surface node, may
     re-triangulate only a few surface edges (MMG3D swaps some despite required triangles), and
     each tissue must keep its volume."""
-    from BrainMeshLib.volume_mesh import _tet_faces
+    from BrainMeshLib.volume_mesh.tetrahedra import _tet_faces
     nodes, elems, region, _ = improved_spheres["after"]
     points, faces = improved_spheres["points"], improved_spheres["faces"]
     from scipy.spatial import cKDTree
@@ -363,7 +363,7 @@ def _crossing_spheres_plc():
     """Points and faces of two crossing spheres (radius 4 mm, centres 5 mm apart): a PLC
     TetGen cannot mesh (it aborts on it)."""
     import vtk
-    from BrainMeshLib.volume_mesh import _plc_arrays
+    from BrainMeshLib.volume_mesh.tetrahedra import _plc_arrays
     spheres = []
     for x in (0.0, 5.0):
         src = vtk.vtkSphereSource()
@@ -377,7 +377,7 @@ def _crossing_spheres_plc():
 def test_tetgen_writes_nothing_into_the_current_directory(coarse_run, tmp_path, monkeypatch):
     """TetGen drops _skipped.face/.node where it runs when it rejects a surface; a user's folder
     must stay clean, whether TetGen succeeds (the phantom) or refuses (two crossing spheres)."""
-    from BrainMeshLib.volume_mesh import _run_tetgen, tetgen_attempts
+    from BrainMeshLib.volume_mesh.tetrahedra import _run_tetgen, tetgen_attempts
     left = sorted(p.name for p in Path(coarse_run["cwd"]).iterdir())
     assert left == [], f"files written into the working directory: {left}"
     points, faces = _crossing_spheres_plc()
@@ -391,7 +391,7 @@ def test_tetgen_writes_nothing_into_the_current_directory(coarse_run, tmp_path, 
 def test_a_mesher_that_aborts_gives_a_one_line_error_and_prints_nothing(tmp_path, monkeypatch, capfd):
     """TetGen corrupts its heap on crossing surfaces and the C library aborts it; the user must
     get one clear error (and the next fallback), not a core dump or a Python crash report."""
-    from BrainMeshLib.volume_mesh import _run_tetgen, tetgen_attempts
+    from BrainMeshLib.volume_mesh.tetrahedra import _run_tetgen, tetgen_attempts
     points, faces = _crossing_spheres_plc()
     monkeypatch.chdir(tmp_path)
     capfd.readouterr()
@@ -431,8 +431,8 @@ def test_surfaces_that_are_not_clean_are_refused_naming_the_failed_check(csf_cen
     """The surfaces stage guarantees clean surfaces; a mesh built on crossing or touching
     surfaces would assign tissue to the wrong side silently, so the mesher must refuse them
     with the check that failed, and must not move a single vertex of the caller's surfaces."""
-    from BrainMeshLib.surfaces import polydata_arrays
-    from BrainMeshLib.volume_mesh import tetrahedralize
+    from BrainMeshLib.surfaces.extraction import polydata_arrays
+    from BrainMeshLib.volume_mesh.tetrahedra import tetrahedralize
     surfaces = {"skull": _sphere((0.0, 0.0, 0.0), 10.0), "csf": _sphere(csf_center, csf_radius_mm)}
     before = {n: polydata_arrays(p)[0].copy() for n, p in surfaces.items()}
     with pytest.raises(ValueError) as err:
@@ -452,8 +452,8 @@ def test_clean_nested_surfaces_are_meshed_as_they_are():
     """A clean pair of nested surfaces must be meshed without any repair note and with every
     surface vertex a node of the mesh (the surfaces are the anatomy the user checked)."""
     from scipy.spatial import cKDTree
-    from BrainMeshLib.surfaces import polydata_arrays
-    from BrainMeshLib.volume_mesh import mesh_notes, tetrahedralize
+    from BrainMeshLib.surfaces.extraction import polydata_arrays
+    from BrainMeshLib.volume_mesh.tetrahedra import mesh_notes, tetrahedralize
     surfaces = {"skull": _sphere((0.0, 0.0, 0.0), 10.0), "csf": _sphere((0.0, 0.0, 0.0), 7.0)}
     labels = _tiny_labels()
     zz, yy, xx = np.mgrid[:24, :24, :24]
@@ -475,8 +475,8 @@ def test_clean_nested_surfaces_are_meshed_as_they_are():
 def test_each_surface_piece_knows_the_piece_that_encloses_it():
     """Gmsh meshes one region per surface piece, less the pieces directly inside it; a wrong
     nesting would fill a ventricle with white matter or leave a hole in the head mesh."""
-    from BrainMeshLib.surfaces import polydata_arrays, polydata_from_arrays
-    from BrainMeshLib.volume_mesh import surface_components
+    from BrainMeshLib.surfaces.extraction import polydata_arrays, polydata_from_arrays
+    from BrainMeshLib.volume_mesh.tetrahedra import surface_components
     outer = _sphere((0.0, 0.0, 0.0), 20.0)
     left, right = _sphere((-8.0, 0.0, 0.0), 6.0), _sphere((8.0, 0.0, 0.0), 6.0)
     core = _sphere((8.0, 0.5, 0.3), 3.0)
@@ -498,7 +498,7 @@ def test_each_surface_piece_knows_the_piece_that_encloses_it():
 def test_each_region_takes_the_label_holding_most_of_its_tetrahedron_volume():
     """Volume-weighted vote per region: a small tetrahedron over other tissue does not win,
     background never wins, a region with no tissue under it stays 0."""
-    from BrainMeshLib.volume_mesh import region_labels
+    from BrainMeshLib.volume_mesh.tetrahedra import region_labels
     arr = np.zeros((10, 10, 10), np.uint8)
     arr[:, :, :5] = L.GREY_MATTER
     arr[:, :, 5:] = L.WHITE_MATTER

@@ -2,27 +2,10 @@
 set(MODULE_NAME VesselModule)
 
 #-----------------------------------------------------------------------------
-# Every .py of the module and of its core package, and every file under Resources/:
+# The module file (its core is BrainMeshLib, installed by BrainMeshModule) and every file under Resources/:
 # Testing/test_slicer_module_static.py fails when a file is missing from these lists.
 set(MODULE_PYTHON_SCRIPTS
   ${MODULE_NAME}.py
-  VesselLib/__init__.py
-  VesselLib/bezier.py
-  VesselLib/branches.py
-  VesselLib/centerline_recovery.py
-  VesselLib/centerlines.py
-  VesselLib/dye.py
-  VesselLib/flow.py
-  VesselLib/graph.py
-  VesselLib/hex_quality.py
-  VesselLib/hexmesh.py
-  VesselLib/pipeline.py
-  VesselLib/seeds.py
-  VesselLib/sinuses.py
-  VesselLib/vessel_segmentation.py
-  VesselLib/vessel_surfaces.py
-  VesselLib/vesselness.py
-  VesselLib/vmtk_shim.py
   )
 
 set(MODULE_PYTHON_RESOURCES

@@ -10,7 +10,7 @@ Module, parameter node, Widget, Logic (all the work, callable without the GUI), 
 It depends on BrainMeshModule (shared core :mod:`BrainMeshLib`, MRML adapter, and the Slicer
 side both modules share, :mod:`BrainMeshSlicer`: the install step, the background runs that
 Cancel ends, the scene step) and, inside Slicer, on the SlicerVMTK extension for VMTK
-(:mod:`VesselLib.vmtk_shim`); without it the module says so in one line before any work.
+(:mod:`BrainMeshLib.vessels.vmtk_shim`); without it the module says so in one line before any work.
 """
 
 import logging
@@ -34,9 +34,9 @@ from slicer.ScriptedLoadableModule import (
 )
 from slicer.util import VTKObservationMixin
 
-from BrainMeshSlicer.background import BackgroundRun, raiseIfFailed
-from BrainMeshSlicer.controls import RunControls, fitViews
-from BrainMeshSlicer.scene import addResultFilesToScene, rereadChangedFiles, resultFiles, showResults
+from BrainMeshLib.slicer.background import BackgroundRun, raiseIfFailed
+from BrainMeshLib.slicer.controls import RunControls, fitViews
+from BrainMeshLib.slicer.scene import addResultFilesToScene, rereadChangedFiles, resultFiles, showResults
 
 #: the same as in BrainMeshModule.py (the static tests check it)
 README_URL = "https://github.com/brainmesh/BrainMesh#readme"
@@ -222,8 +222,8 @@ class VesselModuleWidget(ScriptedLoadableModuleWidget, VTKObservationMixin):
 class VesselModuleLogic(ScriptedLoadableModuleLogic):
     """All the work of the module, callable without the GUI (scripts, self-tests).
 
-    Calls :mod:`VesselLib.pipeline` on files written from the input nodes and hands the
-    files it writes to :mod:`BrainMeshLib.mrml` (through BrainMeshModuleLogic's helper) only
+    Calls :mod:`BrainMeshLib.workflow.vessel_stage` on files written from the input nodes and hands the
+    files it writes to :mod:`BrainMeshLib.slicer.mrml` (through BrainMeshModuleLogic's helper) only
     after every stage has finished: Cancel or an error leaves the scene as it was.
     """
 
@@ -241,12 +241,12 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         return VesselModuleParameterNode(super().getParameterNode())
 
     def vmtkAvailable(self) -> bool:
-        from VesselLib.vmtk_shim import vmtk_available
+        from BrainMeshLib.vessels.vmtk_shim import vmtk_available
         return vmtk_available()
 
     def canUpdate(self) -> bool:
-        """The review loop needs a vessel-labels entry point in the core (VesselLib.pipeline)."""
-        from VesselLib import pipeline as vessel_pipeline
+        """The review loop needs a vessel-labels entry point in the core (BrainMeshLib.workflow.vessel_stage)."""
+        from BrainMeshLib.workflow import vessel_stage as vessel_pipeline
         return hasattr(vessel_pipeline, "run_vessels_from_labels")
 
     def checkedStages(self, parameters) -> list:
@@ -255,7 +255,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         return [s for s, switch in self.STAGES if getattr(parameters, switch)]
 
     def _exportVolumes(self, parameters, outDir: pathlib.Path) -> dict:
-        from BrainMeshLib.errors import InputError
+        from BrainMeshLib.core.errors import InputError
         if not parameters.mraVolume:
             raise InputError("MRA volume: none selected (the vessel stage starts from the MRA)")
         paths = {}
@@ -287,7 +287,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         return out
 
     def _reporter(self, progressCallback):
-        from BrainMeshLib.progress import Progress
+        from BrainMeshLib.core.progress import Progress
 
         def callback(stage, fraction, message):
             logging.info("[%s] %5.1f%% %s", stage or "vessels", 100 * fraction, message)
@@ -301,7 +301,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         for stage in sorted(set(stages), key=order.index):
             if stage == "vessels":
                 if "MRA" not in inputs:
-                    from BrainMeshLib.errors import InputError
+                    from BrainMeshLib.core.errors import InputError
                     raise InputError("MRA volume: none selected (the vessel stage starts from the MRA)")
                 command = ["vessels", "--mra", str(inputs["MRA"]), "--out", str(outDir)]
                 if "MRV" in inputs:
@@ -327,8 +327,8 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         progressCallback(stage, fraction, message) -> True to cancel. Returns {stage: result};
         raises Cancelled or InputError with the scene unchanged.
         """
-        from BrainMeshLib import pipeline
-        from VesselLib import pipeline as vessel_pipeline
+        from BrainMeshLib.workflow import pipeline
+        from BrainMeshLib.workflow import vessel_stage as vessel_pipeline
         order = [s for s, _switch in self.STAGES]
         stages = sorted(set(stages), key=order.index)
         outDir = self._resultsDirectory(parameters)
@@ -340,7 +340,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
             sub = progress.sub(stage, i / len(stages), (i + 1) / len(stages))
             started = time.perf_counter()
             if stage == "vessels":
-                from VesselLib.seeds import read_seed_points
+                from BrainMeshLib.vessels.seeds import read_seed_points
                 seeds = read_seed_points(inputs["seeds"], with_system=True) if "seeds" in inputs else None
                 results[stage] = vessel_pipeline.run_vessels(inputs.get("MRA"), inputs.get("MRV"), outDir,
                                                              reference=inputs.get("reference"), progress=sub,
@@ -365,7 +365,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
 
     def _exportEdit(self, parameters) -> tuple:
         """(results folder, review/vessels.seg.nrrd written from the vessel segmentation)."""
-        from BrainMeshLib.errors import InputError
+        from BrainMeshLib.core.errors import InputError
         if not self.canUpdate():
             raise InputError("the vessel review loop is not available in this version of the core")
         segmentation = parameters.vesselSegmentation
@@ -400,16 +400,16 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         """Review loop: the edited vessel segmentation -> centerlines, graph and branches, hex mesh and flow.
 
         The segmentation node is written to review/vessels.seg.nrrd and handed to
-        :func:`BrainMeshLib.pipeline.run_update` (the same as ``brainmesh update --vessel-labels``):
+        :func:`BrainMeshLib.workflow.pipeline.run_update` (the same as ``brainmesh update --vessel-labels``):
         the edit becomes the folder's vessels (a later run keeps it), vessel surfaces,
         centerlines and branches are redone from it
-        (:func:`VesselLib.pipeline.run_vessels_from_labels`), then, through the core's stage
+        (:func:`BrainMeshLib.workflow.vessel_stage.run_vessels_from_labels`), then, through the core's stage
         cache (keyed by the content of each stage's inputs), the hex mesh and flow (when switched
         on) and the biometrics; compartments and registration are not touched.
         :attr:`stageLog` holds (stage, seconds) of the stages that ran, :attr:`cacheLog`
         (stage, "edited" | "unchanged" | "ran" | "reused") of every stage considered.
         """
-        from BrainMeshLib import pipeline
+        from BrainMeshLib.workflow import pipeline
         outDir, edited = self._exportEdit(parameters)
         result = pipeline.run_update(outDir, vessel_labels=edited, progress=self._reporter(progressCallback),
                                      skip=self._skipped(parameters))
@@ -421,7 +421,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         return results
 
     def addResultsToScene(self, parameters, results: dict, outDir: pathlib.Path) -> list:
-        """Hand the files the stages wrote to the MRML adapter (BrainMeshSlicer.scene); returns the new nodes."""
+        """Hand the files the stages wrote to the MRML adapter (BrainMeshLib.slicer.scene); returns the new nodes."""
         files = sorted({p for r in results.values() for p in resultFiles(r)})
         files = rereadChangedFiles(slicer.mrmlScene, files)
         added = addResultFilesToScene(slicer.mrmlScene, files, outDir, f"Vessels {outDir.name}",
@@ -441,7 +441,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
 
 def writeSeedPoints(markupsNode, path: pathlib.Path) -> pathlib.Path:
     """The control points of a point list as a .mrk.json in LPS (world coordinates: a transform above the
-    list is applied), with their labels (a label "vein..." seeds the veins); read by VesselLib.seeds."""
+    list is applied), with their labels (a label "vein..." seeds the veins); read by BrainMeshLib.vessels.seeds."""
     import json
     points = []
     for i in range(markupsNode.GetNumberOfControlPoints()):
@@ -482,8 +482,8 @@ class VesselModuleTest(ScriptedLoadableModuleTest):
         self.test_an_erased_branch_recomputes_the_centerlines_hexmesh_and_flow_only()
 
     def _phantom(self):
-        from BrainMeshLib.phantom import write_phantom
-        from BrainMeshLib.progress import silent
+        from BrainMeshLib.phantom.writer import write_phantom
+        from BrainMeshLib.core.progress import silent
         folder = pathlib.Path(slicer.app.temporaryPath) / "BrainMeshSelfTest" / "phantom"
         if not (folder / "truth" / "centerlines.vtp").exists():
             write_phantom(folder, seed=0, spacing_mm=3.0, progress=silent())
@@ -501,14 +501,14 @@ class VesselModuleTest(ScriptedLoadableModuleTest):
 
     def test_vmtk_is_found_inside_slicer(self):
         """Centerlines need VMTK: the SlicerVMTK extension must be found through the one import shim."""
-        from VesselLib.vmtk_shim import import_vtkvmtk
+        from BrainMeshLib.vessels.vmtk_shim import import_vtkvmtk
         self.delayDisplay("VMTK through the shim")
         vtkvmtk = import_vtkvmtk()
         self.assertTrue(hasattr(vtkvmtk, "vtkvmtkPolyDataCenterlines"), "VMTK has no centerline filter")
 
     def test_cancel_leaves_the_scene_as_it_was(self):
         """A user who presses Cancel must find the scene exactly as before the run."""
-        from BrainMeshLib.errors import Cancelled
+        from BrainMeshLib.core.errors import Cancelled
         self.delayDisplay("Cancel leaves the scene as it was")
         _folder, volumes = self._phantom()
         logic = VesselModuleLogic()
@@ -567,7 +567,7 @@ class VesselModuleTest(ScriptedLoadableModuleTest):
         (in the background process, as the button runs it) must redo the centerlines and the flow, the artery
         tree must get shorter, and the curves in the scene must be the new ones, once."""
         import numpy as np
-        from BrainMeshLib.tables import read_table_tsv
+        from BrainMeshLib.io.tables import read_table_tsv
         self.delayDisplay("Update after erasing arteries")
         _folder, volumes = self._phantom()
         logic = VesselModuleLogic()

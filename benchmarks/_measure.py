@@ -35,9 +35,9 @@ def peak_rss_mb() -> float:
 
 def phantom_graph(spacing_mm: float = 2.0):
     """The vessel graph of the phantom's true centerlines (phantom written to a temporary folder)."""
-    from BrainMeshLib.phantom import write_phantom
-    from BrainMeshLib.progress import silent
-    from VesselLib.graph import read_graph
+    from BrainMeshLib.phantom.writer import write_phantom
+    from BrainMeshLib.core.progress import silent
+    from BrainMeshLib.vessels.graph import read_graph
     with tempfile.TemporaryDirectory() as tmp:
         write_phantom(Path(tmp), seed=0, spacing_mm=spacing_mm, progress=silent())
         return read_graph(Path(tmp) / "truth" / "centerlines.vtp")
@@ -49,13 +49,13 @@ def chris_graph(centerlines=None):
     Returns (name, graph, seconds of the vessel stage or None); (name, None, None) when
     neither the file nor the MRA is available.
     """
-    from VesselLib.graph import read_graph
+    from BrainMeshLib.vessels.graph import read_graph
     if centerlines:
         return Path(centerlines).name, read_graph(centerlines), None
     if not CHRIS_MRA.is_file():
         return "chris_MRA", None, None
-    from BrainMeshLib.progress import silent
-    from VesselLib.pipeline import run_vessels
+    from BrainMeshLib.core.progress import silent
+    from BrainMeshLib.workflow.vessel_stage import run_vessels
     with tempfile.TemporaryDirectory() as tmp:
         _, seconds = timed(run_vessels, CHRIS_MRA, None, Path(tmp), progress=silent())
         return "chris_MRA", read_graph(Path(tmp) / "centerlines.vtp"), round(seconds, 1)

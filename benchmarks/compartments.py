@@ -47,7 +47,7 @@ _CHILD = r"""
 import json, resource, sys, time
 sys.path.insert(0, sys.argv[1])
 import SimpleITK as sitk
-from BrainMeshLib.compartments import segment_compartments
+from BrainMeshLib.segmentation.compartments import segment_compartments
 args = json.loads(sys.argv[2])
 t1 = sitk.ReadImage(args["t1"], sitk.sitkFloat32)
 t2 = sitk.ReadImage(args["t2"], sitk.sitkFloat32) if args.get("t2") else None
@@ -108,7 +108,7 @@ def _superior(image: sitk.Image) -> np.ndarray:
 
 def _cases(out: Path) -> dict:
     """name -> (inputs for the child, scorer(labels image) -> dict)."""
-    from BrainMeshLib.phantom import write_phantom
+    from BrainMeshLib.phantom.writer import write_phantom
     cases = {}
     ph = out / "phantom_1mm"
     if not (ph / "T1.nii.gz").exists():

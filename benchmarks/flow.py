@@ -17,9 +17,9 @@ import numpy as np
 from scipy.sparse import coo_matrix
 
 from _measure import chris_graph, phantom_graph, report, timed  # noqa: E402  (also sets sys.path)
-from VesselLib.dye import run_dye  # noqa: E402
-from VesselLib.flow import MMHG_PA, ML_MIN_M3_S, solve_flow  # noqa: E402
-from VesselLib.graph import VesselGraph, synthetic_tree  # noqa: E402
+from BrainMeshLib.flow.dye import run_dye  # noqa: E402
+from BrainMeshLib.flow.network import MMHG_PA, ML_MIN_M3_S, solve_flow  # noqa: E402
+from BrainMeshLib.vessels.graph import VesselGraph, synthetic_tree  # noqa: E402
 
 
 def dense_peer(graph, flow):

@@ -12,9 +12,9 @@ Usage: .venv/bin/python benchmarks/hexmesh.py [--centerlines FILE.vtp] [--no-pha
 import argparse
 
 from _measure import chris_graph, phantom_graph, report, timed  # noqa: E402  (also sets sys.path)
-from VesselLib.graph import VesselGraph, synthetic_tree  # noqa: E402
-from VesselLib.hex_quality import scaled_jacobian, skew  # noqa: E402
-from VesselLib.hexmesh import build_hexmesh  # noqa: E402
+from BrainMeshLib.vessels.graph import VesselGraph, synthetic_tree  # noqa: E402
+from BrainMeshLib.hexmesh.quality import scaled_jacobian, skew  # noqa: E402
+from BrainMeshLib.hexmesh.builder import build_hexmesh  # noqa: E402
 
 
 def bench(name, graph):

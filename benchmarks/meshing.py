@@ -57,17 +57,17 @@ def main() -> None:
                          "(default volume_mesh.INTERIOR_GROWTH)")
     args = ap.parse_args()
     import SimpleITK as sitk
-    from BrainMeshLib.mesh_quality import bad_tetrahedra_causes, mesh_quality
-    from BrainMeshLib.parallel import thread_count
-    from BrainMeshLib.progress import silent
-    from BrainMeshLib.surface_checks import check_surfaces
-    from BrainMeshLib.surfaces import extract_surfaces
-    from BrainMeshLib.volume_mesh import INTERIOR_GROWTH, grid_arrays, mesh_notes, tetrahedralize
+    from BrainMeshLib.volume_mesh.quality import bad_tetrahedra_causes, mesh_quality
+    from BrainMeshLib.core.parallel import thread_count
+    from BrainMeshLib.core.progress import silent
+    from BrainMeshLib.surfaces.checks import check_surfaces
+    from BrainMeshLib.surfaces.extraction import extract_surfaces
+    from BrainMeshLib.volume_mesh.tetrahedra import INTERIOR_GROWTH, grid_arrays, mesh_notes, tetrahedralize
     growth = INTERIOR_GROWTH if args.interior_growth is None else \
         (None if args.interior_growth.lower() == "none" else float(args.interior_growth))
 
     if args.labels is None:
-        from BrainMeshLib.phantom import write_phantom
+        from BrainMeshLib.phantom.writer import write_phantom
         folder = ROOT / "benchmarks" / "_output" / f"phantom_{args.spacing:g}mm"
         path = folder / "truth" / "labels.nii.gz"
         if not path.is_file():
@@ -78,7 +78,7 @@ def main() -> None:
     load0 = os.getloadavg()[0]
     t0, c0 = time.perf_counter(), _cpu_s()
     if args.surfaces:
-        from BrainMeshLib.vtkio import read_mesh
+        from BrainMeshLib.io.vtkio import read_mesh
         surfaces = {p.stem: read_mesh(p) for p in sorted(Path(args.surfaces).glob("*.vtp"))}
     else:
         surfaces = extract_surfaces(labels)

@@ -26,7 +26,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="keep the phantom here (default: a temporary folder)")
     args = ap.parse_args()
-    from BrainMeshLib.phantom import write_phantom
+    from BrainMeshLib.phantom.writer import write_phantom
     import SimpleITK as sitk
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(args.out) if args.out else Path(tmp)

@@ -34,7 +34,7 @@ OURS = r"""
 import json, sys, time
 sys.path.insert(0, sys.argv[2])
 import SimpleITK as sitk
-from BrainMeshLib.registration import register_rigid
+from BrainMeshLib.registration.rigid import register_rigid
 a = json.loads(sys.argv[1])
 if a.get("threads"):
     sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(a["threads"])
@@ -111,7 +111,7 @@ def stroke_pairs(work: Path, peers: bool) -> dict:
 
 def phantom_sweep(work: Path, seeds, spacing) -> dict:
     import SimpleITK as sitk
-    from BrainMeshLib.phantom import write_phantom
+    from BrainMeshLib.phantom.writer import write_phantom
     sys.path.insert(0, str(ROOT / "Testing"))
     from test_registration import points_where
     out = []

@@ -31,19 +31,19 @@ def timed(fn, *a, **k):
 
 
 def run_stage(mra, out):
-    from BrainMeshLib.progress import Progress
+    from BrainMeshLib.core.progress import Progress
     marks = []
 
     def cb(stage, fraction, message):
         marks.append((time.perf_counter(), stage, message))
     prog = Progress(callback=cb, quiet=True)
-    from VesselLib.pipeline import run_vessels
+    from BrainMeshLib.workflow.vessel_stage import run_vessels
     res, dt = timed(run_vessels, mra, None, out, progress=prog)
     stages = {}
     for (t0, s0, _), (t1, _, _) in zip(marks[:-1], marks[1:]):
         stages[s0] = stages.get(s0, 0.0) + (t1 - t0)
     # the review loop (Slicer "Update"): everything downstream of the written labels again
-    from VesselLib.pipeline import run_vessels_from_labels
+    from BrainMeshLib.workflow.vessel_stage import run_vessels_from_labels
     review, dt_review = timed(run_vessels_from_labels, res["paths"]["labels"], Path(out) / "review")
     return {"seconds": round(dt, 1), "peak_rss_gb": round(_peak_gb(), 2),
             "per_stage_seconds": {k: round(v, 1) for k, v in stages.items()},
@@ -53,7 +53,7 @@ def run_stage(mra, out):
 
 
 def vesselness_side_by_side(mra_path, truth_mask=None):
-    from VesselLib.vesselness import skimage_frangi, vesselness
+    from BrainMeshLib.vessels.vesselness import skimage_frangi, vesselness
     img = sitk.ReadImage(str(mra_path), sitk.sitkFloat32)
     ours, t_ours = timed(vesselness, img)
     ref, t_ref = timed(skimage_frangi, img)
@@ -104,7 +104,7 @@ def main(argv=None):
                    "vesselness_chris": vesselness_side_by_side(a.mra)})
     if a.phantom:
         sys.path.insert(0, str(ROOT / "Testing"))
-        from BrainMeshLib.vtkio import read_mesh
+        from BrainMeshLib.io.vtkio import read_mesh
         from test_vessel_segmentation import rasterize, t1_to, truth_tubes
         ph = Path(a.phantom)
         mra = sitk.ReadImage(str(ph / "MRA.nii.gz"))

@@ -28,7 +28,7 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
     "$PY" -m venv "$VENV"
     PIP=("$VENV/bin/python" -m pip install -q --disable-pip-version-check --no-compile)
     "${PIP[@]}" "${HOST_PINS[@]}"
-    # the modules' install step: the list, the host's versions as constraints (BrainMeshSlicer.install)
+    # the modules' install step: the list, the host's versions as constraints (BrainMeshLib.slicer.install)
     CONSTRAINTS="$VENV/host-constraints.txt"
     printf '%s\n' "${HOST_PINS[@]}" > "$CONSTRAINTS"
     say "installing Resources/slicer-requirements.txt beside them"

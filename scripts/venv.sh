@@ -47,6 +47,6 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
     "$VENV/bin/python" -m pip install -q --no-deps -r "$ROOT/Resources/slicer-requirements-nodeps.txt" >&2
     # numba's machine code of the surface kernels, once per machine (else the first run does it)
     echo "[setup] compiling the surface kernels (numba, about 15 s, once)" >&2
-    "$VENV/bin/python" -c "from BrainMeshLib.surfaces import compile_kernels; compile_kernels()" >&2
+    "$VENV/bin/python" -c "from BrainMeshLib.surfaces.extraction import compile_kernels; compile_kernels()" >&2
     echo "$WANT" > "$STAMP"
 fi

@@ -13,9 +13,9 @@ import traceback
 from pathlib import Path
 from typing import List, Optional
 
-from .errors import Cancelled, InputError
-from .parallel import thread_count
-from .progress import Progress
+from BrainMeshLib.core.errors import Cancelled, InputError
+from BrainMeshLib.core.parallel import thread_count
+from BrainMeshLib.core.progress import Progress
 
 
 class _Parser(argparse.ArgumentParser):
@@ -60,7 +60,7 @@ def cmd_info(args, progress: Progress) -> None:
     """Validate volumes the way every stage does and print their geometry (one line each)."""
     import numpy as np
     import SimpleITK as sitk
-    from .imageio import read_image
+    from BrainMeshLib.io.imageio import read_image
     for path in args.images:
         img = read_image(path, what="image", allow_constant=args.allow_constant)
         arr = sitk.GetArrayViewFromImage(img)
@@ -71,7 +71,7 @@ def cmd_info(args, progress: Progress) -> None:
 
 
 def cmd_phantom(args, progress: Progress) -> None:
-    from .phantom import write_phantom
+    from BrainMeshLib.phantom.writer import write_phantom
     out = Path(args.out)
     _check_outputs_apart(out, [])
     write_phantom(out, seed=args.seed, spacing_mm=args.spacing, noise=args.noise,
@@ -79,56 +79,56 @@ def cmd_phantom(args, progress: Progress) -> None:
 
 
 def cmd_register(args, progress: Progress) -> None:
-    from .registration import register_files
+    from BrainMeshLib.registration.rigid import register_files
     register_files(args.fixed, args.moving, args.out_transform, out_volume=args.out_volume,
                    optimizer=args.optimizer, progress=progress)
 
 
 def cmd_compartments(args, progress: Progress) -> None:
-    from .pipeline import run_compartments
+    from BrainMeshLib.workflow.pipeline import run_compartments
     out = Path(args.out)
     _check_outputs_apart(out, [args.t1, args.t2, args.aseg, args.ribbon])
     run_compartments(args.t1, args.t2, out, progress=progress, aseg=args.aseg, ribbon=args.ribbon)
 
 
 def cmd_surfaces(args, progress: Progress) -> None:
-    from .pipeline import record_stage, run_surfaces
+    from BrainMeshLib.workflow.pipeline import record_stage, run_surfaces
     out = Path(args.out)
     _check_outputs_apart(out, [args.labels])
     record_stage(out, "surfaces", args.labels, run_surfaces(args.labels, out, progress=progress))
 
 
 def cmd_vessels(args, progress: Progress) -> None:
-    from VesselLib.pipeline import run_vessels
-    from VesselLib.vmtk_shim import require_vmtk
+    from BrainMeshLib.workflow.vessel_stage import run_vessels
+    from BrainMeshLib.vessels.vmtk_shim import require_vmtk
     require_vmtk()   # one line naming SlicerVMTK, exit 2, before anything is read or written
     out = Path(args.out)
     _check_outputs_apart(out, [args.mra, args.mrv, args.reference, args.seeds])
     seeds = None
     if args.seeds:
-        from VesselLib.seeds import read_seed_points
+        from BrainMeshLib.vessels.seeds import read_seed_points
         seeds = read_seed_points(args.seeds, with_system=True)
     run_vessels(args.mra, args.mrv, out, reference=args.reference, progress=progress, seeds_lps=seeds)
 
 
 def cmd_hexmesh(args, progress: Progress) -> None:
-    from VesselLib.pipeline import run_hexmesh
-    from .pipeline import record_stage
+    from BrainMeshLib.workflow.vessel_stage import run_hexmesh
+    from BrainMeshLib.workflow.pipeline import record_stage
     out = Path(args.out)
     _check_outputs_apart(out, [args.centerlines])
     record_stage(out, "hexmesh", args.centerlines, run_hexmesh(args.centerlines, out, progress=progress))
 
 
 def cmd_flow(args, progress: Progress) -> None:
-    from VesselLib.pipeline import run_flow
-    from .pipeline import record_stage
+    from BrainMeshLib.workflow.vessel_stage import run_flow
+    from BrainMeshLib.workflow.pipeline import record_stage
     out = Path(args.out)
     _check_outputs_apart(out, [args.centerlines])
     record_stage(out, "flow", args.centerlines, run_flow(args.centerlines, out, progress=progress))
 
 
 def cmd_run(args, progress: Progress) -> None:
-    from .pipeline import run_all
+    from BrainMeshLib.workflow.pipeline import run_all
     out = Path(args.out)
     _check_outputs_apart(out, [args.t1, args.t2, args.mra, args.mrv, args.aseg, args.ribbon])
     run_all(out, t1=args.t1, t2=args.t2, mra=args.mra, mrv=args.mrv, progress=progress,
@@ -136,14 +136,14 @@ def cmd_run(args, progress: Progress) -> None:
 
 
 def cmd_update(args, progress: Progress) -> None:
-    from .pipeline import run_update
+    from BrainMeshLib.workflow.pipeline import run_update
     out = Path(args.out)
     _check_outputs_apart(out, [args.labels, args.vessel_labels])
     run_update(out, labels=args.labels, vessel_labels=args.vessel_labels, progress=progress, skip=tuple(args.skip))
 
 
 def cmd_demo(args, progress: Progress) -> None:
-    from .pipeline import run_demo
+    from BrainMeshLib.workflow.pipeline import run_demo
     run_demo(Path(args.out), seed=args.seed, spacing_mm=args.spacing, progress=progress)
 
 

@@ -20,7 +20,7 @@ Run from the project root (needs an off-screen OpenGL, e.g. EGL)::
     VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow .venv/bin/python Resources/Screenshots/render_artwork.py \
         --centerlines PHANTOM/truth/centerlines.vtp --phantom PHANTOM
 
-Colors are those of the label table (:mod:`BrainMeshLib.labels`, docs/DESIGN.md).
+Colors are those of the label table (:mod:`BrainMeshLib.core.labels`, docs/DESIGN.md).
 """
 
 import argparse
@@ -285,7 +285,7 @@ SLICER_OPACITY = {"scalp": 0.15, "skull": 0.25, "csf": 0.0, "grey_matter": 0.0}
 def slicer_scene_actors(results: Path):
     """The surface models and centerline tubes of a results folder, in the label table's colors."""
     sys.path.insert(0, str(ROOT / "BrainMeshModule"))
-    from BrainMeshLib import labels as label_table
+    from BrainMeshLib.core import labels as label_table
     actors = []
     for path in sorted((results / "surfaces").glob("*.vtp")):
         name = path.stem

@@ -1,0 +1,1 @@
+"""Errors, atomic writes, progress, threads, the label table and mask helpers: what every stage uses."""

@@ -1,0 +1,1 @@
+"""Poiseuille network flow over the vessel graph and dye transport."""

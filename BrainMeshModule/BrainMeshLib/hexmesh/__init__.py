@@ -1,0 +1,1 @@
+"""Structured hexahedral vessel meshes swept along the centerlines, and their quality."""

@@ -1,0 +1,1 @@
+"""The digital head phantom: anatomy, MRI contrasts, vessels and their ground truth."""

@@ -1,0 +1,1 @@
+"""Arteries and veins: vesselness, segmentation, centerlines, the vessel graph, named branches, surfaces."""
