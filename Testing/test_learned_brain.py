@@ -2,7 +2,6 @@
 an independent NumPy forward pass of the TorchScript layers, and its failure modes."""
 
 import io
-import pickle
 import re
 import zipfile
 

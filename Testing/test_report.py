@@ -4,11 +4,9 @@ Reuses the surfaces-stage run of test_surfaces.py (phantom truth labels on the p
 """
 
 import re
-import shutil
 import subprocess
 from pathlib import Path
 
-import numpy as np
 import pytest
 import SimpleITK as sitk
 

@@ -8,7 +8,6 @@ survives saving to .mrb and reopening. The Logic runs the same calls the Apply b
 switches on), compiled from the module files against slicer-core (see slicer_harness.py).
 """
 
-import pathlib
 
 import numpy as np
 import pytest

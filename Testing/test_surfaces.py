@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 
-from conftest import DATA, ROOT, real_data
+from conftest import ROOT, real_data
 
 from BrainMeshLib.core import labels as L
 from BrainMeshLib.core.errors import InputError

@@ -1,6 +1,6 @@
 """Benchmark: Poiseuille network flow and a 10 s dye run on the chris_MRA tree, the phantom and a 2047-segment tree.
 
-Prints one JSON object. Targets (issue 7): flow solve <= 1 s, dye run (10 s in 0.1 s steps)
+Prints one JSON object. Targets: flow solve <= 1 s, dye run (10 s in 0.1 s steps)
 <= 10 s on 2 cores. Side by side with two textbook peers on the same networks: a dense
 numpy solve of the same nodal system, and a first-order finite-volume upwind transport
 (4 cells per segment, explicit, CFL = 1), reporting their time, mass error and arrival error.

@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/phantom.py [--spacing MM] [--seed N] [--out DIR]
 
-Targets (issue 2): full size (T1 1 mm) under 60 s and 4 GB on 2 cores; the tests'
+Targets: full size (T1 1 mm) under 60 s and 4 GB on 2 cores; the tests'
 phantom (1.5 mm) well under 20 s. Wall time depends on what else runs on the machine, so the
 process CPU time is reported too. No peer tool writes this kind of phantom (BrainWeb's are
 precomputed downloads), so there is no side-by-side run.

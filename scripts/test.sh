@@ -8,8 +8,12 @@ cd "$ROOT"
 # most stages are single-threaded, so two workers on two cores halve the wall time
 # --quick: the fast lane, unit tests on small inputs (Testing/conftest.py marks the end-to-end
 # modules "e2e"; realdata tests read full-size volumes)
+# --slow-lane: the rest (what --quick leaves out); both together are the whole suite
 if [ "${1:-}" = "--quick" ]; then
     shift
     set -- -m "not e2e and not realdata and not slow" "$@"
+elif [ "${1:-}" = "--slow-lane" ]; then
+    shift
+    set -- -m "e2e or realdata or slow" "$@"
 fi
 exec "$ROOT/.venv/bin/python" -m pytest -q -rs -n auto --dist loadfile "$@"

@@ -263,7 +263,6 @@ def write_dye_tsv(result: DyeResult, path) -> None:
 def dye_polydata(result: DyeResult):
     """The centerline model with one point array per output time, ``Concentration_t000`` ...
     (index i is time i * dt; the times are in the field array ``TimeValues``), for animation."""
-    import vtk
     from vtk.util import numpy_support
     from BrainMeshLib.flow.network import flow_polydata
     width = max(3, len(str(len(result.times_s) - 1)))

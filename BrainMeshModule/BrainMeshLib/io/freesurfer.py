@@ -18,7 +18,6 @@ FreeSurferColorLUT.txt (label codes), https://surfer.nmr.mgh.harvard.edu/fswiki/
 """
 
 import os
-from pathlib import Path
 from typing import Dict, Optional, Tuple, Union
 
 import numpy as np

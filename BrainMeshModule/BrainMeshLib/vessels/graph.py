@@ -41,7 +41,7 @@ for fully integrated subject specific whole brain mesh generation. Technologies 
 """
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
