@@ -762,7 +762,7 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
     def test_the_results_come_back_after_saving_the_scene_as_mrb(self):
         """The user saves the scene with the run as a .mrb and opens it later: every result node (segmentation,
         models, tables, transform and moved volume) must come back with its data."""
-        from BrainMeshLib.slicer import mrml
+        from BrainMeshLib.slicer.mrml import save_mrb
         self.delayDisplay("Save as .mrb and reopen")
         _folder, _volumes, logic, p, outDir = self._prepared()
         logic.processInBackground(p, ["registration", "compartments"], self._idle)
@@ -777,7 +777,7 @@ class BrainMeshModuleTest(ScriptedLoadableModuleTest):
                             node.GetImageData() is not None if node.IsA("vtkMRMLVolumeNode") else True)
             return found
         before = summary()
-        bundle = mrml.save_mrb(slicer.mrmlScene, outDir / "review.mrb")
+        bundle = save_mrb(slicer.mrmlScene, outDir / "review.mrb")
         slicer.mrmlScene.Clear()
         slicer.util.loadScene(str(bundle))
         after = summary()

@@ -22,7 +22,9 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/hexmesh/__init__.py
   BrainMeshLib/hexmesh/bezier.py
   BrainMeshLib/hexmesh/builder.py
+  BrainMeshLib/hexmesh/junctions.py
   BrainMeshLib/hexmesh/quality.py
+  BrainMeshLib/hexmesh/templates.py
   BrainMeshLib/io/__init__.py
   BrainMeshLib/io/freesurfer.py
   BrainMeshLib/io/headgate.py
@@ -55,7 +57,10 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/slicer/controls.py
   BrainMeshLib/slicer/install.py
   BrainMeshLib/slicer/mrml.py
+  BrainMeshLib/slicer/nodes.py
+  BrainMeshLib/slicer/scalars.py
   BrainMeshLib/slicer/scene.py
+  BrainMeshLib/slicer/sequences.py
   BrainMeshLib/surfaces/__init__.py
   BrainMeshLib/surfaces/checks.py
   BrainMeshLib/surfaces/extraction.py

@@ -187,7 +187,7 @@ def parameters(module: str, **values) -> types.SimpleNamespace:
 def new_scene():
     """An empty scene with the view nodes Slicer's default layout has (Red, Yellow, Green slice views with
     their composite nodes; 3D view "1" with its camera), so that what a run shows can be checked."""
-    from BrainMeshLib.slicer import mrml
+    from BrainMeshLib.slicer.nodes import new_scene as new_mrml_scene
     slicer = _slicer()
     factory = slicer.vtkSegmentationConverterFactory.GetInstance()
     if not factory.GetConverterRules():   # what Slicer's Segmentations module registers at start-up
@@ -195,7 +195,7 @@ def new_scene():
                      "vtkClosedSurfaceToFractionalLabelmapConversionRule",
                      "vtkFractionalLabelmapToClosedSurfaceConversionRule"):
             factory.RegisterConverterRule(getattr(slicer, rule)())
-    scene = mrml.new_scene()
+    scene = new_mrml_scene()
     for name in ("Red", "Yellow", "Green"):
         slice_node = slicer.vtkMRMLSliceNode()
         slice_node.SetLayoutName(name)
@@ -218,8 +218,8 @@ def new_scene():
 def volume_nodes(scene, phantom: pathlib.Path, modalities=("T1", "T2", "MRA", "MRV")) -> dict:
     """Volume nodes of the phantom's images (named T1, T2, ...), as "Add data" would make them."""
     import SimpleITK as sitk
-    from BrainMeshLib.slicer import mrml
-    return {m: mrml.volume_node_from_image(scene, sitk.ReadImage(str(phantom / f"{m}.nii.gz"), sitk.sitkFloat32), m)
+    from BrainMeshLib.slicer.nodes import volume_node_from_image
+    return {m: volume_node_from_image(scene, sitk.ReadImage(str(phantom / f"{m}.nii.gz"), sitk.sitkFloat32), m)
             for m in modalities}
 
 
@@ -330,12 +330,12 @@ def segment_array(segmentation_node, segment_name: str, reference_image):
     as the Segment Editor holds it (Slicer's own export)."""
     import SimpleITK as sitk
     from vtk.util.numpy_support import vtk_to_numpy
-    from BrainMeshLib.slicer import mrml
+    from BrainMeshLib.slicer.nodes import volume_node_from_image
     slicer = _slicer()
     scene = segmentation_node.GetScene()
     grid = sitk.Image(reference_image.GetSize(), sitk.sitkUInt8)
     grid.CopyInformation(reference_image)
-    reference = mrml.volume_node_from_image(scene, grid, "reference grid")
+    reference = volume_node_from_image(scene, grid, "reference grid")
     labelmap = scene.AddNewNodeByClass("vtkMRMLLabelMapVolumeNode")
     try:
         ids = vtk.vtkStringArray()
@@ -353,12 +353,12 @@ def set_segment_array(segmentation_node, segment_name: str, mask, reference_imag
     """Replace the segment's binary labelmap by *mask* ((k, j, i) on *reference_image*'s grid), as the Segment
     Editor's effects do (vtkSlicerSegmentationsModuleLogic.SetBinaryLabelmapToSegment, mode replace)."""
     import SimpleITK as sitk
-    from BrainMeshLib.slicer import mrml
+    from BrainMeshLib.slicer.nodes import volume_node_from_image
     slicer = _slicer()
     scene = segmentation_node.GetScene()
     image = sitk.GetImageFromArray(np.asarray(mask, np.uint8))
     image.CopyInformation(reference_image)
-    volume = mrml.volume_node_from_image(scene, image, "edit", labelmap=True)
+    volume = volume_node_from_image(scene, image, "edit", labelmap=True)
     try:
         oriented = slicer.vtkSlicerSegmentationsModuleLogic.CreateOrientedImageDataFromVolumeNode(volume)
         segment_id = segmentation_node.GetSegmentation().GetSegmentIdBySegmentName(segment_name)

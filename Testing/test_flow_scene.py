@@ -16,7 +16,11 @@ from vtk.util import numpy_support
 
 slicer = pytest.importorskip("slicer")
 
-from BrainMeshLib.slicer import mrml  # noqa: E402
+from BrainMeshLib.slicer.mrml import SceneBuilder, demo_scene, save_mrb  # noqa: E402
+from BrainMeshLib.slicer.nodes import load_scene, model_node_from_polydata, new_scene, nodes_by_class  # noqa: E402
+from BrainMeshLib.slicer.scalars import (  # noqa: E402
+    CONCENTRATION_ARRAY, FLOW_ARRAY, PRESSURE_ARRAY, SEGMENT_CONCENTRATION_ARRAY, show_scalars_on_model)
+from BrainMeshLib.slicer.sequences import dye_sequence_node  # noqa: E402
 from BrainMeshLib.core.errors import InputError  # noqa: E402
 from BrainMeshLib.io.vtkio import read_mesh  # noqa: E402
 
@@ -65,31 +69,31 @@ def dye_at(flow_run, t: float) -> dict:
 @pytest.fixture(scope="module")
 def live(flow_run):
     """The Slicer module's way: results in memory, flow-colored model and dye sequence."""
-    scene = mrml.new_scene()
-    model = mrml.model_node_from_polydata(scene, read_mesh(flow_run["dir"] / "centerlines_flow.vtp"),
+    scene = new_scene()
+    model = model_node_from_polydata(scene, read_mesh(flow_run["dir"] / "centerlines_flow.vtp"),
                                           "centerlines with flow")
-    mrml.show_scalars_on_model(model, mrml.FLOW_ARRAY)
-    dye = mrml.dye_sequence_node(scene, flow_run["dir"] / "dye.vtp", flow_run["dir"] / "dye.tsv")
+    show_scalars_on_model(model, FLOW_ARRAY)
+    dye = dye_sequence_node(scene, flow_run["dir"] / "dye.vtp", flow_run["dir"] / "dye.tsv")
     return {"scene": scene, "model": model, "dye": dye}
 
 
 @pytest.fixture(scope="module")
 def reopened(live, tmp_path_factory):
     """The live scene saved as .mrb (Slicer's bundle writer) and opened in a fresh scene."""
-    path = mrml.save_mrb(live["scene"], tmp_path_factory.mktemp("bundle") / "flow.mrb")
-    return mrml.load_scene(path)
+    path = save_mrb(live["scene"], tmp_path_factory.mktemp("bundle") / "flow.mrb")
+    return load_scene(path)
 
 
 @pytest.fixture(scope="module")
 def demo(phantom_dir, flow_run, tmp_path_factory):
     """The demo scene with the flow run, written as files (.mrml and .mrb) and reopened."""
     out = tmp_path_factory.mktemp("demo")
-    written = mrml.demo_scene(phantom_dir, out, mrb=True, flow_dir=flow_run["dir"])
-    return {"written": written, "mrml": mrml.load_scene(written["mrml"]), "mrb": mrml.load_scene(written["mrb"])}
+    written = demo_scene(phantom_dir, out, mrb=True, flow_dir=flow_run["dir"])
+    return {"written": written, "mrml": load_scene(written["mrml"]), "mrb": load_scene(written["mrb"])}
 
 
 def only(scene, class_name, name=None):
-    nodes = [n for n in mrml.nodes_by_class(scene, class_name) if name is None or n.GetName() == name]
+    nodes = [n for n in nodes_by_class(scene, class_name) if name is None or n.GetName() == name]
     assert len(nodes) == 1, f"expected one {class_name} {name or ''}, the scene has {[n.GetName() for n in nodes]}"
     return nodes[0]
 
@@ -120,7 +124,7 @@ def check_items_match_dye_tsv(sequence, flow_run, times=SAMPLE_TIMES_S) -> None:
         item = sequence.GetNthDataNode(int(np.argmin(np.abs(np.array(values) - t))))
         poly = item.GetPolyData()
         shown = dict(zip(array_of(poly, "BranchId", cell=True).astype(int),
-                         array_of(poly, mrml.SEGMENT_CONCENTRATION_ARRAY, cell=True)))
+                         array_of(poly, SEGMENT_CONCENTRATION_ARRAY, cell=True)))
         expected = dye_at(flow_run, t)
         assert shown.keys() == expected.keys(), f"at {t} s the item's branches differ from dye.tsv's"
         worst = max(abs(shown[b] - expected[b]) for b in expected)
@@ -134,25 +138,25 @@ def check_items_match_dye_tsv(sequence, flow_run, times=SAMPLE_TIMES_S) -> None:
 def test_the_centerline_model_is_colored_by_flow_over_its_whole_range(live, flow_run):
     """Flow (mL/min, per segment) is what the user looks for on the tree: every segment's
     value must fall inside the colors shown, so no branch is clipped to the end color."""
-    check_colored_by(live["model"], mrml.FLOW_ARRAY, flow_run["flow"]["flow_ml_min"], cell=True)
-    shown = array_of(live["model"].GetPolyData(), mrml.FLOW_ARRAY, cell=True)
+    check_colored_by(live["model"], FLOW_ARRAY, flow_run["flow"]["flow_ml_min"], cell=True)
+    shown = array_of(live["model"].GetPolyData(), FLOW_ARRAY, cell=True)
     assert np.allclose(np.sort(shown), np.sort(flow_run["flow"]["flow_ml_min"]), rtol=1e-6, atol=1e-9), \
         "the colored model's flow differs from flow.tsv"
 
 
 def test_the_same_model_can_show_pressure_instead(flow_run):
     """Pressure (mmHg, along the centerline) is the other quantity of the flow run."""
-    scene = mrml.new_scene()
-    model = mrml.model_node_from_polydata(scene, read_mesh(flow_run["dir"] / "centerlines_flow.vtp"), "pressure")
-    mrml.show_scalars_on_model(model, mrml.PRESSURE_ARRAY)
+    scene = new_scene()
+    model = model_node_from_polydata(scene, read_mesh(flow_run["dir"] / "centerlines_flow.vtp"), "pressure")
+    show_scalars_on_model(model, PRESSURE_ARRAY)
     ends = np.r_[flow_run["flow"]["pressure_start_mmhg"], flow_run["flow"]["pressure_end_mmhg"]]
-    check_colored_by(model, mrml.PRESSURE_ARRAY, ends, cell=False)
+    check_colored_by(model, PRESSURE_ARRAY, ends, cell=False)
 
 
 def test_a_model_without_the_array_is_refused_in_one_line(live):
     """Asking to color by an array the model lacks must say which arrays it has, not crash."""
     with pytest.raises(InputError, match="no data array 'Speed'.*Flow_mL_min"):
-        mrml.show_scalars_on_model(live["model"], "Speed")
+        show_scalars_on_model(live["model"], "Speed")
 
 
 # ---------------------------------------------------------------- the dye sequence
@@ -176,7 +180,7 @@ def test_each_item_carries_the_concentrations_of_dye_tsv(live, flow_run):
     dye_vtp = read_mesh(flow_run["dir"] / "dye.vtp")
     for t in SAMPLE_TIMES_S:
         i = int(round(t / 0.1))
-        along = array_of(live["dye"].sequence.GetNthDataNode(i).GetPolyData(), mrml.CONCENTRATION_ARRAY)
+        along = array_of(live["dye"].sequence.GetNthDataNode(i).GetPolyData(), CONCENTRATION_ARRAY)
         expected = array_of(dye_vtp, f"Concentration_t{i:03d}")
         worst = np.max(np.abs(along - expected))
         assert worst <= 1e-6, f"at {t} s the concentration along the centerlines differs from dye.vtp by {worst:.2e}"
@@ -190,15 +194,15 @@ def test_moving_the_time_slider_changes_the_shown_model(live):
     for t in (0.0, 2.0, 5.0):
         i = int(round(t / 0.1))
         dye.browser.SetSelectedItemNumber(i)
-        now = array_of(dye.proxy.GetPolyData(), mrml.CONCENTRATION_ARRAY)
-        item = array_of(dye.sequence.GetNthDataNode(i).GetPolyData(), mrml.CONCENTRATION_ARRAY)
+        now = array_of(dye.proxy.GetPolyData(), CONCENTRATION_ARRAY)
+        item = array_of(dye.sequence.GetNthDataNode(i).GetPolyData(), CONCENTRATION_ARRAY)
         assert np.array_equal(now, item), f"at {t} s the shown model is not the item of {t} s"
         shown.append(now)
     assert not np.allclose(shown[0], shown[1]) and not np.allclose(shown[1], shown[2]), \
         "the shown concentrations did not change with the slider"
-    every = np.concatenate([array_of(dye.sequence.GetNthDataNode(i).GetPolyData(), mrml.CONCENTRATION_ARRAY)
+    every = np.concatenate([array_of(dye.sequence.GetNthDataNode(i).GetPolyData(), CONCENTRATION_ARRAY)
                             for i in range(dye.sequence.GetNumberOfDataNodes())])
-    check_colored_by(dye.proxy, mrml.CONCENTRATION_ARRAY, every, cell=False)
+    check_colored_by(dye.proxy, CONCENTRATION_ARRAY, every, cell=False)
     assert dye.browser.GetPlaybackRateFps() == pytest.approx(10.0), "playback is not real time (0.1 s per item)"
 
 
@@ -206,9 +210,9 @@ def test_the_in_memory_dye_run_gives_the_same_sequence_as_its_files(flow_run):
     """The Slicer module holds the dye run in memory (no files yet): built from it, the
     sequence must show what dye.tsv says."""
     from BrainMeshLib.flow.dye import dye_polydata
-    scene = mrml.new_scene()
+    scene = new_scene()
     dye = flow_run["result"]["dye"]
-    made = mrml.dye_sequence_node(scene, dye_polydata(dye), dye, name="dye in memory")
+    made = dye_sequence_node(scene, dye_polydata(dye), dye, name="dye in memory")
     assert made.sequence.GetNumberOfDataNodes() == 101, f"{made.sequence.GetNumberOfDataNodes()} items in memory"
     check_items_match_dye_tsv(made.sequence, flow_run)
     assert made.proxy.GetName() == "dye in memory", f"the shown model is named {made.proxy.GetName()!r}"
@@ -217,20 +221,20 @@ def test_the_in_memory_dye_run_gives_the_same_sequence_as_its_files(flow_run):
 def test_a_dye_table_missing_a_branch_is_refused_before_any_node_is_made(flow_run):
     """A dye.tsv that does not cover the tree (an older run, another tree) must be refused
     in one line, leaving the scene as it was."""
-    scene = mrml.new_scene()
+    scene = new_scene()
     dye = flow_run["dye"]
     keep = dye["branch_id"] != dye["branch_id"].max()
     partial = {k: v[keep] for k, v in dye.items()}
     n_nodes = scene.GetNumberOfNodes()
     with pytest.raises(InputError, match="no concentration for some branches"):
-        mrml.dye_sequence_node(scene, flow_run["dir"] / "dye.vtp", partial)
+        dye_sequence_node(scene, flow_run["dir"] / "dye.vtp", partial)
     assert scene.GetNumberOfNodes() == n_nodes, "a refused dye table left nodes in the scene"
 
 
 def test_a_scene_asking_for_a_missing_array_is_refused_before_any_file_is_written(flow_run, tmp_path):
     """A run scene that names an array the model lacks (an older centerlines file) must
     fail in one line and leave no partial scene, sequence or color file behind."""
-    builder = (mrml.SceneBuilder("flow")
+    builder = (SceneBuilder("flow")
                .add_dye_sequence("dye", flow_run["dir"] / "dye.tsv", flow_run["dir"] / "dye.vtp")
                .add_model("centerlines with flow", flow_run["dir"] / "centerlines_flow.vtp", scalars="Speed"))
     with pytest.raises(InputError, match="no data array 'Speed'"):
@@ -244,7 +248,7 @@ def test_the_reopened_bundle_keeps_the_colored_model_and_the_dye_sequence(reopen
     """Save as .mrb and open again: the flow colors, the 101 items with their values and a
     working time slider must all come back."""
     model = only(reopened, "vtkMRMLModelNode", "centerlines with flow")
-    check_colored_by(model, mrml.FLOW_ARRAY, flow_run["flow"]["flow_ml_min"], cell=True)
+    check_colored_by(model, FLOW_ARRAY, flow_run["flow"]["flow_ml_min"], cell=True)
     sequence = only(reopened, "vtkMRMLSequenceNode")
     values = np.array([float(sequence.GetNthIndexValue(i)) for i in range(sequence.GetNumberOfDataNodes())])
     assert len(values) == 101 and np.allclose(values, EXPECTED_TIMES_S), f"reopened items at {values}"
@@ -254,10 +258,10 @@ def test_the_reopened_bundle_keeps_the_colored_model_and_the_dye_sequence(reopen
     proxy = browser.GetProxyNode(sequence)
     assert proxy is not None and proxy.GetName() == "dye", "the reopened browser lost its shown model"
     browser.SetSelectedItemNumber(30)
-    assert np.array_equal(array_of(proxy.GetPolyData(), mrml.CONCENTRATION_ARRAY),
-                          array_of(sequence.GetNthDataNode(30).GetPolyData(), mrml.CONCENTRATION_ARRAY)), \
+    assert np.array_equal(array_of(proxy.GetPolyData(), CONCENTRATION_ARRAY),
+                          array_of(sequence.GetNthDataNode(30).GetPolyData(), CONCENTRATION_ARRAY)), \
         "after reopening, the slider no longer changes the shown model"
-    assert proxy.GetDisplayNode().GetActiveScalarName() == mrml.CONCENTRATION_ARRAY, "the dye lost its colors"
+    assert proxy.GetDisplayNode().GetActiveScalarName() == CONCENTRATION_ARRAY, "the dye lost its colors"
 
 
 @pytest.mark.parametrize("kind", ["mrml", "mrb"])
@@ -267,16 +271,16 @@ def test_the_demo_scene_shows_flow_and_plays_the_dye(demo, flow_run, kind):
     scene = demo[kind]
     model = only(scene, "vtkMRMLModelNode", "centerlines with flow")
     assert model.GetPolyData() is not None, "the flow model has no data"
-    check_colored_by(model, mrml.FLOW_ARRAY, flow_run["flow"]["flow_ml_min"], cell=True)
+    check_colored_by(model, FLOW_ARRAY, flow_run["flow"]["flow_ml_min"], cell=True)
     sequence = only(scene, "vtkMRMLSequenceNode")
     assert sequence.GetNumberOfDataNodes() == 101, f"{sequence.GetNumberOfDataNodes()} dye items"
     check_items_match_dye_tsv(sequence, flow_run, times=SAMPLE_TIMES_S[:1])
     proxy = only(scene, "vtkMRMLSequenceBrowserNode").GetProxyNode(sequence)
     assert proxy is not None and proxy.GetPolyData() is not None, "the dye model shows nothing until the slider moves"
-    assert np.array_equal(array_of(proxy.GetPolyData(), mrml.CONCENTRATION_ARRAY),
-                          array_of(sequence.GetNthDataNode(0).GetPolyData(), mrml.CONCENTRATION_ARRAY)), \
+    assert np.array_equal(array_of(proxy.GetPolyData(), CONCENTRATION_ARRAY),
+                          array_of(sequence.GetNthDataNode(0).GetPolyData(), CONCENTRATION_ARRAY)), \
         "the dye model does not show the first time step"
-    tables = sorted(n.GetName() for n in mrml.nodes_by_class(scene, "vtkMRMLTableNode"))
+    tables = sorted(n.GetName() for n in nodes_by_class(scene, "vtkMRMLTableNode"))
     assert tables == ["dye", "flow"], f"demo tables {tables}"
     if kind == "mrml":
         missing = [k for k, p in demo["written"].items() if not p.is_file()]

@@ -13,7 +13,8 @@ from BrainMeshLib.hexmesh.bezier import bezier_pieces, fit_segment
 from BrainMeshLib.vessels.graph import VesselGraph, polydata_from_segments, read_graph, synthetic_tree
 from BrainMeshLib.hexmesh.quality import MIN_SCALED_JACOBIAN, corner_scaled_jacobian, improve_hex_quality, scaled_jacobian
 from BrainMeshLib.hexmesh.builder import (INLET, LUMEN_WALL, OPEN, OUTLET, _inside_swept_disks, build_hexmesh,
-                               trim_terminal_hooks, tube_union_volume_mm3)
+                                          tube_union_volume_mm3)
+from BrainMeshLib.hexmesh.junctions import trim_terminal_hooks
 from BrainMeshLib.workflow.vessel_stage import run_hexmesh
 
 from test_vessel_segmentation import chris_vessels  # noqa: F401  (session fixture: vessel stage on chris_MRA)

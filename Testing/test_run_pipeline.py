@@ -105,9 +105,9 @@ def test_the_demo_command_writes_the_phantom_and_the_scene(tmp_path, capsys):
 
 def test_the_run_scene_opens_in_slicer_with_the_results(coarse_run):
     """The scene of a run is what a neurosurgeon opens: volumes, segmentations, models, curves, tables."""
-    from BrainMeshLib.slicer import mrml
-    scene = mrml.load_scene(coarse_run["out"] / "scene.mrml")
-    count = {c: len(mrml.nodes_by_class(scene, c)) for c in
+    from BrainMeshLib.slicer.nodes import load_scene, nodes_by_class
+    scene = load_scene(coarse_run["out"] / "scene.mrml")
+    count = {c: len(nodes_by_class(scene, c)) for c in
              ("vtkMRMLScalarVolumeNode", "vtkMRMLSegmentationNode", "vtkMRMLModelNode",
               "vtkMRMLMarkupsCurveNode", "vtkMRMLTableNode", "vtkMRMLLinearTransformNode")}
     assert count["vtkMRMLScalarVolumeNode"] == 4, count

@@ -22,7 +22,11 @@ slicer = pytest.importorskip("slicer")
 
 from BrainMeshLib.core import labels as label_table  # noqa: E402
 from BrainMeshLib.io import markups  # noqa: E402
-from BrainMeshLib.slicer import mrml
+from BrainMeshLib.slicer.mrml import SceneBuilder, demo_scene, save_mrb
+from BrainMeshLib.slicer.nodes import (curve_nodes_from_centerlines, image_from_volume_node,
+                                       labels_from_segmentation_node, load_scene, model_node_from_polydata, new_scene,
+                                       nodes_by_class, place_in_folder, polydata_from_model_node,
+                                       segmentation_node_from_labels, table_node_from_table, volume_node_from_image)
 from BrainMeshLib.io import segio
 from BrainMeshLib.io import tables
 from BrainMeshLib.io import vtkio
@@ -81,7 +85,7 @@ def run_dir(tmp_path_factory):
     transform = sitk.Euler3DTransform((0, 0, 0), *ROTATION_RAD, TRANSLATION_MM)
     sitk.WriteTransform(transform, str(out / "registration" / "MRA_to_T1.tfm"))
 
-    builder = (mrml.SceneBuilder(FOLDER)
+    builder = (SceneBuilder(FOLDER)
                .add_volume("T1", t1_path)
                .add_volume("MRA", out / "registration" / "MRA.nii.gz")
                .add_volume("labels", out / "labels.nii.gz", labelmap=True)
@@ -97,12 +101,12 @@ def run_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def imported(run_dir):
-    return mrml.load_scene(run_dir / "scene.mrml")
+    return load_scene(run_dir / "scene.mrml")
 
 
 @pytest.fixture(scope="module")
 def imported_bundle(run_dir):
-    return mrml.load_scene(run_dir / "scene.mrb")
+    return load_scene(run_dir / "scene.mrb")
 
 
 EXPECTED_CLASSES = {
@@ -119,17 +123,17 @@ EXPECTED_CLASSES = {
 
 def check_nodes_and_colors(scene, where: str) -> None:
     for class_name, names in EXPECTED_CLASSES.items():
-        found = [n.GetName() for n in mrml.nodes_by_class(scene, class_name)]
+        found = [n.GetName() for n in nodes_by_class(scene, class_name)]
         assert sorted(found) == sorted(names), f"{where}: {class_name} nodes {found}, expected {names}"
-    for model in mrml.nodes_by_class(scene, "vtkMRMLModelNode"):
+    for model in nodes_by_class(scene, "vtkMRMLModelNode"):
         color = model.GetDisplayNode().GetColor()
         assert np.allclose(color, label_table.BY_NAME[model.GetName()].color_float, atol=1e-4), \
             f"{where}: model {model.GetName()} shows color {color}"
-    for curve in mrml.nodes_by_class(scene, "vtkMRMLMarkupsCurveNode"):
+    for curve in nodes_by_class(scene, "vtkMRMLMarkupsCurveNode"):
         label = label_table.ARTERIES if curve.GetName().startswith("artery") else label_table.VEINS
         assert np.allclose(curve.GetDisplayNode().GetColor(), label_table.BY_VALUE[label].color_float, atol=1e-4), \
             f"{where}: curve {curve.GetName()} has the wrong color"
-    segmentation = mrml.nodes_by_class(scene, "vtkMRMLSegmentationNode")[0].GetSegmentation()
+    segmentation = nodes_by_class(scene, "vtkMRMLSegmentationNode")[0].GetSegmentation()
     for name in ("skull", "grey_matter"):
         segment = segmentation.GetSegment(name)
         assert segment is not None, f"{where}: segment {name} missing"
@@ -144,25 +148,25 @@ def test_a_fresh_scene_imports_every_node_with_its_colors(imported):
 
 def test_every_node_reads_its_file(imported, run_dir):
     """A node without data is an empty entry in the data tree: each storage node must read."""
-    t1 = mrml.nodes_by_class(imported, "vtkMRMLScalarVolumeNode")[0]
+    t1 = nodes_by_class(imported, "vtkMRMLScalarVolumeNode")[0]
     assert t1.GetImageData() is not None and t1.GetImageData().GetDimensions() == (160, 232, 160), \
         "the T1 volume did not load"
-    labels = mrml.nodes_by_class(imported, "vtkMRMLLabelMapVolumeNode")[0]
+    labels = nodes_by_class(imported, "vtkMRMLLabelMapVolumeNode")[0]
     assert labels.GetImageData() is not None, "the label map did not load"
     color_node = labels.GetDisplayNode().GetColorNode()
     assert color_node is not None and color_node.GetName() == "BrainMeshColors", "label map not colored by BrainMeshColors"
     assert color_node.GetColorName(label_table.SKULL) == "skull", "color table did not load"
-    for model in mrml.nodes_by_class(imported, "vtkMRMLModelNode"):
+    for model in nodes_by_class(imported, "vtkMRMLModelNode"):
         written = vtkio.read_mesh(run_dir / "surfaces" / f"{model.GetName()}.vtp")
         ras = numpy_support.vtk_to_numpy(model.GetPolyData().GetPoints().GetData())
         lps = numpy_support.vtk_to_numpy(written.GetPoints().GetData())
         assert np.allclose(ras @ LPS_TO_RAS, lps, atol=1e-4), f"model {model.GetName()} is not where it was written"
-    seg = mrml.nodes_by_class(imported, "vtkMRMLSegmentationNode")[0]
+    seg = nodes_by_class(imported, "vtkMRMLSegmentationNode")[0]
     assert seg.GetSegmentation().GetNumberOfSegments() == 2, "segmentation did not load"
-    for curve in mrml.nodes_by_class(imported, "vtkMRMLMarkupsCurveNode"):
+    for curve in nodes_by_class(imported, "vtkMRMLMarkupsCurveNode"):
         assert curve.GetNumberOfControlPoints() >= 2, f"curve {curve.GetName()} has no points"
         assert curve.GetMeasurement("Radius") is not None, f"curve {curve.GetName()} lost its radius"
-    table = mrml.nodes_by_class(imported, "vtkMRMLTableNode")[0]
+    table = nodes_by_class(imported, "vtkMRMLTableNode")[0]
     assert table.GetNumberOfRows() == len(BRANCH_ROWS), "table did not load"
     assert table.GetColumnUnitLabel("length_mm") == "mm", "table units did not load"
 
@@ -176,7 +180,7 @@ def test_every_node_sits_in_the_run_folder(imported):
     for class_name, names in EXPECTED_CLASSES.items():
         if class_name == "vtkMRMLColorTableNode":
             continue
-        for node in mrml.nodes_by_class(imported, class_name):
+        for node in nodes_by_class(imported, class_name):
             item = sh.GetItemByDataNode(node)
             assert item, f"{node.GetName()} is not in the data tree"
             ancestors = []
@@ -192,7 +196,7 @@ def test_every_node_sits_in_the_run_folder(imported):
 def test_the_transform_brings_the_moving_volume_onto_the_fixed_one(imported):
     """The registration transform (fixed -> moving points, ITK convention) must, applied to
     the moving volume in Slicer, show each moving voxel where its fixed point is."""
-    mra = next(n for n in mrml.nodes_by_class(imported, "vtkMRMLScalarVolumeNode") if n.GetName() == "MRA")
+    mra = next(n for n in nodes_by_class(imported, "vtkMRMLScalarVolumeNode") if n.GetName() == "MRA")
     transform = mra.GetParentTransformNode()
     assert transform is not None and transform.GetName() == "MRA to T1", "MRA is not under its transform"
     m = vtk.vtkMatrix4x4()
@@ -207,7 +211,7 @@ def test_the_transform_brings_the_moving_volume_onto_the_fixed_one(imported):
 
 def test_the_segmentation_keeps_its_reference_volume(imported):
     """The Segment Editor paints on the reference volume's grid: the reference must survive."""
-    seg = mrml.nodes_by_class(imported, "vtkMRMLSegmentationNode")[0]
+    seg = nodes_by_class(imported, "vtkMRMLSegmentationNode")[0]
     reference = seg.GetNodeReference(seg.GetReferenceImageGeometryReferenceRole())
     assert reference is not None and reference.GetName() == "T1", "segmentation lost its reference volume"
 
@@ -216,7 +220,7 @@ def test_the_bundle_opens_with_every_node_and_its_data(imported_bundle):
     """scene.mrb is what a user mails to a colleague: self-contained, opened by Slicer's
     bundle reader, every node present and loaded."""
     check_nodes_and_colors(imported_bundle, "scene.mrb")
-    t1 = next(n for n in mrml.nodes_by_class(imported_bundle, "vtkMRMLScalarVolumeNode") if n.GetName() == "T1")
+    t1 = next(n for n in nodes_by_class(imported_bundle, "vtkMRMLScalarVolumeNode") if n.GetName() == "T1")
     assert t1.GetImageData() is not None and t1.GetImageData().GetDimensions() == (160, 232, 160), \
         "the T1 inside the bundle did not load"
     for i in range(imported_bundle.GetNumberOfNodes()):
@@ -234,7 +238,7 @@ def test_the_scene_file_carries_no_date(run_dir):
 
 def test_a_missing_file_is_refused_before_any_scene_is_written(tmp_path):
     """A scene pointing at a missing file opens with holes: refuse it and write nothing."""
-    builder = mrml.SceneBuilder().add_model("skull", tmp_path / "nowhere.vtp")
+    builder = SceneBuilder().add_model("skull", tmp_path / "nowhere.vtp")
     with pytest.raises(InputError, match="nowhere.vtp"):
         builder.write(tmp_path / "scene.mrml", tmp_path / "scene.mrb")
     assert not any(tmp_path.iterdir()), "a refused scene left files behind"
@@ -251,18 +255,18 @@ def phantom(request):
 def test_the_demo_scene_shows_the_phantom_truth(phantom, tmp_path):
     """The README's demo ends with a scene: the four volumes, the truth labels as a
     segmentation referenced to the T1, and the true centerlines as curves."""
-    written = mrml.demo_scene(phantom, tmp_path, mrb=False)
-    scene = mrml.load_scene(written["mrml"])
-    volumes = sorted(n.GetName() for n in mrml.nodes_by_class(scene, "vtkMRMLScalarVolumeNode"))
+    written = demo_scene(phantom, tmp_path, mrb=False)
+    scene = load_scene(written["mrml"])
+    volumes = sorted(n.GetName() for n in nodes_by_class(scene, "vtkMRMLScalarVolumeNode"))
     assert volumes == ["MRA", "MRV", "T1", "T2"], f"demo volumes: {volumes}"
-    seg = mrml.nodes_by_class(scene, "vtkMRMLSegmentationNode")[0]
+    seg = nodes_by_class(scene, "vtkMRMLSegmentationNode")[0]
     names = sorted(seg.GetSegmentation().GetNthSegment(i).GetName()
                    for i in range(seg.GetSegmentation().GetNumberOfSegments()))
     assert names == sorted(lab.name for lab in label_table.LABELS), f"demo segments: {names}"
-    curves = mrml.nodes_by_class(scene, "vtkMRMLMarkupsCurveNode")
+    curves = nodes_by_class(scene, "vtkMRMLMarkupsCurveNode")
     assert curves and all(c.GetMeasurement("Radius") is not None for c in curves), "demo curves lack radius"
     truth = json.loads((phantom / "truth" / "transforms.json").read_text(encoding="utf-8"))
-    for volume in mrml.nodes_by_class(scene, "vtkMRMLScalarVolumeNode"):
+    for volume in nodes_by_class(scene, "vtkMRMLScalarVolumeNode"):
         matrix = np.array(truth[volume.GetName()]["matrix"])
         if volume.GetName() == "T1":
             assert volume.GetParentTransformNode() is None, "the T1 is the reference, not transformed"
@@ -293,9 +297,9 @@ def oblique_image():
 def test_a_volume_node_holds_the_image_at_its_physical_place(oblique_image):
     """The Logic hands volumes to Slicer in memory: voxels and geometry must survive, and a
     voxel's RAS position in Slicer must be its LPS position with x and y negated."""
-    scene = mrml.new_scene()
-    node = mrml.volume_node_from_image(scene, oblique_image, "T1")
-    back = mrml.image_from_volume_node(node)
+    scene = new_scene()
+    node = volume_node_from_image(scene, oblique_image, "T1")
+    back = image_from_volume_node(node)
     assert np.array_equal(sitk.GetArrayViewFromImage(back), sitk.GetArrayViewFromImage(oblique_image)), "voxels changed"
     for attr in ("GetOrigin", "GetSpacing", "GetDirection"):
         assert np.allclose(getattr(back, attr)(), getattr(oblique_image, attr)(), atol=1e-9), f"{attr[3:]} changed"
@@ -311,8 +315,8 @@ def test_a_segmentation_node_holds_the_labels_and_gives_them_back(run_dir):
     """The review loop: labels -> segmentation node (what the user edits) -> labels, on the
     T1 grid, with the docs/DESIGN.md names and colors."""
     labels = sitk.ReadImage(str(run_dir / "labels.nii.gz"), sitk.sitkUInt8)
-    scene = mrml.new_scene()
-    node = mrml.segmentation_node_from_labels(scene, labels, "compartments")
+    scene = new_scene()
+    node = segmentation_node_from_labels(scene, labels, "compartments")
     segmentation = node.GetSegmentation()
     for name in ("skull", "grey_matter"):
         segment = segmentation.GetSegment(name)
@@ -320,7 +324,7 @@ def test_a_segmentation_node_holds_the_labels_and_gives_them_back(run_dir):
         assert np.allclose(segment.GetColor(), label_table.BY_NAME[name].color_float, atol=1e-5), f"{name} color"
     segment = segmentation.GetSegment("skull")
     segment.SetName("Skull")  # a reviewer renames a segment: it must still map to skull
-    back = mrml.labels_from_segmentation_node(node, labels)
+    back = labels_from_segmentation_node(node, labels)
     differ = np.count_nonzero(sitk.GetArrayViewFromImage(back) != sitk.GetArrayViewFromImage(labels))
     assert differ == 0, f"{differ} voxels changed label through the segmentation node"
     assert scene.GetNumberOfNodesByClass("vtkMRMLLabelMapVolumeNode") == 0, "temporary nodes left in the scene"
@@ -329,37 +333,37 @@ def test_a_segmentation_node_holds_the_labels_and_gives_them_back(run_dir):
 def test_models_and_curves_land_in_ras_and_come_back_in_lps(tmp_path):
     """Surfaces and centerlines handed to Slicer in memory keep their physical place and the
     docs/DESIGN.md colors; curves carry the radius."""
-    scene = mrml.new_scene()
+    scene = new_scene()
     sphere = vtk.vtkSphereSource()
     sphere.SetCenter(30.0, -12.0, 55.0)
     sphere.SetRadius(8.0)
     sphere.Update()
-    model = mrml.model_node_from_polydata(scene, sphere.GetOutput(), "fourth_ventricle")
+    model = model_node_from_polydata(scene, sphere.GetOutput(), "fourth_ventricle")
     center_ras = np.mean(numpy_support.vtk_to_numpy(model.GetPolyData().GetPoints().GetData()), axis=0)
     assert np.allclose(center_ras, [-30.0, 12.0, 55.0], atol=1e-3), "the model is not at its RAS position"
     assert np.allclose(model.GetDisplayNode().GetColor(), label_table.BY_NAME["fourth_ventricle"].color_float), \
         "model color is not the label color"
-    back = mrml.polydata_from_model_node(model)
+    back = polydata_from_model_node(model)
     assert np.allclose(numpy_support.vtk_to_numpy(back.GetPoints().GetData()),
                        numpy_support.vtk_to_numpy(sphere.GetOutput().GetPoints().GetData()), atol=1e-5), \
         "the model does not come back in LPS"
     centerlines = synthetic_centerlines()
-    curves = mrml.curve_nodes_from_centerlines(scene, centerlines)
+    curves = curve_nodes_from_centerlines(scene, centerlines)
     assert [c.GetName() for c in curves] == ["artery_010", "artery_011", "vein_012"], "curve names"
     assert all(c.GetMeasurement("Radius") is not None and c.GetStorageNode() is None for c in curves), \
         "curves lack radius or point at a temporary file"
     first = np.array(curves[0].GetNthControlPointPosition(0))
     start = np.array(centerlines.GetPoint(0))
     assert np.allclose(first, LPS_TO_RAS @ start, atol=1e-3), "the first curve does not start where the branch does"
-    folder = mrml.place_in_folder(scene, curves + [model], "BrainMesh run")
+    folder = place_in_folder(scene, curves + [model], "BrainMesh run")
     sh = slicer.vtkMRMLSubjectHierarchyNode.GetSubjectHierarchyNode(scene)
     assert sh.GetNumberOfItemChildren(folder) == 4, "nodes not in the run folder"
 
 
 def test_a_table_node_has_typed_columns_with_units():
     """Tables shown in Slicer from memory: numbers as numbers, with units."""
-    scene = mrml.new_scene()
-    node = mrml.table_node_from_table(scene, BRANCH_ROWS, "branches")
+    scene = new_scene()
+    node = table_node_from_table(scene, BRANCH_ROWS, "branches")
     assert node.GetNumberOfRows() == len(BRANCH_ROWS), "rows lost"
     assert node.GetTable().GetColumnByName("length_mm").IsA("vtkDoubleArray"), "length_mm not a number"
     assert node.GetColumnUnitLabel("mean_radius_mm") == "mm", "unit lost"
@@ -370,42 +374,42 @@ def test_a_scene_built_in_memory_saves_to_a_bundle_that_reopens_whole(oblique_im
     """The Slicer module's results live in memory; "save as .mrb" (Slicer's own bundle
     writer) must reopen with every node, its data and colors, and leave the live scene as
     it was."""
-    scene = mrml.new_scene()
-    t1 = mrml.volume_node_from_image(scene, oblique_image, "T1")
+    scene = new_scene()
+    t1 = volume_node_from_image(scene, oblique_image, "T1")
     labels = sitk.Cast(sitk.BinaryThreshold(oblique_image, 100, 1e9, label_table.WHITE_MATTER, 0), sitk.sitkUInt8)
-    seg = mrml.segmentation_node_from_labels(scene, labels, "compartments", reference_volume_node=t1)
+    seg = segmentation_node_from_labels(scene, labels, "compartments", reference_volume_node=t1)
     sphere = vtk.vtkSphereSource()
     sphere.SetCenter(5.0, -30.0, 12.0)
     sphere.Update()
-    model = mrml.model_node_from_polydata(scene, sphere.GetOutput(), "white_matter")
-    curves = mrml.curve_nodes_from_centerlines(scene, synthetic_centerlines())
-    table = mrml.table_node_from_table(scene, BRANCH_ROWS, "branches")
-    mrml.place_in_folder(scene, [t1, seg, model, table] + curves, FOLDER)
+    model = model_node_from_polydata(scene, sphere.GetOutput(), "white_matter")
+    curves = curve_nodes_from_centerlines(scene, synthetic_centerlines())
+    table = table_node_from_table(scene, BRANCH_ROWS, "branches")
+    place_in_folder(scene, [t1, seg, model, table] + curves, FOLDER)
     n_nodes = scene.GetNumberOfNodes()
 
-    path = mrml.save_mrb(scene, tmp_path / "review.mrb")
+    path = save_mrb(scene, tmp_path / "review.mrb")
     assert scene.GetNumberOfNodes() == n_nodes, "saving the bundle changed the live scene"
     assert t1.GetStorageNode() is None and model.GetStorageNode() is None, "live nodes now point into a deleted folder"
 
-    reopened = mrml.load_scene(path)
-    names = {cls: sorted(n.GetName() for n in mrml.nodes_by_class(reopened, cls)) for cls in
+    reopened = load_scene(path)
+    names = {cls: sorted(n.GetName() for n in nodes_by_class(reopened, cls)) for cls in
              ("vtkMRMLScalarVolumeNode", "vtkMRMLSegmentationNode", "vtkMRMLModelNode",
               "vtkMRMLMarkupsCurveNode", "vtkMRMLTableNode")}
     assert names == {"vtkMRMLScalarVolumeNode": ["T1"], "vtkMRMLSegmentationNode": ["compartments"],
                      "vtkMRMLModelNode": ["white_matter"],
                      "vtkMRMLMarkupsCurveNode": ["artery_010", "artery_011", "vein_012"],
                      "vtkMRMLTableNode": ["branches"]}, f"bundle reopened with {names}"
-    back = mrml.image_from_volume_node(mrml.nodes_by_class(reopened, "vtkMRMLScalarVolumeNode")[0])
+    back = image_from_volume_node(nodes_by_class(reopened, "vtkMRMLScalarVolumeNode")[0])
     assert np.allclose(sitk.GetArrayViewFromImage(back), sitk.GetArrayViewFromImage(oblique_image)), "T1 voxels changed"
     assert np.allclose(back.GetDirection(), oblique_image.GetDirection(), atol=1e-6), "T1 axes changed"
-    model_back = mrml.nodes_by_class(reopened, "vtkMRMLModelNode")[0]
+    model_back = nodes_by_class(reopened, "vtkMRMLModelNode")[0]
     assert np.allclose(model_back.GetDisplayNode().GetColor(), label_table.BY_NAME["white_matter"].color_float), \
         "model color lost"
-    center = np.mean(numpy_support.vtk_to_numpy(mrml.polydata_from_model_node(model_back).GetPoints().GetData()), axis=0)
+    center = np.mean(numpy_support.vtk_to_numpy(polydata_from_model_node(model_back).GetPoints().GetData()), axis=0)
     assert np.allclose(center, [5.0, -30.0, 12.0], atol=1e-3), "model moved"
-    seg_back = mrml.nodes_by_class(reopened, "vtkMRMLSegmentationNode")[0]
-    relabelled = mrml.labels_from_segmentation_node(seg_back, labels)
+    seg_back = nodes_by_class(reopened, "vtkMRMLSegmentationNode")[0]
+    relabelled = labels_from_segmentation_node(seg_back, labels)
     assert np.array_equal(sitk.GetArrayViewFromImage(relabelled), sitk.GetArrayViewFromImage(labels)), \
         "segmentation voxels changed"
-    assert all(c.GetMeasurement("Radius") is not None for c in mrml.nodes_by_class(reopened, "vtkMRMLMarkupsCurveNode")), \
+    assert all(c.GetMeasurement("Radius") is not None for c in nodes_by_class(reopened, "vtkMRMLMarkupsCurveNode")), \
         "curves lost their radius"

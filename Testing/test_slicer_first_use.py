@@ -253,10 +253,11 @@ def test_saving_a_bundle_leaves_the_live_scene_its_own_version(tmp_path):
     """The bundle writer stamped the live scene "Slicer4.4.0" and never restored it: the user's next save
     reloads as a legacy scene. The stamp may go into the written file only."""
     pytest.importorskip("slicer")
-    from BrainMeshLib.slicer import mrml
-    scene = mrml.new_scene()
+    from BrainMeshLib.slicer.mrml import save_mrb
+    from BrainMeshLib.slicer.nodes import new_scene
+    scene = new_scene()
     scene.SetVersion("Slicer5.10.0 34045")
-    mrml.save_mrb(scene, tmp_path / "review.mrb")
+    save_mrb(scene, tmp_path / "review.mrb")
     assert scene.GetVersion() == "Slicer5.10.0 34045", f"the live scene is now version {scene.GetVersion()}"
 
 

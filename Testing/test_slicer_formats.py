@@ -21,7 +21,7 @@ slicer = pytest.importorskip("slicer")
 
 from BrainMeshLib.core import labels as label_table  # noqa: E402
 from BrainMeshLib.io import markups  # noqa: E402
-from BrainMeshLib.slicer import mrml
+from BrainMeshLib.slicer.nodes import load_markups, new_scene
 from BrainMeshLib.io import segio
 from BrainMeshLib.io import tables
 from BrainMeshLib.io import vtkio
@@ -187,7 +187,7 @@ def test_every_label_becomes_a_named_colored_segment_with_its_label_value(label_
     present = sorted(int(v) for v in np.unique(sitk.GetArrayViewFromImage(label_map)) if v)
     seg = slicerio.read_segmentation(str(written_seg))
     assert [s["labelValue"] for s in seg["segments"]] == present, "one segment per present label"
-    scene = mrml.new_scene()
+    scene = new_scene()
     node = read_with_slicer_segmentation_storage(scene, written_seg)
     segmentation = node.GetSegmentation()
     assert segmentation.GetNumberOfSegments() == len(present), "Slicer sees a different number of segments"
@@ -207,7 +207,7 @@ def test_slicer_holds_each_segment_at_the_same_physical_voxels(label_map, writte
     """A segment that Slicer draws one voxel off (or mirrored) misleads every later edit and
     measurement: each voxel Slicer holds must sit where the label map has that label, and
     the counts must match, on a plain, a flipped and an oblique grid."""
-    scene = mrml.new_scene()
+    scene = new_scene()
     node = read_with_slicer_segmentation_storage(scene, written_seg)
     arr = sitk.GetArrayViewFromImage(label_map)
     voxel_mm3 = float(np.prod(label_map.GetSpacing()))
@@ -237,7 +237,7 @@ def test_a_segmentation_saved_by_slicer_reads_back_into_the_same_labels(seg3d_t1
     """After a review in Slicer the file is Slicer's (its writer, its layout, possibly new
     label values): reading it back onto the T1 grid must give the same compartments."""
     ours = segio.write_label_seg_nrrd(seg3d_t1_grid_labels, tmp_path / "ours.seg.nrrd")
-    scene = mrml.new_scene()
+    scene = new_scene()
     node = read_with_slicer_segmentation_storage(scene, ours)
     # a reviewer reorders the segment list; Slicer then writes the segments in its own order
     node.GetSegmentation().SetSegmentIndex("grey_matter", 0)
@@ -312,7 +312,7 @@ def test_slicer_places_a_surface_model_on_the_skull_it_came_from(skull_labels, t
     surface = lps_surface(labels, label_table.SKULL)
     path = vtkio.write_mesh(surface, tmp_path / "skull.vtp")
 
-    scene = mrml.new_scene()
+    scene = new_scene()
     model = scene.AddNewNodeByClass("vtkMRMLModelNode", "skull")
     storage = scene.AddNewNodeByClass("vtkMRMLModelStorageNode")
     storage.SetFileName(str(path))
@@ -351,8 +351,8 @@ def test_slicer_reads_every_branch_as_a_curve_with_its_radius(centerlines, tmp_p
     at the right place in Slicer's RAS world, following the full centerline closely."""
     path = markups.write_centerlines_mrk_json(centerlines, tmp_path / "centerlines.mrk.json",
                                               control_point_spacing_mm=2.0)
-    scene = mrml.new_scene()
-    curves = mrml.load_markups(scene, path)
+    scene = new_scene()
+    curves = load_markups(scene, path)
     assert len(curves) == centerlines.GetNumberOfCells(), "not one curve per branch"
     points = numpy_support.vtk_to_numpy(centerlines.GetPoints().GetData())
     radius = numpy_support.vtk_to_numpy(centerlines.GetPointData().GetArray("Radius"))
@@ -431,7 +431,7 @@ def test_slicer_reads_the_table_with_column_types_and_units(tmp_path):
     """In Slicer's table view the user must see numbers as numbers, with their units."""
     path = tables.write_table_tsv(BRANCH_ROWS, tmp_path / "branches.tsv",
                                   descriptions={"tortuosity": "path length / chord length"})
-    scene = mrml.new_scene()
+    scene = new_scene()
     node = scene.AddNewNodeByClass("vtkMRMLTableNode", "branches")
     storage = scene.AddNewNodeByClass("vtkMRMLTableStorageNode")
     storage.SetFileName(str(path))
@@ -477,7 +477,7 @@ def test_the_color_table_agrees_with_the_label_table():
     path = ROOT / "Resources" / "BrainMeshColors.ctbl"
     assert path.read_text(encoding="utf-8") == segio.color_table_text(), \
         "Resources/BrainMeshColors.ctbl is stale: regenerate it with segio.write_color_table"
-    scene = mrml.new_scene()
+    scene = new_scene()
     node = scene.AddNewNodeByClass("vtkMRMLColorTableNode", "BrainMeshColors")
     storage = scene.AddNewNodeByClass("vtkMRMLColorTableStorageNode")
     storage.SetFileName(str(path))
@@ -526,7 +526,7 @@ def test_the_phantom_truth_labels_survive_the_trip_through_slicer(phantom, tmp_p
     the same voxels."""
     truth = sitk.ReadImage(str(phantom / "truth" / "labels.nii.gz"), sitk.sitkUInt8)
     path = segio.write_label_seg_nrrd(truth, tmp_path / "truth.seg.nrrd")
-    scene = mrml.new_scene()
+    scene = new_scene()
     node = read_with_slicer_segmentation_storage(scene, path)
     arr = sitk.GetArrayViewFromImage(truth)
     present = sorted(int(v) for v in np.unique(arr) if v)
@@ -542,8 +542,8 @@ def test_the_phantom_centerlines_become_curves_with_true_radii(phantom, tmp_path
     """True centerlines as curves: every branch present, radii equal to the truth."""
     truth = vtkio.read_mesh(phantom / "truth" / "centerlines.vtp")
     path = markups.write_centerlines_mrk_json(truth, tmp_path / "centerlines.mrk.json")
-    scene = mrml.new_scene()
-    curves = mrml.load_markups(scene, path)
+    scene = new_scene()
+    curves = load_markups(scene, path)
     n_branches = sum(1 for c in range(truth.GetNumberOfCells()) if truth.GetCell(c).GetNumberOfPoints() >= 2)
     assert len(curves) == n_branches, f"{len(curves)} curves for {n_branches} branches"
     points = numpy_support.vtk_to_numpy(truth.GetPoints().GetData())

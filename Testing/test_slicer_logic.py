@@ -259,9 +259,10 @@ def _scene_summary(scene):
 
 
 def _save_and_reload(run, tmp_path):
-    from BrainMeshLib.slicer import mrml
-    bundle = mrml.save_mrb(run["scene"], tmp_path / "scene.mrb")
-    return mrml.load_scene(bundle)
+    from BrainMeshLib.slicer.mrml import save_mrb
+    from BrainMeshLib.slicer.nodes import load_scene
+    bundle = save_mrb(run["scene"], tmp_path / "scene.mrb")
+    return load_scene(bundle)
 
 
 def test_the_brainmesh_scene_saves_to_mrb_and_reopens_with_every_result(brainmesh, tmp_path):

@@ -624,10 +624,10 @@ def test_the_results_reach_the_scene_as_slicers_own_nodes_in_one_folder(scene_st
     """What the user gets after a run: one segmentation with named segments, a model in the label color, one
     curve per branch with its radius, a table, the registration transform; all in one subject-hierarchy folder,
     with their data read; no node for the files that are not results (label map, schema, inputs)."""
-    from BrainMeshLib.slicer import mrml
+    from BrainMeshLib.slicer.nodes import new_scene
     from BrainMeshLib.core import labels as label_table
     slicer = pytest.importorskip("slicer")
-    scene = mrml.new_scene()
+    scene = new_scene()
     volume = scene.AddNewNodeByClass("vtkMRMLScalarVolumeNode", "T1")
     grid = vtk.vtkImageData()
     grid.SetDimensions(28, 24, 20)
@@ -679,12 +679,12 @@ def test_the_results_reach_the_scene_as_slicers_own_nodes_in_one_folder(scene_st
 
 def test_a_result_slicer_cannot_read_leaves_the_scene_as_it_was(scene_step, result_folder, tmp_path):
     """If one file of a run cannot be read, the user must not be left with half a run in the data tree."""
-    from BrainMeshLib.slicer import mrml
+    from BrainMeshLib.slicer.nodes import new_scene
     slicer = pytest.importorskip("slicer")
     broken = tmp_path / "results"
     shutil.copytree(result_folder, broken)
     (broken / "surfaces" / "white_matter.vtp").write_text("<VTKFile>this is not a surface</VTKFile>")
-    scene = mrml.new_scene()
+    scene = new_scene()
     sh = slicer.vtkMRMLSubjectHierarchyNode.ResolveSubjectHierarchy(scene)
     before = scene.GetNumberOfNodes()
     with pytest.raises(Exception):
@@ -710,14 +710,14 @@ def test_only_result_files_become_nodes(scene_step, result_folder):
 def test_a_second_run_in_the_same_folder_updates_the_nodes_it_already_made(result_folder, tmp_path):
     """The review loop rewrites result files in place: the models the user already sees must show the new
     surface, and no second copy may appear in the data tree."""
-    from BrainMeshLib.slicer import mrml
+    from BrainMeshLib.slicer.nodes import new_scene, nodes_by_class
     from BrainMeshLib.io.vtkio import write_mesh
     pytest.importorskip("slicer")
     from BrainMeshLib.slicer import scene as shared_scene
     ns = vars(shared_scene)
     folder = tmp_path / "results"
     shutil.copytree(result_folder, folder)
-    scene = mrml.new_scene()
+    scene = new_scene()
     skull_file = folder / "surfaces" / "skull.vtp"
     first = ns["addResultFilesToScene"](scene, [skull_file], folder, "run 1")
     points_before = first[0].GetPolyData().GetNumberOfPoints()
@@ -731,7 +731,7 @@ def test_a_second_run_in_the_same_folder_updates_the_nodes_it_already_made(resul
     assert left == [folder / "biometrics.tsv"], f"files still to add: {left}"
     assert first[0].GetPolyData().GetNumberOfPoints() == finer.GetOutput().GetNumberOfPoints() != points_before, \
         "the skull model still shows the surface from before"
-    assert len([n for n in mrml.nodes_by_class(scene, "vtkMRMLModelNode") if n.GetName() == "skull"]) == 1, \
+    assert len([n for n in nodes_by_class(scene, "vtkMRMLModelNode") if n.GetName() == "skull"]) == 1, \
         "a second skull model appeared"
 
 

@@ -25,9 +25,9 @@ EXTRA = {"T2": "phantom T2", "MRA": "phantom MRA.nii"}
 
 def _scene_with_phantom(phantom):
     """A scene holding the phantom's T1 and, under other names, its T2 and MRA (nothing selected but the T1)."""
-    from BrainMeshLib.slicer import mrml
-    scene = mrml.new_scene()
-    volumes = {m: mrml.volume_node_from_image(scene, sitk.ReadImage(str(phantom / f"{m}.nii.gz"), sitk.sitkFloat32),
+    from BrainMeshLib.slicer.nodes import new_scene, volume_node_from_image
+    scene = new_scene()
+    volumes = {m: volume_node_from_image(scene, sitk.ReadImage(str(phantom / f"{m}.nii.gz"), sitk.sitkFloat32),
                                               EXTRA.get(m, m)) for m in ("T1", "T2", "MRA")}
     return scene, volumes
 

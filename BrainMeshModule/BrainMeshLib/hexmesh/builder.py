@@ -64,23 +64,21 @@ import vtk
 from scipy.spatial import cKDTree
 from vtk.util import numpy_support
 
+from BrainMeshLib.core.atomic import atomic_path
 from BrainMeshLib.core.progress import Progress, silent
-
+from BrainMeshLib.flow.network import _piece_integrals
 from BrainMeshLib.hexmesh.bezier import SegmentCurve, fit_segment_for_sweep, rotation_minimizing_frames
-from BrainMeshLib.vessels.graph import VesselGraph
+from BrainMeshLib.hexmesh.junctions import (CONTRACT_RADII, _End, _junction_ends, _junction_tubes, _optimize_junction,
+                                            _place_ends, _tubes_quality, contract_short_segments, merge_connections,
+                                            trim_terminal_hooks)
 from BrainMeshLib.hexmesh.quality import MIN_SCALED_JACOBIAN, hex_volumes, scaled_jacobian
+from BrainMeshLib.hexmesh.templates import _merge_points, _rotate, _section_points, _signed_volume, _unit, disk_template
+from BrainMeshLib.vessels.graph import VesselGraph
 
 H_CAP = 2.5
-RHO_MIX = 1.0
-H_BASE = 0.5
 SEARCH_SHIFT = (0.0, 1.0, 2.0, 3.0, 4.0)
 SEARCH_SEP = (1.0, 1.5, 2.0, 3.0)
-SEP_CAP = 0.45
-TERMINAL_SEP_CAP = 0.95
-STUB_RADII = 1.5
 OPTIMIZE_TRIES = 3
-H_REACH = 0.8
-CONTRACT_RADII = 1.5
 INLET, OUTLET, LUMEN_WALL, OUTER_WALL, WALL_END, OPEN = 1, 2, 3, 4, 5, 6
 BOUNDARY_NAMES = {INLET: "inlet", OUTLET: "outlet", LUMEN_WALL: "lumen_wall", OUTER_WALL: "outer_wall",
                   WALL_END: "wall_end", OPEN: "open_junction"}
@@ -174,106 +172,6 @@ class HexMeshResult:
     boundary_codes: Optional[np.ndarray] = None
 
 
-# ---------------------------------------------------------------- cross-section template
-
-def disk_template(core_cells: int = 4, ring_layers: int = 2, wall_layers: int = 1,
-                  wall_fraction: float = 0.1) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """O-grid quad mesh of the unit disk (plus a wall ring), symmetric under the square's rotations.
-
-    Returns
-    -------
-    points : ndarray (P, 2)
-        Template coordinates in units of the lumen radius.
-    quads : ndarray (Q, 4)
-        Counter-clockwise point indices.
-    region : ndarray (Q,)
-        1 lumen, 2 wall.
-    """
-    n = int(core_cells)
-    if n < 2 or n % 2:
-        raise ValueError("core_cells must be even and >= 2")
-    nb = 4 * n
-    # lumen polygon with the area of the unit circle
-    r_lumen = np.sqrt(2 * np.pi / (nb * np.sin(2 * np.pi / nb)))
-    c0 = 0.5
-    g = np.linspace(-c0, c0, n + 1)
-    core = np.array([[x, y] for j, y in enumerate(g) for x in g])       # index j*(n+1)+i
-    cid = lambda i, j: j * (n + 1) + i                                  # noqa: E731
-    loop = []                                                           # ccw from (c0, 0)
-    h = n // 2
-    loop += [cid(n, j) for j in range(h, n)]
-    loop += [cid(i, n) for i in range(n, 0, -1)]
-    loop += [cid(0, j) for j in range(n, 0, -1)]
-    loop += [cid(i, 0) for i in range(0, n)]
-    loop += [cid(n, j) for j in range(0, h)]
-    loop = np.array(loop)
-    theta = 2 * np.pi * np.arange(nb) / nb
-    circle = np.c_[np.cos(theta), np.sin(theta)]
-    pts = [core]
-    quads, region = [], []
-    for j in range(n):
-        for i in range(n):
-            quads.append([cid(i, j), cid(i + 1, j), cid(i + 1, j + 1), cid(i, j + 1)])
-            region.append(1)
-    inner = loop
-    start = len(core)
-    square = core[loop]
-    layers = [(l / ring_layers, 1) for l in range(1, ring_layers + 1)]
-    layers += [(1.0 + wall_fraction * l / wall_layers, 2) for l in range(1, wall_layers + 1)] if wall_layers else []
-    for lam, reg in layers:
-        if reg == 1:
-            ring = (1 - lam) * square + lam * r_lumen * circle
-        else:
-            ring = lam * r_lumen * circle
-        pts.append(ring)
-        outer = start + np.arange(nb)
-        for k in range(nb):
-            k1 = (k + 1) % nb
-            quads.append([inner[k], outer[k], outer[k1], inner[k1]])
-            region.append(reg)
-        inner = outer
-        start += nb
-    points = np.vstack(pts)
-    quads = np.array(quads)
-    # make every quad counter-clockwise
-    a, b, d = points[quads[:, 0]], points[quads[:, 1]], points[quads[:, 3]]
-    cw = ((b - a)[:, 0] * (d - a)[:, 1] - (b - a)[:, 1] * (d - a)[:, 0]) < 0
-    quads[cw] = quads[cw][:, ::-1]
-    return points, quads, np.array(region)
-
-
-# ---------------------------------------------------------------- geometry helpers
-
-def _unit(v):
-    v = np.asarray(v, float)
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def _rotate(v, axis, angle):
-    """Rodrigues rotation of vectors v (m,3) about unit axes (m,3) by angles (m,)."""
-    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
-    return v * c + np.cross(axis, v) * s + axis * np.sum(axis * v, axis=1, keepdims=True) * (1 - c)
-
-
-@dataclass
-class _End:
-    """One segment end at a junction."""
-    seg: int
-    at_start: bool
-    sep_mm: float = 0.0             # arc length from the node to the separation plane
-    point: np.ndarray = None        # separation point
-    e: np.ndarray = None            # unit direction away from the node
-    radius: float = 0.0
-    u: np.ndarray = None            # diameter direction (parallel to the junction normal)
-    w: np.ndarray = None            # n x e: towards the next branch counter-clockwise
-    theta: float = 0.0
-    steps: int = 2
-    arrive: np.ndarray = None       # direction of the branch's sheet where it meets the central line
-    theta_arrive: float = 0.0
-    to_terminal: bool = False       # the segment's other end is a terminal (no junction shares it)
-    whole: bool = False             # a stub: the junction block takes all of it and is capped there
-
-
 class _Builder:
     """Accumulates points and hexahedra per block; merges coincident points at the end."""
 
@@ -299,363 +197,6 @@ class _Builder:
         self.region.append(np.tile(region, m - 1))
         self.block.append(np.full(len(hexes), block_id))
         return ids
-
-
-def _section_points(center, u, w, a, h, tpl):
-    """Template (x, y) -> center + a x u + h y w for m stations: (m, P, 3)."""
-    x, y = tpl[:, 0], tpl[:, 1]
-    return (center[:, None, :] + (a[:, None] * x[None, :])[..., None] * u[:, None, :]
-            + (h[:, None] * y[None, :])[..., None] * w[:, None, :])
-
-
-def _junction_normal(dirs: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    if len(dirs) >= 3:
-        _, s, vt = np.linalg.svd(dirs - 0.0)
-        n = vt[-1]
-    else:
-        n = np.cross(dirs[0], fallback)
-        if np.linalg.norm(n) < 1e-6:
-            n = np.cross(dirs[0], [1.0, 0, 0]) if abs(dirs[0][0]) < 0.9 else np.cross(dirs[0], [0, 1.0, 0])
-    return _unit(n)
-
-
-def merge_connections(graph: VesselGraph):
-    """Join segments through nodes of degree 2 into one segment each (one smooth sweep).
-
-    Returns the new graph and, per new segment, the BranchIds of the segments it joins.
-    """
-    from BrainMeshLib.vessels.graph import SYSTEM_CODES, polydata_from_segments
-    if not any(n.degree == 2 for n in graph.nodes):
-        return graph, [[s.id] for s in graph.segments]
-    seen = np.zeros(len(graph.segments), bool)
-    chains = []
-    for node in graph.nodes:
-        if node.degree == 2:
-            continue
-        for k in graph.incident_segments(node.id):
-            if seen[k]:
-                continue
-            cur, pts, rad, ids = node.id, [], [], []
-            while True:
-                seen[k] = True
-                s = graph.segments[k]
-                forward = s.start_node == cur
-                p, r = (s.points, s.radii) if forward else (s.points[::-1], s.radii[::-1])
-                pts.append(p if not pts else p[1:])
-                rad.append(r if not rad else r[1:])
-                ids.append(k)
-                cur = s.end_node if forward else s.start_node
-                if graph.nodes[cur].degree != 2:
-                    break
-                nxt = [j for j in graph.incident_segments(cur) if not seen[j]]
-                if not nxt:
-                    break
-                k = nxt[0]
-            chains.append((np.vstack(pts), np.concatenate(rad), ids))
-    for k in np.flatnonzero(~seen):                 # closed loops of connections: keep as they are
-        s = graph.segments[k]
-        chains.append((s.points, s.radii, [k]))
-    segs = [{"points": p, "radii": r, "type": SYSTEM_CODES[graph.segments[ids[0]].system],
-             "branch_id": graph.segments[ids[0]].id, "name": graph.segments[ids[0]].name} for p, r, ids in chains]
-    merged = VesselGraph.from_polydata(polydata_from_segments(segs, share_ends=False))
-    return merged, [[graph.segments[i].id for i in ids] for _, _, ids in chains]
-
-
-def trim_terminal_hooks(points_mm: np.ndarray, radii_mm: np.ndarray, start_is_terminal: bool,
-                        end_is_terminal: bool) -> Tuple[np.ndarray, np.ndarray]:
-    """Drop the last points of a centerline at a terminal end where it turns back on itself.
-
-    Centerline extractors often end a branch with a hook: the last point lies behind the one
-    before (the step turns by more than 90 degrees). No tube can be swept through such a
-    turn; the hook (well under a radius long) is cut off. Junction ends are never touched.
-    """
-    p, r = np.asarray(points_mm, float), np.asarray(radii_mm, float)
-    for at_end, terminal in ((True, end_is_terminal), (False, start_is_terminal)):
-        if not terminal:
-            continue
-        if not at_end:
-            p, r = p[::-1], r[::-1]
-        while len(p) > 4:
-            a, b = p[-2] - p[-3], p[-1] - p[-2]
-            if np.dot(a, b) >= 0:
-                break
-            p, r = p[:-1], r[:-1]
-        if not at_end:
-            p, r = p[::-1], r[::-1]
-    return p, r
-
-
-def contract_short_segments(graph: VesselGraph, members: List[List[int]], min_length_radii: float = CONTRACT_RADII):
-    """Join the two junctions of every segment shorter than *min_length_radii* radii into one.
-
-    Two bifurcations closer than about two radii leave no room for two separation planes and
-    a segment part between them; their blocks would overlap. Such a segment is absorbed into
-    one multifurcation block at the midpoint (the k-branch junction of :func:`build_hexmesh`),
-    whose half-tubes cover its lumen. A contraction that would turn another segment into a
-    loop is not made.
-
-    Returns
-    -------
-    graph : VesselGraph
-        The contracted graph (nodes at the centroid of the junctions they join).
-    members : list of list of int
-        Per segment of the new graph, the BranchIds it stands for.
-    node_groups : list of list of int
-        Per node of the new graph, the nodes of the input graph it stands for.
-    absorbed : list of list of int
-        Per node of the new graph, the BranchIds of the segments absorbed into its junction.
-    """
-    from BrainMeshLib.vessels.graph import Node, Segment, segment_metrics
-    nodes, segs = graph.nodes, graph.segments
-    parent = list(range(len(nodes)))
-
-    def find(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    contracted = set()
-    cand = []
-    for k, s in enumerate(segs):
-        if s.start_node == s.end_node or nodes[s.start_node].degree < 3 or nodes[s.end_node].degree < 3:
-            continue
-        r = max(float(s.radii[0]), float(s.radii[-1]))
-        if s.length_mm < min_length_radii * r:
-            cand.append((s.length_mm / r, k))
-    for _, k in sorted(cand):
-        s = segs[k]
-        a, b = find(s.start_node), find(s.end_node)
-        if a == b:
-            continue
-        # another segment between the two groups would become a loop
-        if any(j != k and j not in contracted and {find(segs[j].start_node), find(segs[j].end_node)} == {a, b}
-               for j in range(len(segs))):
-            continue
-        parent[b] = a
-        contracted.add(k)
-    if not contracted:
-        return graph, members, [[n.id] for n in nodes], [[] for _ in nodes]
-    roots = sorted({find(i) for i in range(len(nodes))})
-    new_of_root = {r: i for i, r in enumerate(roots)}
-    groups = [[] for _ in roots]
-    for i in range(len(nodes)):
-        groups[new_of_root[find(i)]].append(i)
-    absorbed = [[] for _ in roots]
-    for k in contracted:
-        absorbed[new_of_root[find(segs[k].start_node)]].extend(members[k])
-    new_nodes = []
-    for i, grp in enumerate(groups):
-        pos = np.mean([nodes[j].position for j in grp], axis=0)
-        new_nodes.append(Node(i, pos, system=nodes[grp[0]].system,
-                              radius_mm=max(nodes[j].radius_mm for j in grp)))
-    new_segs, new_members = [], []
-    for k, s in enumerate(segs):
-        if k in contracted:
-            continue
-        a, b = new_of_root[find(s.start_node)], new_of_root[find(s.end_node)]
-        p, r = s.points.copy(), s.radii.copy()
-        if len(groups[a]) > 1:
-            p, r = np.vstack([new_nodes[a].position, p]), np.concatenate([[r[0]], r])
-        if len(groups[b]) > 1:
-            p, r = np.vstack([p, new_nodes[b].position]), np.concatenate([r, [r[-1]]])
-        m = segment_metrics(p, r)
-        new_segs.append(Segment(s.id, a, b, p, r, system=s.system, name=s.name, length_mm=m["length_mm"],
-                                mean_radius_mm=m["mean_radius_mm"], min_radius_mm=m["min_radius_mm"],
-                                tortuosity=m["tortuosity"], cell_id=s.cell_id))
-        new_members.append(members[k])
-    return VesselGraph(new_nodes, new_segs), new_members, groups, absorbed
-
-
-def _junction_ends(graph: VesselGraph, node_id: int, curves) -> Optional[List[_End]]:
-    ends = []
-    for k in graph.incident_segments(node_id):
-        s = graph.segments[k]
-        if curves[k] is None or s.start_node == s.end_node:
-            return None
-        other = s.end_node if s.start_node == node_id else s.start_node
-        ends.append(_End(k, s.start_node == node_id, to_terminal=graph.nodes[other].degree == 1))
-    return ends
-
-
-def _place_ends(ends0: List[_End], o: np.ndarray, curves, separation_factor: float, shift: float = 0.0):
-    """Separation planes of a junction's branches and the junction frame.
-
-    Returns (n, ends sorted by angle, p, q, oc): oc is the point the half-tubes meet at, the
-    node moved by *shift* times the smaller radius along the bisector of the narrowest pair
-    of branches (towards their carina, so that a narrow bifurcation gets wider wedges).
-    """
-    ends = [_End(e.seg, e.at_start, to_terminal=e.to_terminal) for e in ends0]
-    for e in ends:
-        c = curves[e.seg]
-        r_end = float(c.radius([0.0 if e.at_start else c.length_mm])[0])
-        e.whole = e.to_terminal and c.length_mm < STUB_RADII * r_end
-    rmax = 0.0
-    for e in ends:
-        c = curves[e.seg]
-        s_end = 0.0 if e.at_start else c.length_mm
-        probe = min(float(c.radius([s_end])[0]), c.length_mm / 3)
-        t = c.tangent([probe if e.at_start else c.length_mm - probe])[0]
-        e.e = t if e.at_start else -t
-        rmax = max(rmax, float(c.radius([s_end])[0]))
-    n = _junction_normal(np.array([e.e for e in ends]), ends[0].e)
-    p_ax = _unit(ends[0].e - np.dot(ends[0].e, n) * n)
-    q_ax = np.cross(n, p_ax)
-    for e in ends:
-        e.theta = float(np.arctan2(np.dot(e.e, q_ax), np.dot(e.e, p_ax)) % (2 * np.pi))
-    ends.sort(key=lambda e: e.theta)
-    k_ = len(ends)
-    for i, e in enumerate(ends):
-        gap_next = (ends[(i + 1) % k_].theta - e.theta) % (2 * np.pi)
-        gap_prev = (e.theta - ends[(i - 1) % k_].theta) % (2 * np.pi)
-        gap = min(gap_next, gap_prev, np.pi)
-        want = separation_factor * rmax / max(np.sin(gap / 2), 0.25)
-        # a branch shared with another junction gives each at most SEP_CAP of its length; a
-        # branch to a terminal may give its junction all but a thin end part
-        cap = (TERMINAL_SEP_CAP if e.to_terminal else SEP_CAP) * curves[e.seg].length_mm
-        e.sep_mm = float(curves[e.seg].length_mm if e.whole else min(max(want, rmax), cap))
-    # the frame again from the chords node -> separation points, along which the half-tubes run
-    for e in ends:
-        c = curves[e.seg]
-        s_at = e.sep_mm if e.at_start else c.length_mm - e.sep_mm
-        e.point = c.point([s_at])[0]
-        t = c.tangent([s_at])[0]
-        e.e = t if e.at_start else -t
-        e.radius = float(c.radius([s_at])[0])
-    oc = np.asarray(o, float)
-    if shift > 0 and k_ >= 3:
-        ch = np.array([_unit(e.point - o) for e in ends])
-        nn = _junction_normal(ch, ends[0].e)
-        pa = _unit(ch[0] - np.dot(ch[0], nn) * nn)
-        qa = np.cross(nn, pa)
-        th = np.arctan2(ch @ qa, ch @ pa) % (2 * np.pi)
-        order = np.argsort(th)
-        gaps = (np.roll(th[order], -1) - th[order]) % (2 * np.pi)
-        i = int(np.argmin(gaps))
-        ea, eb = ends[order[i]], ends[order[(i + 1) % k_]]
-        bis = _unit(_unit(ea.point - o) + _unit(eb.point - o))
-        r_pair = min(ea.radius, eb.radius)
-        carina = r_pair / max(np.sin(gaps[i] / 2), 1e-3)
-        reach = min(shift * r_pair, 0.7 * carina,
-                    0.5 * min(np.dot(ea.point - o, bis), np.dot(eb.point - o, bis)))
-        oc = oc + max(reach, 0.0) * bis
-    chords = np.array([_unit(e.point - oc) for e in ends])
-    if k_ >= 3:
-        n = _junction_normal(chords, ends[0].e)
-    p_ax = _unit(chords[0] - np.dot(chords[0], n) * n)
-    q_ax = np.cross(n, p_ax)
-    for e, ch in zip(ends, chords):
-        e.theta = float(np.arctan2(np.dot(ch, q_ax), np.dot(ch, p_ax)) % (2 * np.pi))
-        e.u = _unit(n - np.dot(n, e.e) * e.e)
-        e.w = _unit(np.cross(n, e.e))
-    ends.sort(key=lambda e: e.theta)
-    return n, ends, p_ax, q_ax, oc
-
-
-def _junction_tubes(o, placed, spread: float, h_cap: float, tpl, axial_step_radii: float,
-                    h_base: float = H_BASE, bend: float = 1.0) -> List[np.ndarray]:
-    """Sections (m, P, 3) of the k half-tubes of a junction (see the module docstring)."""
-    n, ends, p_ax, q_ax, o = placed
-    k_ = len(ends)
-    rho = RHO_MIX * float(np.max([e.radius for e in ends])) + (1 - RHO_MIX) * float(np.mean([e.radius for e in ends]))
-    for e in ends:
-        e.steps = max(2, int(np.ceil(np.linalg.norm(e.point - o) / (axial_step_radii * e.radius))))
-    # the sheets arrive at the central line at angles spread towards equal spacing, so a
-    # narrow gap (two children) can still get a wedge wide enough for well-shaped cells
-    theta = np.array([e.theta for e in ends])
-    even = theta[0] + 2 * np.pi * np.arange(k_) / k_
-    even += np.mean(np.angle(np.exp(1j * (theta - even))))
-    arrive_theta = theta + spread * np.angle(np.exp(1j * (even - theta)))
-    arrive = [np.cos(t) * p_ax + np.sin(t) * q_ax for t in arrive_theta]
-    tubes = []
-    for i in range(k_):
-        j = (i + 1) % k_
-        x_end, y_end = ends[i], ends[j]
-        gap = (y_end.theta - x_end.theta) % (2 * np.pi)
-        gap_arrive = (arrive_theta[j] - arrive_theta[i]) % (2 * np.pi)
-        phi_b = arrive_theta[i] + gap_arrive / 2
-        bis = np.cos(phi_b) * p_ax + np.sin(phi_b) * q_ax
-        # reach of the union of the two tubes along the bisector: t sin(gap / 2) < r
-        r_ref = h_base * max(x_end.radius, y_end.radius) + (1 - h_base) * min(x_end.radius, y_end.radius)
-        h_mid = min(r_ref / np.sin(gap / 2), h_cap * r_ref) if gap <= np.pi else r_ref
-        # ... but never past the separation planes of the two branches
-        reach = min(np.dot(x_end.point - o, bis), np.dot(y_end.point - o, bis))
-        if gap <= np.pi / 2 and reach > 0:
-            h_mid = max(min(h_mid, H_REACH * reach), 0.5 * min(x_end.radius, y_end.radius))
-        stations = []
-        for half, arr, sign in ((x_end, arrive[i], 1.0), (y_end, arrive[j], -1.0)):
-            t = np.linspace(0.0, 1.0, half.steps + 1)[:, None]
-            dist = np.linalg.norm(half.point - o)
-            # bend 1: leave along the branch, arrive along the sheet; 0: a straight path
-            ctrl = [half.point, half.point - bend * dist / 3 * half.e + (1 - bend) * (o - half.point) / 3,
-                    o + bend * dist / 3 * arr + (1 - bend) * (half.point - o) / 3, o]
-            center = ((1 - t) ** 3 * ctrl[0] + 3 * (1 - t) ** 2 * t * ctrl[1]
-                      + 3 * (1 - t) * t ** 2 * ctrl[2] + t ** 3 * ctrl[3])
-            u = _unit((1 - t) * half.u + t * n)
-            a = ((1 - t) * half.radius + t * rho)[:, 0]
-            # the rim point of the bulge moves on a straight line from the branch's rim to
-            # the rim of the bisector section
-            rim = (1 - t) * (half.point + half.radius * sign * half.w) + t * (o + h_mid * bis)
-            w = rim - center
-            w = w - np.sum(w * u, axis=1, keepdims=True) * u
-            hh = np.linalg.norm(w, axis=1)
-            stations.append((center, u, w / hh[:, None], a, hh))
-        (cx, ux, wx, ax, hx), (cy, uy, wy, ay, hy) = stations
-        tubes.append(_section_points(np.vstack([cx, cy[::-1][1:]]), np.vstack([ux, uy[::-1][1:]]),
-                                     np.vstack([wx, wy[::-1][1:]]), np.concatenate([ax, ay[::-1][1:]]),
-                                     np.concatenate([hx, hy[::-1][1:]]), tpl))
-    return tubes
-
-
-def _tubes_quality(tubes: List[np.ndarray], quads: np.ndarray) -> float:
-    """Smallest corner scaled Jacobian over a junction's half-tubes (each tube's orientation normalized)."""
-    from BrainMeshLib.hexmesh.quality import corner_scaled_jacobian
-    worst = 1.0
-    for sec in tubes:
-        m, p = sec.shape[:2]
-        ids = np.arange(m * p).reshape(m, p)
-        hx = np.concatenate([ids[:-1][:, quads], ids[1:][:, quads]], axis=2).reshape(-1, 8)
-        sj = corner_scaled_jacobian(sec.reshape(-1, 3), hx)
-        if not np.all(np.isfinite(sj)):
-            return -1.0
-        worst = min(worst, float((sj * np.sign(np.median(sj))).min()))
-    return worst
-
-
-def _optimize_junction(tubes: List[np.ndarray], quads: np.ndarray, radius_mm: float,
-                       ends: Optional[List[_End]] = None) -> List[np.ndarray]:
-    """Untangle and improve a junction's half-tubes by moving their inner nodes (hex_quality.improve_hex_quality).
-
-    The nodes of the half-disks at the separation planes (first and last section of each
-    half-tube, shared with the segment parts) stay fixed, except at the capped end of a stub
-    taken whole; nodes shared between half-tubes (sheets, central line) move together, so
-    the junction stays conformal.
-    """
-    from BrainMeshLib.hexmesh.quality import improve_hex_quality
-    pts, hexes, fixed, slices = [], [], [], []
-    start = 0
-    k_ = len(tubes)
-    for i, sec in enumerate(tubes):
-        m, p = sec.shape[:2]
-        ids = start + np.arange(m * p).reshape(m, p)
-        hx = np.concatenate([ids[:-1][:, quads], ids[1:][:, quads]], axis=2).reshape(-1, 8)
-        f = np.zeros((m, p), bool)
-        f[0] = not (ends and ends[i].whole)
-        f[-1] = not (ends and ends[(i + 1) % k_].whole)
-        pts.append(sec.reshape(-1, 3))
-        hexes.append(hx)
-        fixed.append(f.ravel())
-        slices.append((start, m, p))
-        start += m * p
-    pts, fixed = np.vstack(pts), np.concatenate(fixed)
-    uniq, inv = _merge_points(pts, 1e-4 * radius_mm)
-    hexes = [inv[h] for h in hexes]
-    # orient each tube's cells positively
-    hexes = [h if np.sum(_signed_volume(uniq, h)) > 0 else h[:, [4, 5, 6, 7, 0, 1, 2, 3]] for h in hexes]
-    fixed_u = np.zeros(len(uniq), bool)
-    fixed_u[inv[fixed]] = True
-    new = improve_hex_quality(uniq, np.vstack(hexes), fixed_u, radius_mm)
-    return [new[inv[s0:s0 + m * p]].reshape(m, p, 3) for s0, m, p in slices]
 
 
 # ---------------------------------------------------------------- the mesher
@@ -879,7 +420,6 @@ def tube_union_volume_mm3(graph: VesselGraph, samples_per_radius: int = 4, reach
     sample weighted by 1 - 1/(number of tubes that contain it): the identity
     V(union) = sum_k int_{tube k} 1 / count gives the overlap to subtract.
     """
-    from BrainMeshLib.flow.network import _piece_integrals
     total = float(sum(_piece_integrals(s.points, s.radii)[2].sum() for s in graph.segments))
     n_phi = 16
     for node in graph.nodes:
@@ -916,20 +456,6 @@ def tube_union_volume_mm3(graph: VesselGraph, samples_per_radius: int = 4, reach
     return total
 
 
-def _merge_points(points: np.ndarray, tol: float) -> Tuple[np.ndarray, np.ndarray]:
-    """Merge points closer than *tol*; returns (unique points, map old -> new)."""
-    tree = cKDTree(points)
-    pairs = tree.query_pairs(tol, output_type="ndarray")
-    parent = np.arange(len(points))
-    if len(pairs):
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
-        m = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(points),) * 2)
-        _, parent = connected_components(m, directed=False)
-    uniq, first, inv = np.unique(parent, return_index=True, return_inverse=True)
-    return points[first], inv
-
-
 def _hex_grid(points, hexes, cell_arrays: Dict[str, np.ndarray]):
     grid = vtk.vtkUnstructuredGrid()
     vp = vtk.vtkPoints()
@@ -954,11 +480,6 @@ def _face_keys(faces: np.ndarray, n_points: int) -> np.ndarray:
         _, k = np.unique(srt, axis=0, return_inverse=True)
         return k.ravel().astype(np.int64)
     return (srt[:, 0] << 42) | (srt[:, 1] << 21) | srt[:, 2]
-
-
-def _signed_volume(points, hexes):
-    p = points[hexes]
-    return np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 3] - p[:, 0]), p[:, 4] - p[:, 0])
 
 
 def _assemble(graph, b: _Builder, seg_block, junction_block, junctions, curves, notes, progress,
@@ -1045,7 +566,6 @@ def _assemble(graph, b: _Builder, seg_block, junction_block, junctions, curves, 
     boundary = _quad_polydata(points, bq, bc)
 
     lumen = float(np.sum(hex_volumes(grid)[region == 1])) if len(hexes) else 0.0
-    from BrainMeshLib.flow.network import _piece_integrals
     tube_sum = float(sum(_piece_integrals(s.points, s.radii)[2].sum() for s in segs))
     tube = tube_union_volume_mm3(graph)
     members = members or [[s.id] for s in segs]
@@ -1086,7 +606,6 @@ def write_gmsh(result: HexMeshResult, path) -> None:
     """Write the mesh as gmsh 2.2 (.msh) with physical groups: volumes lumen (1) and wall (2);
     surfaces inlet (1), outlet (2), lumen_wall (3), outer_wall (4), wall_end (5), open_junction (6)."""
     import meshio
-    from BrainMeshLib.core.atomic import atomic_path
     cells = [("hexahedron", result.hexes.astype(np.int64)), ("quad", result.boundary_quads.astype(np.int64))]
     phys = [result.region.astype(np.int32), result.boundary_codes.astype(np.int32)]
     field_data = {name: np.array([v, 3]) for v, name in REGION_NAMES.items()}

@@ -1,8 +1,9 @@
-"""The MRML adapter: BrainMesh results as Slicer nodes, and the scene files (.mrml, .mrb).
+"""The MRML scene files: a Slicer scene (.mrml, .mrb) of the files a BrainMesh run wrote.
 
-The only core module that knows about MRML. It imports ``slicer`` lazily, inside
-functions, so the cores run without it; outside Slicer, the PyPI package ``slicer-core``
-provides the same MRML classes without Qt.
+The MRML adapter is BrainMeshLib/slicer/: :mod:`BrainMeshLib.slicer.nodes` (results <-> nodes in
+memory, scenes made and read outside Slicer), :mod:`BrainMeshLib.slicer.scalars` (flow and
+pressure as colors), :mod:`BrainMeshLib.slicer.sequences` (the dye's time slider) and this file
+(the scene builder, .mrb bundles, the demo scene). ``slicer`` is imported lazily, inside functions.
 
 A scene is built from files the pipeline already wrote (volumes, the .seg.nrrd, .vtp
 surfaces, the centerline .mrk.json, .tsv tables, .tfm transforms): each becomes a real
@@ -22,18 +23,10 @@ zipped with every file it references, as Slicer bundles it.
     builder.add_dye_sequence("dye", "dye.tsv", "dye.vtp")     # writes dye.seq.mrb
     builder.write("scene.mrml", "scene.mrb")
 
-Flow (mL/min) and pressure (mmHg) are shown as colors on the centerline model (a display
-node's active scalar through a viridis color table over a fixed range). The dye run is a
-sequence node of centerline models, one per time step (index "time" in s), played by a
-sequence browser node through a proxy model colored by concentration: Slicer's time
-slider. Sequences are stored as Slicer's sequence bundles (.seq.mrb).
-
-In memory (the Slicer modules' Logic): ``volume_node_from_image`` / ``image_from_volume_node``,
-``segmentation_node_from_labels`` / ``labels_from_segmentation_node``,
-``model_node_from_polydata`` / ``polydata_from_model_node``, ``curve_nodes_from_centerlines``,
-``table_node_from_table``, ``place_in_folder``, ``show_scalars_on_model``,
-``dye_sequence_node``; ``save_mrb(scene, path)`` bundles a live scene.
-Outside Slicer, ``new_scene()`` and ``load_scene(path)`` give slicer-core scenes.
+Flow (mL/min) and pressure (mmHg) are shown as colors on the centerline model
+(:func:`BrainMeshLib.slicer.scalars.show_scalars_on_model`); the dye run is a sequence played by
+a sequence browser node (:func:`BrainMeshLib.slicer.sequences.dye_sequence_node`), stored as
+Slicer's sequence bundle (.seq.mrb). ``save_mrb(scene, path)`` also bundles a live scene.
 
 References
 ----------
@@ -43,723 +36,39 @@ Network", Magn Reson Imaging 2012, 30(9):1323, doi:10.1016/j.mri.2012.05.001
 
 import json
 import os
+import re
 import shutil
 import tempfile
 import zipfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Dict, Iterable, List, Optional, Sequence, Tuple, Union
+from typing import Dict, Iterable, List, Optional, Tuple
 
 import numpy as np
 
-from BrainMeshLib.core import labels as label_table
 from BrainMeshLib.core.atomic import atomic_path, write_text
 from BrainMeshLib.core.errors import InputError
-
-PathLike = Union[str, os.PathLike]
-Color = Tuple[float, float, float]
+from BrainMeshLib.io.imageio import read_image
+from BrainMeshLib.io.markups import read_markups_document, write_centerlines_mrk_json, write_curve_mrk_json
+from BrainMeshLib.io.segio import write_color_table, write_label_seg_nrrd
+from BrainMeshLib.io.tables import schema_path
+from BrainMeshLib.io.vtkio import read_mesh
+from BrainMeshLib.slicer.nodes import (_GREY_COLOR_NODE_ID, Color, PathLike, _color01, _label_color, _slicer,
+                                       _write_with_storage, new_scene)
+from BrainMeshLib.slicer.scalars import FLOW_ARRAY, _data_range, _find_array, _show_scalars, scalar_color_node
+from BrainMeshLib.slicer.sequences import dye_sequence_node, write_sequence_file
 
 #: MRML format version string that Slicer itself writes in .mrml files
 MRML_VERSION = "Slicer4.4.0"
 #: the BrainMesh color table node (labelmap volumes use it)
 COLOR_TABLE_NAME = "BrainMeshColors"
-_GREY_COLOR_NODE_ID = "vtkMRMLColorTableNodeGrey"
-
-
-def _slicer():
-    try:
-        import slicer  # noqa: WPS433 (lazy on purpose: optional dependency)
-    except ImportError:
-        raise InputError("MRML scenes need Slicer or the 'slicer-core' package "
-                         "(pip install slicer-core)") from None
-    return slicer
-
-
-# ---------------------------------------------------------------- scenes
-
-def new_scene():
-    """An empty vtkMRMLScene ready for BrainMesh nodes (markups registered, as in Slicer).
-
-    Outside the Slicer application no module logic has registered its node classes, so
-    this adds the selection node and sets up the markups logic, which registers the
-    markups JSON storage node; the rest of the classes BrainMesh uses are built in.
-    """
-    slicer = _slicer()
-    scene = slicer.vtkMRMLScene()
-    selection = slicer.vtkMRMLSelectionNode()
-    selection.SetSingletonTag("Singleton")
-    scene.AddNode(selection)
-    markups_logic = slicer.vtkSlicerMarkupsLogic()
-    markups_logic.SetMRMLScene(scene)
-    scene._brainmesh_logics = [markups_logic]  # keep the logic alive with the scene
-    _add_sequences_support(scene)
-    return scene
-
-
-def _add_sequences_support(scene) -> None:
-    """What the Slicer application gives every scene for sequences, outside it: the
-    sequences logic (registers the browser node class and moves the proxy nodes when the
-    selected item changes) and a data I/O manager with a cache folder (the sequence
-    storage node unpacks a .seq.mrb there), both kept alive with the scene."""
-    slicer = _slicer()
-    sequences_logic = slicer.vtkSlicerSequencesLogic()
-    sequences_logic.SetMRMLScene(scene)
-    scene._brainmesh_logics.append(sequences_logic)
-    cache_dir = tempfile.TemporaryDirectory(prefix="brainmesh-cache-")
-    cache = slicer.vtkCacheManager()
-    cache.SetRemoteCacheDirectory(cache_dir.name)
-    io_manager = slicer.vtkDataIOManager()
-    io_manager.SetCacheManager(cache)
-    scene.SetCacheManager(cache)
-    scene.SetDataIOManager(io_manager)
-    scene._brainmesh_io = (cache_dir, cache, io_manager)
-
-
-def load_scene(path: PathLike):
-    """Import a .mrml (or a .mrb bundle) into a fresh scene; storage nodes read their data.
-
-    For tests and the command line (slicer-core); inside Slicer use ``slicer.util.loadScene``.
-
-    Returns the scene. For a .mrb, Slicer's own bundle reader unpacks it next to a
-    temporary folder that lives as long as the scene (``scene._brainmesh_tmp``).
-    """
-    slicer = _slicer()
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"scene: {p}: no such file")
-    scene = new_scene()
-    if p.suffix.lower() == ".mrb":
-        tmp = tempfile.TemporaryDirectory(prefix="brainmesh-mrb-")
-        app_logic = slicer.vtkMRMLApplicationLogic()
-        app_logic.SetMRMLScene(scene)
-        if not app_logic.OpenSlicerDataBundle(str(p), tmp.name):
-            raise InputError(f"scene: {p}: not a Slicer data bundle")
-        scene._brainmesh_tmp = tmp
-        scene._brainmesh_logics.append(app_logic)
-        return scene
-    scene.SetURL(str(p))
-    scene.SetRootDirectory(str(p.parent))
-    if not scene.Import():
-        raise InputError(f"scene: {p}: not a MRML scene Slicer can import")
-    return scene
-
-
-def load_markups(scene, path: PathLike) -> list:
-    """Load every markup of a .mrk.json into *scene* with Slicer's markups logic.
-
-    Returns the new markups nodes in file order (a file with several curves gives several
-    nodes, as in Slicer's "Add data").
-    """
-    before = {scene.GetNthNode(i).GetID() for i in range(scene.GetNumberOfNodes())}
-    slicer = _slicer()
-    logic = next((lg for lg in getattr(scene, "_brainmesh_logics", [])
-                  if lg.IsA("vtkSlicerMarkupsLogic")), None)
-    if logic is None and hasattr(slicer, "modules") and hasattr(slicer.modules, "markups") \
-            and scene is getattr(slicer, "mrmlScene", None):
-        logic = slicer.modules.markups.logic()  # inside Slicer: the application's own logic
-    if logic is None:
-        logic = slicer.vtkSlicerMarkupsLogic()
-        logic.SetMRMLScene(scene)
-        scene._brainmesh_logics = getattr(scene, "_brainmesh_logics", []) + [logic]
-    if not logic.LoadMarkups(str(path)):
-        raise InputError(f"markups: {path}: Slicer could not load it")
-    return [node for node in (scene.GetNthNode(i) for i in range(scene.GetNumberOfNodes()))
-            if node.GetID() not in before and node.IsA("vtkMRMLMarkupsNode")]
-
-
-def nodes_by_class(scene, class_name: str) -> list:
-    """Every node of *class_name* (exact class) in *scene*, in scene order."""
-    nodes = []
-    for i in range(scene.GetNumberOfNodes()):
-        node = scene.GetNthNode(i)
-        if node.GetClassName() == class_name:
-            nodes.append(node)
-    return nodes
-
-
-# ---------------------------------------------------------------- core results <-> nodes
-#
-# In memory, for the Slicer modules' Logic: SimpleITK images (LPS) <-> volume nodes (RAS),
-# label maps <-> segmentation nodes, LPS polydata <-> model nodes, centerlines -> curves,
-# tables -> table nodes. Every node gets a display node with the docs/DESIGN.md colors.
-
-_LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
-
-
-def _vtk_matrix(array) -> "object":
-    import vtk
-    m = vtk.vtkMatrix4x4()
-    for r in range(4):
-        for c in range(4):
-            m.SetElement(r, c, float(array[r][c]))
-    return m
-
-
-def _np_matrix(m) -> np.ndarray:
-    return np.array([[m.GetElement(r, c) for c in range(4)] for r in range(4)])
-
-
-def volume_node_from_image(scene, image, name: str, labelmap: bool = False):
-    """Add a SimpleITK image (LPS geometry) to *scene* as a scalar (or label map) volume node.
-
-    The node's IJK-to-RAS matrix is the image's index-to-LPS matrix with x and y negated,
-    so the volume sits at the same physical place in Slicer.
-    """
-    import vtk
-    from vtk.util import numpy_support
-    import SimpleITK as sitk
-
-    from BrainMeshLib.io.segio import ijk_to_lps
-
-    arr = sitk.GetArrayFromImage(image)  # (k, j, i)
-    image_data = vtk.vtkImageData()
-    image_data.SetDimensions(image.GetSize())
-    scalars = numpy_support.numpy_to_vtk(np.ascontiguousarray(arr).ravel(), deep=True)
-    image_data.GetPointData().SetScalars(scalars)
-    class_name = "vtkMRMLLabelMapVolumeNode" if labelmap else "vtkMRMLScalarVolumeNode"
-    node = scene.AddNewNodeByClass(class_name, name)
-    node.SetIJKToRASMatrix(_vtk_matrix(_LPS_TO_RAS @ ijk_to_lps(image)))
-    node.SetAndObserveImageData(image_data)
-    display = scene.AddNewNodeByClass("vtkMRMLLabelMapVolumeDisplayNode" if labelmap
-                                      else "vtkMRMLScalarVolumeDisplayNode")
-    if not labelmap:
-        display.SetAndObserveColorNodeID(_GREY_COLOR_NODE_ID)
-        display.SetAutoWindowLevel(1)
-    node.SetAndObserveDisplayNodeID(display.GetID())
-    return node
-
-
-def image_from_volume_node(node):
-    """SimpleITK image (LPS geometry) of a volume node's voxels (parent transforms ignored)."""
-    import vtk
-    from vtk.util import numpy_support
-    import SimpleITK as sitk
-
-    image_data = node.GetImageData()
-    if image_data is None:
-        raise InputError(f"volume {node.GetName()!r}: holds no voxels")
-    dims = image_data.GetDimensions()
-    arr = numpy_support.vtk_to_numpy(image_data.GetPointData().GetScalars()).reshape(dims[::-1])
-    m = vtk.vtkMatrix4x4()
-    node.GetIJKToRASMatrix(m)
-    lps = _LPS_TO_RAS @ _np_matrix(m)
-    spacing = np.linalg.norm(lps[:3, :3], axis=0)
-    image = sitk.GetImageFromArray(arr.copy())
-    image.SetSpacing(spacing.tolist())
-    image.SetDirection((lps[:3, :3] / spacing).ravel().tolist())
-    image.SetOrigin(lps[:3, 3].tolist())
-    return image
-
-
-def segmentation_node_from_labels(scene, labels, name: str, reference_volume_node=None,
-                                  label_values: Optional[Iterable[int]] = None):
-    """Add a label map as a segmentation node: one segment per label, named, colored and
-    tagged exactly as in the .seg.nrrd (it goes through the same writer and Slicer's reader).
-    """
-    from BrainMeshLib.io.segio import write_label_seg_nrrd
-
-    with tempfile.TemporaryDirectory(prefix="brainmesh-seg-") as tmp:
-        path = write_label_seg_nrrd(labels, Path(tmp) / "labels.seg.nrrd", label_values,
-                                    compression_level=1)
-        node = scene.AddNewNodeByClass("vtkMRMLSegmentationNode", name)
-        storage = scene.AddNewNodeByClass("vtkMRMLSegmentationStorageNode")
-        storage.SetFileName(str(path))
-        if not storage.ReadData(node):
-            raise RuntimeError(f"segmentation {name!r}: Slicer could not read it back")
-        scene.RemoveNode(storage)
-    node.CreateDefaultDisplayNodes()
-    if reference_volume_node is not None:
-        node.SetNodeReferenceID(node.GetReferenceImageGeometryReferenceRole(),
-                                reference_volume_node.GetID())
-    return node
-
-
-def labels_from_segmentation_node(node, reference):
-    """Label map (uint8, values of the docs/DESIGN.md table) of a segmentation node on the grid
-    of the SimpleITK image *reference*; segments are matched to labels by name or
-    terminology code, as :func:`segio.read_seg_nrrd` does."""
-    import vtk
-    from vtk.util import numpy_support
-    import SimpleITK as sitk
-
-    from BrainMeshLib.io.segio import label_for_segment
-
-    slicer = _slicer()
-    scene = node.GetScene()
-    grid = sitk.Image(reference.GetSize(), sitk.sitkUInt8)
-    grid.CopyInformation(reference)
-    reference_node = volume_node_from_image(scene, grid, "BrainMesh reference grid")
-    out = np.zeros(grid.GetSize()[::-1], dtype=np.uint8)
-    segmentation = node.GetSegmentation()
-    unmatched = []
-    try:
-        for i in range(segmentation.GetNumberOfSegments()):
-            segment_id = segmentation.GetNthSegmentID(i)
-            segment = segmentation.GetSegment(segment_id)
-            tag = vtk.mutable("")
-            code = ""
-            if segment.GetTag("TerminologyEntry", tag) and str(tag).count("~") >= 2:
-                code = (str(tag).split("~")[2].split("^") + ["", ""])[1]
-            lab = label_for_segment(segment.GetName(), code)
-            if lab is None:
-                unmatched.append(segment.GetName())
-                continue
-            labelmap = scene.AddNewNodeByClass("vtkMRMLLabelMapVolumeNode")
-            ids = vtk.vtkStringArray()
-            ids.InsertNextValue(segment_id)
-            ok = slicer.vtkSlicerSegmentationsModuleLogic.ExportSegmentsToLabelmapNode(
-                node, ids, labelmap, reference_node)
-            if ok:
-                data = labelmap.GetImageData()
-                arr = numpy_support.vtk_to_numpy(data.GetPointData().GetScalars())
-                out[arr.reshape(data.GetDimensions()[::-1]) > 0] = lab.value
-            scene.RemoveNode(labelmap)
-            if not ok:
-                raise RuntimeError(f"segment {segment.GetName()!r}: Slicer could not export it")
-    finally:
-        scene.RemoveNode(reference_node)
-    if unmatched:
-        raise InputError(f"segmentation {node.GetName()!r}: segments {unmatched} match no "
-                         "BrainMesh label (name them after the label table)")
-    image = sitk.GetImageFromArray(out)
-    image.CopyInformation(reference)
-    return image
-
-
-def model_node_from_polydata(scene, polydata, name: str, color=None):
-    """Add LPS polydata (a surface, a mesh's boundary, centerlines) as a model node in RAS.
-
-    *color*: RGB 0-255 or 0-1; default the label-table color of *name*, else light grey.
-    """
-    from BrainMeshLib.io.vtkio import ras_lps_flip
-
-    node = scene.AddNewNodeByClass("vtkMRMLModelNode", name)
-    node.SetAndObservePolyData(ras_lps_flip(polydata))
-    display = scene.AddNewNodeByClass("vtkMRMLModelDisplayNode")
-    display.SetColor(*(_color01(color) or _label_color(name) or (0.8, 0.8, 0.8)))
-    display.SetVisibility2D(True)
-    node.SetAndObserveDisplayNodeID(display.GetID())
-    return node
-
-
-def polydata_from_model_node(node):
-    """The model's polydata back in LPS (parent transforms ignored)."""
-    from BrainMeshLib.io.vtkio import ras_lps_flip
-
-    if node.GetPolyData() is None:
-        raise InputError(f"model {node.GetName()!r}: holds no polydata")
-    return ras_lps_flip(node.GetPolyData())
-
-
-# ---------------------------------------------------------------- scalars on models; the dye as a sequence
-#
-# Flow and pressure are data arrays of the centerline model (BrainMeshLib.flow.network.flow_polydata):
-# the model's display node shows one of them through a color table over a fixed range.
-# The dye run (BrainMeshLib.flow.dye) is a time series: a sequence node holds one centerline model
-# per time step with the concentration on it, and a sequence browser node plays it through
-# a proxy model node (Slicer's time slider, in the Sequences toolbar).
-
-#: cell data of centerlines_flow.vtp: volume flow per segment, mL/min, positive from the
-#: segment's start node to its end node
-FLOW_ARRAY = "Flow_mL_min"
-#: point data of centerlines_flow.vtp: blood pressure along the centerline, mmHg (gauge:
-#: the outlets are at 0 mmHg)
-PRESSURE_ARRAY = "Pressure_mmHg"
-#: point data of each dye-sequence item: dye concentration along the centerline (fraction
-#: of the bolus concentration at the inlets, 0..1)
-CONCENTRATION_ARRAY = "Concentration"
-#: cell data of each dye-sequence item: mean concentration in the segment's lumen, the
-#: value dye.tsv gives for that time and branch
-SEGMENT_CONCENTRATION_ARRAY = "SegmentConcentration"
-#: the continuous color table BrainMesh puts in a scene for scalars (Slicer's own "Viridis"
-#: table is loaded from a file by the application and is not in a bare scene)
-SCALAR_COLOR_NODE_NAME = "BrainMesh viridis"
+#: the file of the scene's scalar color table (scalars.scalar_color_node), next to the scene
 _SCALAR_COLOR_FILE = "BrainMeshViridis.ctbl"
-#: viridis (van der Walt and Smith, matplotlib 2015) at nine evenly spaced anchors, RGB 0-1;
-#: the table interpolates between them
-_VIRIDIS_ANCHORS = (
-    (0.267004, 0.004874, 0.329415), (0.282623, 0.140926, 0.457517),
-    (0.229739, 0.322361, 0.545706), (0.172719, 0.448791, 0.557885),
-    (0.127568, 0.566949, 0.550556), (0.157851, 0.683765, 0.501686),
-    (0.369214, 0.788888, 0.382914), (0.678489, 0.863742, 0.189503),
-    (0.993248, 0.906157, 0.143936),
-)
-
-
-def scalar_color_node(scene, name: str = SCALAR_COLOR_NODE_NAME):
-    """The scene's continuous color table for scalars (256 viridis colors), created once.
-
-    Returns the vtkMRMLColorTableNode named *name* (an existing one is reused).
-    """
-    import vtk
-
-    for node in nodes_by_class(scene, "vtkMRMLColorTableNode"):
-        if node.GetName() == name:
-            return node
-    ramp = vtk.vtkColorTransferFunction()
-    for k, rgb in enumerate(_VIRIDIS_ANCHORS):
-        ramp.AddRGBPoint(k / (len(_VIRIDIS_ANCHORS) - 1), *rgb)
-    node = scene.AddNewNodeByClass("vtkMRMLColorTableNode", name)
-    node.SetTypeToUser()
-    node.SetNumberOfColors(256)
-    for i in range(256):
-        node.SetColor(i, *ramp.GetColor(i / 255.0), 1.0)
-    node.SetHideFromEditors(False)  # a hidden storable node would be saved in a "_Private" folder
-    return node
-
-
-#: Slicer's own viridis table, which the application loads into every scene
-SLICER_VIRIDIS_NODE_ID = "vtkMRMLColorTableNodeFileViridis.txt"
-
-
-def _default_scalar_colors(scene):
-    """Slicer's Viridis table when the scene has it (inside Slicer), else :func:`scalar_color_node`."""
-    node = scene.GetNodeByID(SLICER_VIRIDIS_NODE_ID)
-    return node if node is not None else scalar_color_node(scene)
-
-
-def _find_array(dataset, array_name: str, what: str):
-    """(location, vtkDataArray) of *array_name* in the point data, else the cell data."""
-    import vtk
-
-    for location, data in ((vtk.vtkAssignAttribute.POINT_DATA, dataset.GetPointData()),
-                           (vtk.vtkAssignAttribute.CELL_DATA, dataset.GetCellData())):
-        array = data.GetArray(array_name)
-        if array is not None:
-            return location, array
-    names = sorted({d.GetArrayName(i) for d in (dataset.GetPointData(), dataset.GetCellData())
-                    for i in range(d.GetNumberOfArrays())} - {None})
-    raise InputError(f"{what}: no data array {array_name!r} (it has {', '.join(names) or 'none'})")
-
-
-def _data_range(array, scalar_range) -> Tuple[float, float]:
-    if scalar_range is not None:
-        lo, hi = (float(v) for v in scalar_range)
-    else:
-        lo, hi = array.GetRange(0) if array.GetNumberOfTuples() else (0.0, 1.0)
-    if not np.isfinite(lo) or not np.isfinite(hi) or hi < lo:
-        raise InputError(f"scalar range ({lo}, {hi}): two finite values, low <= high, are needed")
-    if hi == lo:  # a constant array: a small range around it keeps the color table defined
-        pad = max(abs(lo) * 1e-6, 1e-9)
-        lo, hi = lo - pad, hi + pad
-    return lo, hi
-
-
-def _show_scalars(display, array_name: str, location: int, scalar_range, color_node_id: str) -> None:
-    display.SetActiveScalar(array_name, location)
-    display.SetAndObserveColorNodeID(color_node_id)
-    display.SetScalarRangeFlag(display.UseManualScalarRange)
-    display.SetScalarRange(*scalar_range)
-    display.SetScalarVisibility(True)
-
-
-def show_scalars_on_model(model_node, array_name: str, color_node=None,
-                          scalar_range: Optional[Tuple[float, float]] = None):
-    """Color a model by one of its data arrays (point data first, else cell data).
-
-    For the centerline model of a flow run: :data:`FLOW_ARRAY` (``Flow_mL_min``, cell data,
-    mL/min) or :data:`PRESSURE_ARRAY` (``Pressure_mmHg``, point data, mmHg).
-
-    Parameters
-    ----------
-    model_node : vtkMRMLModelNode holding polydata with the array.
-    array_name : name of the point or cell data array.
-    color_node : a vtkMRMLColorNode; default Slicer's Viridis table inside Slicer, else the
-        scene's :func:`scalar_color_node` (the same colors).
-    scalar_range : (low, high) in the array's unit mapped to the ends of the color table;
-        default the array's data range (fixed: the colors do not rescale with the data).
-
-    Returns
-    -------
-    The model's display node (created if the model had none): active scalar *array_name*,
-    scalar visibility on, the color table, a manual scalar range.
-    """
-    if model_node.GetPolyData() is None:
-        raise InputError(f"model {model_node.GetName()!r}: holds no polydata")
-    location, array = _find_array(model_node.GetPolyData(), array_name, f"model {model_node.GetName()!r}")
-    scene = model_node.GetScene()
-    color_node = color_node if color_node is not None else _default_scalar_colors(scene)
-    display = model_node.GetDisplayNode()
-    if display is None:
-        model_node.CreateDefaultDisplayNodes()
-        display = model_node.GetDisplayNode()
-    _show_scalars(display, array_name, location, _data_range(array, scalar_range), color_node.GetID())
-    return display
-
-
-@dataclass
-class DyeSequence:
-    """The nodes of a dye animation in a scene.
-
-    Attributes
-    ----------
-    sequence : vtkMRMLSequenceNode, one centerline model per time step (index "time", s).
-    browser : vtkMRMLSequenceBrowserNode playing *sequence* (the time slider).
-    proxy : vtkMRMLModelNode the browser fills with the selected item, colored by
-        :data:`CONCENTRATION_ARRAY`.
-    times_s : the index values (s).
-    """
-    sequence: object
-    browser: object
-    proxy: object
-    times_s: np.ndarray
-
-
-def _dye_matrix(dye, branch_ids: np.ndarray, what: str) -> Tuple[np.ndarray, np.ndarray]:
-    """(times_s (n_times,), concentration (n_times, n_cells)) from dye.tsv or a DyeResult."""
-    if hasattr(dye, "segment_concentration") and hasattr(dye, "times_s"):  # BrainMeshLib.flow.dye.DyeResult
-        ids = np.array([s.id for s in dye.flow.graph.segments])
-        times, values = np.asarray(dye.times_s, float), np.asarray(dye.segment_concentration, float)
-        columns = {"time_s": np.repeat(times, len(ids)), "branch_id": np.tile(ids, len(times)),
-                   "concentration": values.ravel()}
-    elif isinstance(dye, (str, os.PathLike)):
-        from BrainMeshLib.io.tables import read_table_tsv
-        columns = read_table_tsv(dye, what).columns
-    elif isinstance(dye, dict):
-        columns = dye
-    else:  # rows
-        rows = list(dye)
-        columns = {k: [r[k] for r in rows] for k in ("time_s", "branch_id", "concentration")
-                   if rows and k in rows[0]}
-    missing = [k for k in ("time_s", "branch_id", "concentration") if k not in columns]
-    if missing:
-        raise InputError(f"{what}: columns {missing} missing (dye.tsv has time_s, branch_id, concentration)")
-    t = np.asarray(columns["time_s"], dtype=float)
-    b = np.asarray(columns["branch_id"], dtype=np.int64)
-    c = np.asarray(columns["concentration"], dtype=float)
-    times = np.unique(t)
-    cell_of = {int(bid): k for k, bid in enumerate(branch_ids)}
-    unknown = sorted(set(np.unique(b).tolist()) - set(cell_of))
-    if unknown:
-        raise InputError(f"{what}: branch_id {unknown[:5]} not on the centerline model")
-    matrix = np.full((len(times), len(branch_ids)), np.nan)
-    matrix[np.searchsorted(times, t), [cell_of[int(v)] for v in b]] = c
-    if np.isnan(matrix).any():
-        k = int(np.argwhere(np.isnan(matrix))[0][0])
-        raise InputError(f"{what}: no concentration for some branches at time {times[k]:g} s")
-    return times, matrix
-
-
-def _point_concentrations(poly, times: np.ndarray) -> Optional[List[np.ndarray]]:
-    """The per-time point arrays ``Concentration_tNNN`` of dye.vtp, when they match *times*."""
-    from vtk.util import numpy_support
-
-    field_times = poly.GetFieldData().GetArray("TimeValues")
-    if field_times is None:
-        return None
-    tv = numpy_support.vtk_to_numpy(field_times).astype(float)
-    if len(tv) != len(times) or not np.allclose(tv, times, atol=1e-6):
-        raise InputError("dye: the time steps of the centerline model (TimeValues) and of the "
-                         "concentration table differ")
-    width = max(3, len(str(len(times) - 1)))
-    arrays = []
-    for i in range(len(times)):
-        array = poly.GetPointData().GetArray(f"Concentration_t{i:0{width}d}")
-        if array is None:
-            return None
-        arrays.append(numpy_support.vtk_to_numpy(array).astype(float))
-    return arrays
-
-
-def dye_sequence_node(scene, centerlines, dye, name: str = "dye", color_node=None,
-                      concentration_range: Optional[Tuple[float, float]] = None) -> DyeSequence:
-    """The dye run as a sequence of centerline models and a browser to play it.
-
-    Parameters
-    ----------
-    scene : the vtkMRMLScene.
-    centerlines : vtkPolyData in LPS (or a .vtp path) with cell data ``BranchId``: dye.vtp
-        of ``brainmesh flow`` (its point arrays ``Concentration_tNNN`` and field data
-        ``TimeValues`` give the concentration along each centerline), or any centerline
-        model of the same branches (then each segment shows its mean concentration).
-    dye : dye.tsv (path), its columns (dict: time_s, branch_id, concentration), its rows,
-        or a ``BrainMeshLib.flow.dye.DyeResult``.
-    name : name of the proxy model; the sequence is "<name> sequence", the browser
-        "<name> browser".
-    color_node : default as in :func:`show_scalars_on_model` (viridis).
-    concentration_range : fixed color range; default 0 to the largest concentration of
-        the run (fixed over time, so the colors compare between frames).
-
-    Returns
-    -------
-    :class:`DyeSequence`. Items: index name "time", unit "s", numeric, one per time of the
-    table (0.0, 0.1, ..., 10.0 s: 101 items for the defaults), each a model node with point
-    data :data:`CONCENTRATION_ARRAY` and cell data :data:`SEGMENT_CONCENTRATION_ARRAY`
-    (= dye.tsv). The browser plays at 10 items/s (0.1 s steps: real time), looped.
-    """
-    import vtk
-    from vtk.util import numpy_support
-
-    from BrainMeshLib.io.vtkio import read_mesh
-
-    slicer = _slicer()
-    poly = read_mesh(centerlines, "dye centerlines") if isinstance(centerlines, (str, os.PathLike)) else centerlines
-    branch = poly.GetCellData().GetArray("BranchId")
-    if branch is None:
-        raise InputError("dye: the centerline model has no cell data 'BranchId'")
-    branch_ids = numpy_support.vtk_to_numpy(branch).astype(np.int64).ravel()
-    times, segment_c = _dye_matrix(dye, branch_ids, "dye table")
-    point_c = _point_concentrations(poly, times)
-    if point_c is None:  # no values along the centerlines: each point shows its segment's mean
-        cell_of_point = np.zeros(poly.GetNumberOfPoints(), dtype=np.int64)
-        lines = poly.GetLines()
-        ids = vtk.vtkIdList()
-        lines.InitTraversal()
-        k = 0
-        while lines.GetNextCell(ids):
-            cell_of_point[[ids.GetId(j) for j in range(ids.GetNumberOfIds())]] = k
-            k += 1
-        point_c = [row[cell_of_point] for row in segment_c]
-
-    # the geometry every item shares (RAS, as model nodes hold it; single precision, as
-    # each of the ~100 items stores it again) with the branch of each line
-    ras = numpy_support.vtk_to_numpy(poly.GetPoints().GetData()).astype(np.float32) * np.float32([-1, -1, 1])
-    points = vtk.vtkPoints()
-    points.SetData(numpy_support.numpy_to_vtk(np.ascontiguousarray(ras), deep=True))
-    base = vtk.vtkPolyData()
-    base.SetPoints(points)
-    base.SetLines(poly.GetLines())
-    for array_name in ("BranchId", "Type"):
-        if poly.GetCellData().GetArray(array_name) is not None:
-            base.GetCellData().AddArray(poly.GetCellData().GetArray(array_name))
-
-    def named(values, array_name):
-        array = numpy_support.numpy_to_vtk(np.ascontiguousarray(values, dtype=np.float32), deep=True)
-        array.SetName(array_name)
-        return array
-
-    sequence = scene.AddNewNodeByClass("vtkMRMLSequenceNode", f"{name} sequence")
-    sequence.SetIndexName("time")
-    sequence.SetIndexUnit("s")
-    sequence.SetIndexType(sequence.NumericIndex)
-    item = slicer.vtkMRMLModelNode()
-    for i, t in enumerate(times):
-        frame = vtk.vtkPolyData()
-        frame.ShallowCopy(base)
-        frame.GetPointData().AddArray(named(point_c[i], CONCENTRATION_ARRAY))
-        frame.GetCellData().AddArray(named(segment_c[i], SEGMENT_CONCENTRATION_ARRAY))
-        frame.GetPointData().SetActiveScalars(CONCENTRATION_ARRAY)
-        item.SetAndObservePolyData(frame)
-        sequence.SetDataNodeAtValue(item, _index_value(t))
-
-    browser = scene.AddNewNodeByClass("vtkMRMLSequenceBrowserNode", f"{name} browser")
-    if browser is None:
-        raise RuntimeError("dye: the scene knows no sequence browser node (use new_scene())")
-    browser.SetAndObserveMasterSequenceNodeID(sequence.GetID())
-    browser.SetPlaybackRateFps(1.0 / float(np.median(np.diff(times))) if len(times) > 1 else 1.0)
-    browser.SetPlaybackLooped(True)
-    browser.SetSaveChanges(sequence, False)  # edits of the proxy never write into the run
-    browser.SetOverwriteProxyName(sequence, False)
-    browser.SetSelectedItemNumber(0)
-    proxy = browser.GetProxyNode(sequence)
-    if proxy is None:  # the sequences logic makes it; Slicer and new_scene() have one
-        raise RuntimeError("dye: no proxy node: the scene has no sequences logic (use new_scene())")
-    proxy.SetName(name)
-    storage = proxy.GetStorageNode()
-    if storage is not None and not storage.GetFileName():
-        # the logic gives the proxy an empty storage node, which a scene file cannot import;
-        # the proxy's content comes from the sequence, and a save makes a storage node anyway
-        proxy.SetAndObserveStorageNodeID(None)
-        scene.RemoveNode(storage)
-    if concentration_range is None:
-        top = max(float(np.max([np.max(p) if len(p) else 0.0 for p in point_c])),
-                  float(np.max(segment_c)) if segment_c.size else 0.0)
-        concentration_range = (0.0, top if top > 0 else 1.0)
-    show_scalars_on_model(proxy, CONCENTRATION_ARRAY, color_node, concentration_range)
-    proxy.GetDisplayNode().SetVisibility2D(True)
-    return DyeSequence(sequence, browser, proxy, times)
-
-
-def _index_value(t: float) -> str:
-    """A sequence index value for time *t* (s), written as dye.tsv writes it (``%.6g``)."""
-    return f"{float(t):.6g}"
-
-
-def write_sequence_file(sequence_node, path: PathLike) -> Path:
-    """Write a sequence node as a Slicer sequence bundle (.seq.mrb) through a sequence
-    storage node, which the node keeps (the scene then refers to the file); returns *path*."""
-    path = Path(path)
-    if not path.name.endswith(".seq.mrb"):
-        raise InputError(f"{path}: a sequence file ends in .seq.mrb")
-    if sequence_node.GetStorageNode() is None:
-        storage = sequence_node.GetScene().AddNewNodeByClass("vtkMRMLSequenceStorageNode")
-        sequence_node.SetAndObserveStorageNodeID(storage.GetID())
-    return _write_with_storage(sequence_node, path)
-
-
-def _write_with_storage(node, path: Path) -> Path:
-    """Write *node* with its storage node to *path*, atomically: MRML writes into a
-    temporary folder next to *path* under the final name (a bundle names its inner folder
-    after the file), then the file is renamed into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    storage = node.GetStorageNode()
-    with tempfile.TemporaryDirectory(prefix="brainmesh-writing-", dir=path.parent) as tmp:
-        tmp_path = Path(tmp) / path.name
-        storage.SetFileName(str(tmp_path))
-        if not storage.WriteData(node) or not tmp_path.is_file():
-            storage.SetFileName(str(path.resolve()))
-            raise RuntimeError(f"{path}: Slicer could not write {node.GetName()!r}")
-        os.replace(tmp_path, path)
-    storage.SetFileName(str(path.resolve()))
-    return path
 
 
 def _file_stem(name: str) -> str:
     """A file name stem for a node name (letters, digits, '-', '_', '.')."""
-    import re
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") or "node"
-
-
-def curve_nodes_from_centerlines(scene, centerlines, control_point_spacing_mm: float = 2.0) -> list:
-    """Add one markups curve per centerline branch, with its Radius measurement; returns
-    the nodes (named ``artery_007``, colored by system), exactly as the .mrk.json reads."""
-    from BrainMeshLib.io.markups import write_centerlines_mrk_json
-
-    with tempfile.TemporaryDirectory(prefix="brainmesh-curves-") as tmp:
-        path = write_centerlines_mrk_json(centerlines, Path(tmp) / "centerlines.mrk.json",
-                                          control_point_spacing_mm)
-        nodes = load_markups(scene, path)
-    for node in nodes:
-        storage = node.GetStorageNode()
-        if storage is not None:
-            node.SetAndObserveStorageNodeID(None)
-            scene.RemoveNode(storage)
-    return nodes
-
-
-def table_node_from_table(scene, table, name: str, units: Optional[Dict[str, str]] = None,
-                          descriptions: Optional[Dict[str, str]] = None):
-    """Add rows (list of dicts) or columns (dict of lists) as a table node with typed
-    columns and units (units default to the column-name suffix, as in the .tsv schema)."""
-    from BrainMeshLib.io.tables import write_table_tsv
-
-    with tempfile.TemporaryDirectory(prefix="brainmesh-table-") as tmp:
-        path = write_table_tsv(table, Path(tmp) / f"{name}.tsv", units, descriptions)
-        node = scene.AddNewNodeByClass("vtkMRMLTableNode", name)
-        storage = scene.AddNewNodeByClass("vtkMRMLTableStorageNode")
-        storage.SetFileName(str(path))
-        if not storage.ReadData(node):
-            raise RuntimeError(f"table {name!r}: Slicer could not read it back")
-        node.SetAndObserveStorageNodeID(None)
-        scene.RemoveNode(storage)
-    return node
-
-
-def place_in_folder(scene, nodes: Sequence, folder_name: str, parent_folder: Optional[int] = None) -> int:
-    """Put *nodes* in a subject-hierarchy folder (created under *parent_folder*, default
-    the scene); returns the folder's item ID."""
-    slicer = _slicer()
-    sh = slicer.vtkMRMLSubjectHierarchyNode.ResolveSubjectHierarchy(scene)
-    parent = parent_folder if parent_folder is not None else sh.GetSceneItemID()
-    folder = sh.GetItemChildWithName(parent, folder_name) or sh.CreateFolderItem(parent, folder_name)
-    for node in nodes:
-        item = sh.GetItemByDataNode(node)
-        if item:
-            sh.SetItemParent(item, folder)
-        else:
-            sh.CreateItem(folder, node)
-    return folder
 
 
 # ---------------------------------------------------------------- the builder
@@ -777,22 +86,6 @@ class _Item:
     scalars: Optional[str] = None
     scalar_range: Optional[Tuple[float, float]] = None
     source: Optional[Path] = None
-
-
-def _color01(color) -> Optional[Color]:
-    if color is None:
-        return None
-    c = tuple(float(v) for v in color)
-    if len(c) != 3:
-        raise ValueError(f"color {color!r}: three values (RGB) are needed")
-    if any(v > 1.0 for v in c):
-        c = tuple(v / 255.0 for v in c)
-    return c
-
-
-def _label_color(name: str) -> Optional[Color]:
-    lab = label_table.BY_NAME.get(name.lower().replace(" ", "_"))
-    return lab.color_float if lab else None
 
 
 @dataclass
@@ -881,7 +174,6 @@ class SceneBuilder:
                 if path is not None and not path.is_file():
                     raise InputError(f"scene: {item.kind} {item.name!r}: {path}: no such file")
             if item.kind == "model" and item.scalars:
-                from BrainMeshLib.io.vtkio import read_mesh
                 location, array = _find_array(read_mesh(item.path, f"model {item.name!r}"),
                                               item.scalars, f"scene: model {item.name!r}")
                 scalars[id(item)] = (location, _data_range(array, item.scalar_range))
@@ -905,8 +197,6 @@ class SceneBuilder:
 
         Returns the scene. Storage nodes point at the files; data are not read.
         """
-        from BrainMeshLib.io.markups import read_markups_document, write_curve_mrk_json
-
         slicer = _slicer()
         scalars = self._check()
         data_dir = Path(data_dir)
@@ -955,7 +245,6 @@ class SceneBuilder:
 
         color_node = None
         if any(it.kind == "volume" and it.labelmap for it in self.items):
-            from BrainMeshLib.io.segio import write_color_table
             ctbl = write_color_table(data_dir / f"{COLOR_TABLE_NAME}.ctbl")
             color_node = scene.AddNewNodeByClass("vtkMRMLColorTableNode", COLOR_TABLE_NAME)
             color_node.SetTypeToFile()
@@ -1147,7 +436,6 @@ def save_mrb(scene_or_builder, path: PathLike) -> Path:
                 target = data / _bundle_name(item.path, used)
                 shutil.copyfile(item.path, target)
                 if item.kind == "table":
-                    from BrainMeshLib.io.tables import schema_path
                     if schema_path(item.path).is_file():
                         shutil.copyfile(schema_path(item.path), schema_path(target))
                 copy.items.append(replace(item, path=target))
@@ -1242,11 +530,6 @@ def demo_scene(phantom_dir: PathLike, out_dir: PathLike, mrb: bool = True,
     dict of the files written: ``segmentation``, ``curves``, ``mrml`` (and ``mrb``; with
     *flow_dir*: ``dye sequence``, ``dye frame``, ``colors``).
     """
-    from BrainMeshLib.io.imageio import read_image
-    from BrainMeshLib.io.markups import write_centerlines_mrk_json
-    from BrainMeshLib.io.segio import write_label_seg_nrrd
-    from BrainMeshLib.io.vtkio import read_mesh
-
     import SimpleITK as sitk
 
     phantom_dir, out_dir = Path(phantom_dir), Path(out_dir)

@@ -130,12 +130,13 @@ def addResultFilesToScene(scene, files, resultsDir: pathlib.Path, folderName: st
     it was. Returns the new data nodes.
     """
     import slicer
-    from BrainMeshLib.slicer import mrml
+    from BrainMeshLib.slicer.mrml import SceneBuilder
+    from BrainMeshLib.slicer.scalars import FLOW_ARRAY
     createdByRun = CREATED_BY_RUN
     resultsDir = pathlib.Path(resultsDir)
     namesFile = resultsDir / "inputs" / VOLUME_NAMES_FILE
     names = json.loads(namesFile.read_text(encoding="utf-8")) if namesFile.is_file() else {}
-    builder = mrml.SceneBuilder(folderName)
+    builder = SceneBuilder(folderName)
     adders = {"segmentation": builder.add_segmentation, "model": builder.add_model, "curves": builder.add_curves,
               "table": builder.add_table, "volume": builder.add_volume}
     files = sorted(pathlib.Path(f) for f in files)
@@ -158,7 +159,7 @@ def addResultFilesToScene(scene, files, resultsDir: pathlib.Path, folderName: st
         elif kind[0] == "volume":
             builder.add_volume(f"{name} on T1", path)
         elif kind == ("model", "centerlines_flow"):   # the flow network, colored by flow (mL/min)
-            builder.add_model(kind[1], path, scalars=mrml.FLOW_ARRAY)
+            builder.add_model(kind[1], path, scalars=FLOW_ARRAY)
         elif kind == ("model", "dye") and (resultsDir / "dye.tsv").is_file():
             builder.add_dye_sequence("dye", resultsDir / "dye.tsv", path)   # the angiogram: a time slider
         else:

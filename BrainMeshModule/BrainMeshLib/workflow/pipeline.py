@@ -611,7 +611,7 @@ def write_run_scene(out_dir: Path, given: dict, progress: Progress) -> List[Path
                                ("hexmesh.vtu", "vessel hexahedral mesh", (230, 80, 80))):
         if (out_dir / mesh).is_file():
             builder.add_model(title, out_dir / mesh, color=color, folder="meshes")
-    from BrainMeshLib.slicer.mrml import FLOW_ARRAY
+    from BrainMeshLib.slicer.scalars import FLOW_ARRAY
     if (out_dir / "centerlines_flow.vtp").is_file():   # coloured by flow (mL/min)
         builder.add_model("centerlines with flow", out_dir / "centerlines_flow.vtp", color=(255, 255, 0),
                           folder="flow", scalars=FLOW_ARRAY)
