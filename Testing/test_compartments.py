@@ -13,7 +13,7 @@ import SimpleITK as sitk
 
 from conftest import true_t2_transform
 from BrainMeshLib.core import labels as L
-from BrainMeshLib.segmentation.compartments import merge_disjoint, segment_compartments
+from BrainMeshLib.segmentation.compartments import CompartmentOptions, merge_disjoint, segment_compartments
 from BrainMeshLib.core.errors import InputError
 from BrainMeshLib.core.progress import silent
 
@@ -367,7 +367,29 @@ def test_bad_inputs_are_refused_in_one_line_and_nothing_is_written(tmp_path):
         assert "\n" not in str(err.value), "the error message is not one line"
         assert not out.exists() or not any(out.iterdir()), f"output was written for bad input {t1.name}"
     with pytest.raises(InputError, match="unknown compartment options"):
-        segment_compartments(good, not_an_option=1)
+        CompartmentOptions.from_mapping({"not_an_option": 1})
+
+
+def test_compartment_options_refuse_a_bad_value_in_one_line():
+    """A misspelt choice or an impossible value must stop before hours of work with one line naming the
+    option, and a frozen, typed set of options is what the quality record lists (in field order)."""
+    import dataclasses
+    for bad, words in (({"atlas": "atlass"}, "atlas"), ({"brain_extraction": "deep"}, "brain_extraction"),
+                       ({"t2_interpolation": "nearest"}, "T2 interpolation"), ({"csf_source": "t2"}, "csf_source"),
+                       ({"mrf_beta": -0.1}, "mrf_beta"), ({"seam_min_csf_posterior": 1.5}, "seam_min_csf_posterior"),
+                       ({"ventricle_lining": 0.5}, "ventricle_lining"), ({"pv_majority": "yes"}, "pv_majority"),
+                       ({"max_brain_ml": float("nan")}, "max_brain_ml")):
+        with pytest.raises(InputError, match=words) as err:
+            CompartmentOptions.from_mapping(bad)
+        assert "\n" not in str(err.value)
+    options = CompartmentOptions.from_mapping({"atlas": "none", "min_skull_mm": 3})
+    assert (options.atlas, options.min_skull_mm, options.mrf_beta) == ("none", 3, 0.35)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        options.atlas = "auto"
+    assert list(dataclasses.asdict(CompartmentOptions()))[:3] == ["mrf_beta", "check_bias_correction",
+                                                                  "tissue_bias_spline_mm"]
+    with pytest.raises(TypeError, match="from_mapping"):
+        segment_compartments(sitk.Image([8, 8, 8], sitk.sitkFloat32), options={"atlas": "none"})
 
 
 def test_the_command_line_exits_2_with_one_line_on_a_missing_t1(tmp_path):

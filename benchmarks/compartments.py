@@ -47,7 +47,7 @@ _CHILD = r"""
 import json, resource, sys, time
 sys.path.insert(0, sys.argv[1])
 import SimpleITK as sitk
-from BrainMeshLib.segmentation.compartments import segment_compartments
+from BrainMeshLib.segmentation.compartments import CompartmentOptions, segment_compartments
 args = json.loads(sys.argv[2])
 t1 = sitk.ReadImage(args["t1"], sitk.sitkFloat32)
 t2 = sitk.ReadImage(args["t2"], sitk.sitkFloat32) if args.get("t2") else None
@@ -59,7 +59,7 @@ if args.get("matrix"):
 import os
 load0 = os.getloadavg()[0]
 t0 = time.perf_counter(); c0 = time.process_time()
-r = segment_compartments(t1, t2, t2_to_t1=tr, **args.get("options", {}))
+r = segment_compartments(t1, t2, t2_to_t1=tr, options=CompartmentOptions.from_mapping(args.get("options", {})))
 dt = time.perf_counter() - t0; cpu = time.process_time() - c0
 sitk.WriteImage(r.labels, args["out"])
 sitk.WriteImage(r.intracranial, args["mask"])

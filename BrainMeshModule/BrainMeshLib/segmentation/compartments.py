@@ -16,8 +16,10 @@ mesh generation. Technologies 3(2):126, 2015. doi:10.3390/technologies3020126
 Dogdas B, Shattuck DW, Leahy RM. Hum Brain Mapp 26(4):273, 2005. doi:10.1002/hbm.20159
 """
 
-from dataclasses import dataclass, field
-from typing import Callable, Dict, Optional
+import math
+import numbers
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any, Callable, Dict, Mapping, Optional
 
 import numpy as np
 import SimpleITK as sitk
@@ -37,36 +39,84 @@ from BrainMeshLib.segmentation.sulcal_seam import sulcal_seam
 from BrainMeshLib.segmentation.skull_scalp import head_mask, outer_skull, skull_from_t1
 from BrainMeshLib.segmentation.tissues import CSF_CLASS, GM_CLASS, WM_CLASS, classify_tissues, refine_grey_white
 
-#: default options of :func:`segment_compartments` (override by keyword)
-DEFAULTS = dict(
-    mrf_beta=0.35,            # Potts weight of the tissue mixture
-    check_bias_correction=True,  # keep N4 only if it sharpens grey/white (see source)
-    tissue_bias_spline_mm=100.0,  # the tissue mixture's T1: one-level N4 of this control spacing (0: the cavity's N4)
-    t2_interpolation="bspline",  # T2 onto the T1 grid: "bspline" (cubic) or "linear"
-    refine_bias_in_cavity=False,  # second N4 pass in the cavity: flattens GM/WM contrast on the phantom
-    denoise_iterations=3,     # curvature-flow iterations on the T1 before the mixture
-    pv_majority=True,         # partial-volume voxels go to the tissue filling most of them
-    use_t2_channel=False,     # T2 as a second channel of the whole tissue mixture
-    grey_white_t2=True,       # with a T2: grey and white split again on T1 and T2 together
-    tissue_bias_iterations=2,  # residual bias removed with the tissue classes as model, then reclassified
-    nonlocal_below_cnr=3.5,   # non-local means (T1 with T2) when grey/white contrast / noise is below this (0: never)
-    brain_extraction="auto",  # "learned" (deepbet's networks, learned_brain.py), "classical" (brain.py), "auto": learned when installed
-    learned_margin_mm=3.0,    # the classical brain is kept within this of the learned mask ...
-    learned_core_mm=3.0,      # ... and holds the learned mask eroded by this (cerebellum, brainstem)
-    brain_erosion_mm=3.5,     # erosion that cuts the brain from the scalp (brain.py)
-    max_brain_ml=1800.0,      # a larger extracted brain means scalp was included
-    skull_thickness_mm=7.0,   # T1-only cavity: the outer table surface eroded by this
-    min_skull_mm=2.0,         # the skull is at least this thick everywhere
-    min_scalp_mm=2.0,         # and at least this much scalp covers it
-    separate_sulci=True,      # keep a CSF layer between touching sulcal banks
-    ventricle_lining=1,       # passes giving the grey lining partial volume draws around the ventricles back to CSF / white (0: off)
-    csf_histogram_margin_mm=2.0,  # T2 Otsu classes computed in the brain dilated by this
-    seam_min_csf_posterior=0.1,  # a sulcal seam is cut only where P(CSF) reaches this
-    csf_source="t1_mixture",  # CSF inside the cavity: "t1_mixture" or "t2_otsu" (the paper)
-    t1_cavity_edge=True,      # with a T2: the cavity's edge redrawn at the CSF/bone midpoint of the T1
-    t1_cavity_edge_min_cnr=7.0,  # ... where the T1's CSF/bone contrast is at least this many noise deviations
-    atlas="auto",             # ventricles named from a registered template ("auto", "atlas") or by geometry alone ("none")
-)
+#: the choices of each option that takes a name, and the message refusing another one
+_CHOICES = {
+    "t2_interpolation": (("bspline", "linear"), "T2 interpolation {!r}: use 'bspline' or 'linear'"),
+    "brain_extraction": (("auto", "learned", "classical"), "brain_extraction: {!r}; choose auto, learned or classical"),
+    "csf_source": (("t1_mixture", "t2_otsu"), "csf_source: {!r}; choose t1_mixture or t2_otsu"),
+    "atlas": (("auto", "atlas", "none"), "atlas option {!r}: use 'auto', 'atlas' or 'none'"),
+}
+#: closed range (low, high) of each numeric option; None: unbounded
+_RANGES = {
+    "mrf_beta": (0.0, None), "tissue_bias_spline_mm": (0.0, None), "denoise_iterations": (0, None),
+    "tissue_bias_iterations": (0, None), "nonlocal_below_cnr": (0.0, None), "learned_margin_mm": (0.0, None),
+    "learned_core_mm": (0.0, None), "brain_erosion_mm": (0.0, None), "max_brain_ml": (0.0, None),
+    "skull_thickness_mm": (0.0, None), "min_skull_mm": (0.0, None), "min_scalp_mm": (0.0, None),
+    "ventricle_lining": (0, None), "csf_histogram_margin_mm": (0.0, None), "seam_min_csf_posterior": (0.0, 1.0),
+    "t1_cavity_edge_min_cnr": (0.0, None),
+}
+
+
+@dataclass(frozen=True)
+class CompartmentOptions:
+    """Options of :func:`segment_compartments`; checked when made (InputError names the bad one).
+
+    Change some with ``dataclasses.replace(CompartmentOptions(), atlas="none")``; from a dict of
+    user input (JSON, a benchmark's variants) with :meth:`from_mapping`, which refuses unknown names.
+    The field order is the order of ``CompartmentResult.options``.
+    """
+    mrf_beta: float = 0.35              # Potts weight of the tissue mixture (dimensionless)
+    check_bias_correction: bool = True  # keep N4 only if it sharpens grey/white (see source)
+    tissue_bias_spline_mm: float = 100.0  # the tissue mixture's T1: one-level N4 of this control spacing, mm (0: the cavity's N4)
+    t2_interpolation: str = "bspline"   # T2 onto the T1 grid: "bspline" (cubic) or "linear"
+    refine_bias_in_cavity: bool = False  # second N4 pass in the cavity: flattens GM/WM contrast on the phantom
+    denoise_iterations: int = 3         # curvature-flow iterations on the T1 before the mixture
+    pv_majority: bool = True            # partial-volume voxels go to the tissue filling most of them
+    use_t2_channel: bool = False        # T2 as a second channel of the whole tissue mixture
+    grey_white_t2: bool = True          # with a T2: grey and white split again on T1 and T2 together
+    tissue_bias_iterations: int = 2     # residual bias removed with the tissue classes as model, then reclassified
+    nonlocal_below_cnr: float = 3.5     # non-local means (T1 with T2) when grey/white contrast / noise is below this (0: never)
+    brain_extraction: str = "auto"      # "learned" (deepbet's networks, learned_brain.py), "classical" (brain.py), "auto": learned when installed
+    learned_margin_mm: float = 3.0      # the classical brain is kept within this of the learned mask, mm ...
+    learned_core_mm: float = 3.0        # ... and holds the learned mask eroded by this, mm (cerebellum, brainstem)
+    brain_erosion_mm: float = 3.5       # erosion that cuts the brain from the scalp, mm (brain.py)
+    max_brain_ml: float = 1800.0        # a larger extracted brain (mL) means scalp was included
+    skull_thickness_mm: float = 7.0     # T1-only cavity: the outer table surface eroded by this, mm
+    min_skull_mm: float = 2.0           # the skull is at least this thick everywhere, mm
+    min_scalp_mm: float = 2.0           # and at least this much scalp covers it, mm
+    separate_sulci: bool = True         # keep a CSF layer between touching sulcal banks
+    ventricle_lining: int = 1           # passes giving the grey lining partial volume draws around the ventricles back to CSF / white (0: off)
+    csf_histogram_margin_mm: float = 2.0  # T2 Otsu classes computed in the brain dilated by this, mm
+    seam_min_csf_posterior: float = 0.1  # a sulcal seam is cut only where P(CSF) reaches this (0-1)
+    csf_source: str = "t1_mixture"      # CSF inside the cavity: "t1_mixture" or "t2_otsu" (the paper)
+    t1_cavity_edge: bool = True         # with a T2: the cavity's edge redrawn at the CSF/bone midpoint of the T1
+    t1_cavity_edge_min_cnr: float = 7.0  # ... where the T1's CSF/bone contrast is at least this many noise deviations
+    atlas: str = "auto"                 # ventricles named from a registered template ("auto", "atlas") or by geometry alone ("none")
+
+    def __post_init__(self):
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type is bool and not isinstance(value, (bool, np.bool_)):
+                raise InputError(f"compartment option {f.name}: {value!r} is not true or false")
+            if f.type in (int, float):
+                whole = f.type is int
+                if (isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral if whole else numbers.Real)
+                        or not math.isfinite(value)):
+                    raise InputError(f"compartment option {f.name}: {value!r} is not a{' whole' if whole else ' finite'} number")
+                low, high = _RANGES.get(f.name, (None, None))
+                if (low is not None and value < low) or (high is not None and value > high):
+                    bounds = f"at least {low:g}" if high is None else f"between {low:g} and {high:g}"
+                    raise InputError(f"compartment option {f.name}: {value!r} must be {bounds}")
+            if f.name in _CHOICES and value not in _CHOICES[f.name][0]:
+                raise InputError(_CHOICES[f.name][1].format(value))
+
+    @classmethod
+    def from_mapping(cls, options: Mapping[str, Any]) -> "CompartmentOptions":
+        """Options from a name -> value mapping (the others at their defaults); InputError for an unknown name."""
+        unknown = set(options) - {f.name for f in fields(cls)}
+        if unknown:
+            raise InputError(f"unknown compartment options: {', '.join(sorted(unknown))}")
+        return cls(**options)
 
 
 @dataclass
@@ -315,7 +365,8 @@ def _learned_brain(t1: sitk.Image, head: np.ndarray, method: str, progress: Prog
 
 def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
                          t2_to_t1: Optional[sitk.Transform] = None,
-                         progress: Optional[Progress] = None, **options) -> CompartmentResult:
+                         progress: Optional[Progress] = None,
+                         options: Optional[CompartmentOptions] = None) -> CompartmentResult:
     """Segment a head MRI into the docs/DESIGN.md compartments on the T1 grid.
 
     Parameters
@@ -325,7 +376,7 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         resampled through *t2_to_t1*). With it CSF follows the paper (four-level Otsu on T2).
     t2_to_t1 : optional rigid transform mapping T1 physical points to T2 points (mm, LPS).
     progress : Progress reporter (cancellation raises Cancelled).
-    **options : see :data:`DEFAULTS` (unknown names raise InputError).
+    options : :class:`CompartmentOptions` (default: its defaults).
 
     Returns
     -------
@@ -333,10 +384,10 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     5 white matter, 6 lateral, 7 third, 8 fourth ventricle (1 and 2 absent for a
     brain-extracted T1).
     """
-    unknown = set(options) - set(DEFAULTS)
-    if unknown:
-        raise InputError(f"unknown compartment options: {', '.join(sorted(unknown))}")
-    opt = dict(DEFAULTS, **options)
+    if options is not None and not isinstance(options, CompartmentOptions):
+        raise TypeError(f"options: a CompartmentOptions, not {type(options).__name__} "
+                        "(a dict: CompartmentOptions.from_mapping)")
+    opt = options if options is not None else CompartmentOptions()
     progress = progress or silent()
     t1 = validate_image(t1, "T1")
     head_measures = check_head(t1, "T1")
@@ -363,10 +414,10 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     # keeps 1.19-1.23 and leaves a smaller residual field, which the tissue classes remove
     t1_tissue = t1c
     plain_won = False
-    if opt["tissue_bias_spline_mm"]:
+    if opt.tissue_bias_spline_mm:
         t1_tissue = correct_bias(t1, head, iterations=(40,),
-                                 spline_distance_mm=float(opt["tissue_bias_spline_mm"])).corrected
-    if opt["check_bias_correction"] and not extracted:
+                                 spline_distance_mm=float(opt.tissue_bias_spline_mm)).corrected
+    if opt.check_bias_correction and not extracted:
         def plain(image):
             return sitk.CurvatureFlow(sitk.Cast(image, sitk.sitkFloat32), timeStep=0.0625, numberOfIterations=3)
         corrected = t1_tissue
@@ -376,7 +427,7 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     t2c = None
     if t2 is not None:
         t2r = t2_onto_t1(t1, t2, t2_to_t1, progress=progress.sub("T2 registration", 0.2, 0.3),
-                         interpolation=opt["t2_interpolation"])
+                         interpolation=opt.t2_interpolation)
         inside = _image(head_arr & (sitk.GetArrayViewFromImage(t2r) > 0), t1)
         t2c = correct_bias(t2r, inside).corrected if np.any(sitk.GetArrayViewFromImage(inside)) else t2r
 
@@ -384,30 +435,30 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     extraction = "none (brain-extracted input)"
     learned = None
     if not extracted:
-        learned, extraction = _learned_brain(t1, head_arr, opt["brain_extraction"],
+        learned, extraction = _learned_brain(t1, head_arr, opt.brain_extraction,
                                              progress.sub("learned brain extraction", 0.35, 0.45))
     if extracted:
         brain_arr = head_arr.copy()
     else:
         brain_arr = sitk.GetArrayFromImage(
-            extract_brain(t1c, head, erosion_mm=opt["brain_erosion_mm"])) > 0
+            extract_brain(t1c, head, erosion_mm=opt.brain_erosion_mm)) > 0
         voxel_ml = float(np.prod(sp)) / 1000.0
-        if brain_arr.sum() * voxel_ml > opt["max_brain_ml"] and plain_won:
+        if brain_arr.sum() * voxel_ml > opt.max_brain_ml and plain_won:
             # no adult brain is that large: the corrected image joined brain and scalp (a
             # flattened template); the image the tissue check preferred may cut them apart
             other = sitk.GetArrayFromImage(
-                extract_brain(t1_tissue, head, erosion_mm=opt["brain_erosion_mm"])) > 0
+                extract_brain(t1_tissue, head, erosion_mm=opt.brain_erosion_mm)) > 0
             if other.sum() < brain_arr.sum():
                 brain_arr = other
         if learned is not None:
-            brain_arr = guided_brain(brain_arr, learned, sp, opt["learned_margin_mm"], opt["learned_core_mm"])
+            brain_arr = guided_brain(brain_arr, learned, sp, opt.learned_margin_mm, opt.learned_core_mm)
 
     progress(0.5, "CSF and cranial cavity")
     csf_t2 = None
     outer_t1 = None
     if t2c is not None:
         region = _image(dilate_mm(brain_arr, 6.0, sp) & head_arr, t1)
-        hist_region = _image(dilate_mm(brain_arr, opt["csf_histogram_margin_mm"], sp) & head_arr, t1)
+        hist_region = _image(dilate_mm(brain_arr, opt.csf_histogram_margin_mm, sp) & head_arr, t1)
         csf_t2 = sitk.GetArrayFromImage(csf_from_t2(t2c, head, region=region,
                                                     histogram_region=hist_region)) > 0
     if extracted:
@@ -416,33 +467,33 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         icv = ndi.binary_fill_holes(close_mm(brain_arr | csf_t2, 3.0, sp))
         icv = largest_component(icv)
         icv = refine_cavity_edge(icv, t2c, csf_t2, head_arr, sp)
-        if opt["t1_cavity_edge"]:
+        if opt.t1_cavity_edge:
             icv = refine_cavity_edge(icv, t1c, csf_t2, head_arr, sp, trim=True, min_ratio=2.0,
-                                     noise_sd=noise_sigma(t1c, head), min_cnr=opt["t1_cavity_edge_min_cnr"])
+                                     noise_sd=noise_sigma(t1c, head), min_cnr=opt.t1_cavity_edge_min_cnr)
     else:
         # T1 only: CSF and bone are both dark; the cavity is the outer table surface (brain
         # grown through the dark band to the bright scalp) less a skull thickness, and never
         # less than the brain
-        icv, outer_t1 = skull_from_t1(t1c, head, brain_arr, skull_thickness_mm=opt["skull_thickness_mm"],
-                                      min_skull_mm=opt["min_skull_mm"], min_scalp_mm=opt["min_scalp_mm"])
+        icv, outer_t1 = skull_from_t1(t1c, head, brain_arr, skull_thickness_mm=opt.skull_thickness_mm,
+                                      min_skull_mm=opt.min_skull_mm, min_scalp_mm=opt.min_scalp_mm)
     if not extracted:
         # room for a skull and a scalp outside the cavity
         # (where the field of view cuts the head, the cavity may reach the cut)
-        icv &= erode_mm(head_arr, opt["min_skull_mm"] + opt["min_scalp_mm"], sp, open_border=True)
+        icv &= erode_mm(head_arr, opt.min_skull_mm + opt.min_scalp_mm, sp, open_border=True)
         icv = largest_component(icv)
     if not icv.any():
         raise InputError("T1: no brain found (is this a head MRI?)")
     icv_img = _image(icv, t1)
 
     progress(0.6, "grey and white matter")
-    if opt["refine_bias_in_cavity"] and not extracted:
+    if opt.refine_bias_in_cavity and not extracted:
         # second N4 pass inside the cavity only: scalp fat and bone no longer pull the field
         t1_tissue = correct_bias(t1, icv_img, iterations=(50, 40, 30),
-                                 denoise_iterations=opt["denoise_iterations"]).corrected
+                                 denoise_iterations=opt.denoise_iterations).corrected
     t2_tissue = t2c
     sigma = noise_sigma(t1_tissue, icv_img)
     cnr = grey_white_cnr(t1_tissue, icv_img, sigma=sigma)
-    noisy = cnr < opt["nonlocal_below_cnr"]
+    noisy = cnr < opt.nonlocal_below_cnr
     if noisy:
         # noise as large as a third of the grey/white contrast: curvature flow is not enough
         # (phantom at 9 % noise: CNR 2.2-3.0; at 3 %: CNR 4.7, left alone). With a T2 both
@@ -452,7 +503,7 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
                 [t1_tissue, t2_tissue], icv_img, sigmas=[sigma, noise_sigma(t2_tissue, icv_img)])
         else:
             t1_tissue = denoise_nonlocal(t1_tissue, icv_img, sigma=sigma)
-    for it in range(int(opt["tissue_bias_iterations"]) + 1):
+    for it in range(int(opt.tissue_bias_iterations) + 1):
         if it:
             # residual bias measured on the classified grey and white matter (Wells 1996)
             t1_tissue = bias_from_tissues(t1_tissue, tis.classes, tis.posteriors)
@@ -460,22 +511,22 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
                 # (classes of a noisy T1 put partial-volume CSF, bright on T2, into the T2
                 # field: phantom at 9 % noise, residual T2 field 0.96-1.04 -> 0.93-1.06)
                 t2_tissue = bias_from_tissues(t2_tissue, tis.classes, tis.posteriors)
-        last = it == int(opt["tissue_bias_iterations"])
+        last = it == int(opt.tissue_bias_iterations)
         # the passes before the last only measure the residual field (20 mm smooth, from the
         # confident voxels): half the EM iterations serve them
-        tis = classify_tissues(t1_tissue, icv_img, t2_tissue if opt["use_t2_channel"] else None,
-                               mrf_beta=opt["mrf_beta"], pv_majority=opt["pv_majority"],
+        tis = classify_tissues(t1_tissue, icv_img, t2_tissue if opt.use_t2_channel else None,
+                               mrf_beta=opt.mrf_beta, pv_majority=opt.pv_majority,
                                iterations=12 if last else 6)
-        if t2_tissue is not None and opt["grey_white_t2"] and not opt["use_t2_channel"]:
+        if t2_tissue is not None and opt.grey_white_t2 and not opt.use_t2_channel:
             joint = None
             if noisy:
                 # the T1's own "pure" voxels are picked by its noise: take them from T1+T2
-                joint = classify_tissues(t1_tissue, icv_img, t2_tissue, mrf_beta=opt["mrf_beta"],
-                                         pv_majority=opt["pv_majority"])
-            tis = refine_grey_white(tis, t1_tissue, t2_tissue, mrf_beta=opt["mrf_beta"], pure_from=joint)
+                joint = classify_tissues(t1_tissue, icv_img, t2_tissue, mrf_beta=opt.mrf_beta,
+                                         pv_majority=opt.pv_majority)
+            tis = refine_grey_white(tis, t1_tissue, t2_tissue, mrf_beta=opt.mrf_beta, pure_from=joint)
     post = tis.posteriors
     cls = sitk.GetArrayViewFromImage(tis.classes)
-    if csf_t2 is not None and opt["csf_source"] == "t2_otsu":
+    if csf_t2 is not None and opt.csf_source == "t2_otsu":
         # the paper's CSF: T2 above the second of three Otsu thresholds
         csf = csf_t2 & icv
         rest = icv & ~csf
@@ -488,17 +539,17 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         white = icv & (cls == WM_CLASS)
         grey = icv & (cls == GM_CLASS)
     check_brain_tissue(grey, white, float(np.prod(sp)) / 1000.0)
-    if opt["separate_sulci"]:
+    if opt.separate_sulci:
         seam = sulcal_seam(grey, largest_component(white), sp, csf_evidence=post[CSF_CLASS - 1],
-                           min_evidence=opt["seam_min_csf_posterior"])
+                           min_evidence=opt.seam_min_csf_posterior)
         grey &= ~seam
         csf |= seam
 
     progress(0.75, "ventricles")
     csf_named, grey, white, naming = name_ventricles(
-        opt["atlas"], t1_tissue, icv, csf, grey, white, t2=t2_tissue, grey_level=float(tis.means[GM_CLASS - 1, 0]),
+        opt.atlas, t1_tissue, icv, csf, grey, white, t2=t2_tissue, grey_level=float(tis.means[GM_CLASS - 1, 0]),
         progress=progress.sub("atlas", 0.75, 0.8))
-    for _ in range(int(opt["ventricle_lining"])):
+    for _ in range(int(opt.ventricle_lining)):
         csf_named, grey, white = resolve_ventricle_lining(
             csf_named, grey, white, sitk.GetArrayViewFromImage(t1_tissue), float(tis.means[WM_CLASS - 1, 0]), sp)
 
@@ -510,8 +561,8 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
             outer = outer_t1
         else:
             outer = sitk.GetArrayFromImage(outer_skull(t1c, head, icv_img, t2=t2c,
-                                                       min_skull_mm=opt["min_skull_mm"],
-                                                       min_scalp_mm=opt["min_scalp_mm"])) > 0
+                                                       min_skull_mm=opt.min_skull_mm,
+                                                       min_scalp_mm=opt.min_scalp_mm)) > 0
         masks["scalp"] = head_arr & ~outer
         masks["skull"] = outer & ~icv
     masks["csf"] = csf_named == L.CSF
@@ -528,6 +579,6 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     return CompartmentResult(labels=labels, masks=masks, t1_corrected=t1c, t2_on_t1=t2c,
                              head=head, intracranial=icv_img, brain=_image(brain_arr, t1),
                              brain_extracted=extracted, tissue_means=tis.means,
-                             options=dict(opt, stds=tis.stds.ravel().round(1).tolist(), grey_white_cnr=round(cnr, 2),
+                             options=dict(asdict(opt), stds=tis.stds.ravel().round(1).tolist(), grey_white_cnr=round(cnr, 2),
                                           **naming),
                              quality=quality)

@@ -232,7 +232,7 @@ def resolve_ventricle_lining(named: np.ndarray, grey: np.ndarray, white: np.ndar
     (caudate, thalamus), keep their grey. 1.5 mm phantom (truth: grey 34 % of the wall): grey
     63 -> 33 % of the wall, grey Dice 0.9670 -> 0.9684, white 0.9578 -> 0.9604 (within 2
     voxels, or two passes, took the truth's nuclei too: 23 / 7 %); Seg3D head: 90 -> 35 %.
-    See :data:`BrainMeshLib.segmentation.compartments.DEFAULTS` ``ventricle_lining``.
+    See :class:`BrainMeshLib.segmentation.compartments.CompartmentOptions` ``ventricle_lining``.
 
     Parameters
     ----------
