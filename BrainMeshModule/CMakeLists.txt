@@ -16,6 +16,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/core/masks.py
   BrainMeshLib/core/parallel.py
   BrainMeshLib/core/progress.py
+  BrainMeshLib/core/run_paths.py
   BrainMeshLib/flow/__init__.py
   BrainMeshLib/flow/dye.py
   BrainMeshLib/flow/network.py

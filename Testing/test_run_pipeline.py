@@ -13,6 +13,7 @@ import pytest
 import SimpleITK as sitk
 
 from BrainMeshLib import cli
+from BrainMeshLib.core.run_paths import RunPaths
 from BrainMeshLib.workflow.cache import RECORD
 from BrainMeshLib.phantom.writer import write_phantom
 from BrainMeshLib.workflow.pipeline import run_all
@@ -48,6 +49,14 @@ def test_a_run_writes_every_promised_file(coarse_run):
     missing = [f for f in PROMISED if not (coarse_run["out"] / f).is_file()]
     assert not missing, f"brainmesh run did not write: {missing}"
     assert [s for s, what in coarse_run["first"]["log"] if what != "ran"] == [], "a first run must run every stage"
+
+
+def test_every_file_a_run_writes_is_named_by_run_paths(coarse_run):
+    """RunPaths (and so docs/DESIGN.md's results folder) names every file a real run writes."""
+    layout = RunPaths(coarse_run["out"])
+    unnamed = [str(p.relative_to(coarse_run["out"])) for p in sorted(coarse_run["out"].rglob("*"))
+               if not layout.owns(p)]
+    assert not unnamed, f"files of a run RunPaths does not name: {unnamed}"
 
 
 def test_the_biometrics_hold_volumes_surfaces_and_vessels_with_references(coarse_run):

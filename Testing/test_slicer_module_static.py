@@ -37,6 +37,9 @@ SLICER_NAMES = {"slicer", "qt", "ctk", "__main__", "MRMLCorePython", "vtkSegment
 LOAD_TIME_IMPORTS = SLICER_NAMES | {"vtk"} | set(getattr(sys, "stdlib_module_names", ()))
 #: the Slicer side both module files import when Slicer loads them (held to LOAD_TIME_IMPORTS)
 SHARED_PACKAGE_FILES = [SLICER_SIDE / f for f in ("__init__.py", "background.py", "controls.py", "install.py", "scene.py")]
+#: the one computing-side module the Slicer side may import at load time (the results folder's names; standard library only)
+LOAD_TIME_CORE = {"BrainMeshLib.core.run_paths"}
+LOAD_TIME_CORE_FILES = [ROOT / "BrainMeshModule" / Path(*m.split(".")).with_suffix(".py") for m in sorted(LOAD_TIME_CORE)]
 
 PYTHONS = {
     "3.9": Path(os.popen("pyenv root 2>/dev/null").read().strip() or "/nonexistent") / "versions" / "3.9.18" / "bin" / "python3",
@@ -158,7 +161,7 @@ def test_the_module_file_compiles_on_the_python_of_each_supported_slicer(module,
     python = PYTHONS[version]
     if not python.exists():
         pytest.skip(f"no Python {version} interpreter at {python}")
-    files = [module_file(module)] + (SHARED_PACKAGE_FILES if module == "BrainMeshModule" else [])
+    files = [module_file(module)] + (SHARED_PACKAGE_FILES + LOAD_TIME_CORE_FILES if module == "BrainMeshModule" else [])
     run = subprocess.run([str(python), "-c", "import py_compile, sys; "
                           "[py_compile.compile(f, cfile=sys.argv[1], doraise=True) for f in sys.argv[2:]]",
                           str(tmp_path / "module.pyc")] + [str(f) for f in files],
@@ -334,7 +337,7 @@ def test_the_test_class_runs_every_test_from_run_test(module):
 def test_the_module_files_load_without_the_optional_packages(module):
     """Slicer imports every module file at start-up: importing the core or scikit-image there would break
     start-up on a fresh Slicer; they are imported inside the Logic, after the user agreed to install them."""
-    shared = {"BrainMeshLib.slicer." + f.stem for f in SHARED_PACKAGE_FILES}
+    shared = {"BrainMeshLib.slicer." + f.stem for f in SHARED_PACKAGE_FILES} | LOAD_TIME_CORE
     late = [(node.lineno, node.module) for node in module_tree(module).body
             if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("BrainMeshLib")
             and node.module not in shared]
@@ -348,7 +351,8 @@ def test_the_shared_slicer_package_loads_without_the_optional_packages_and_the_c
     Slicer ships (and the package's own dependency-free files). The computing layers must run as the command line
     without it."""
     late = []
-    shared = {"BrainMeshLib.slicer." + f.stem for f in SHARED_PACKAGE_FILES} | {"BrainMeshLib", "BrainMeshLib.slicer"}
+    shared = ({"BrainMeshLib.slicer." + f.stem for f in SHARED_PACKAGE_FILES} | {"BrainMeshLib", "BrainMeshLib.slicer"}
+              | LOAD_TIME_CORE)
     for path in SHARED_PACKAGE_FILES:
         tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
         late += [(path.name, node.lineno, node.module) for node in tree.body if isinstance(node, ast.ImportFrom)
@@ -366,6 +370,25 @@ def test_the_shared_slicer_package_loads_without_the_optional_packages_and_the_c
                 ([a.name for a in node.names] if isinstance(node, ast.Import) else [])
             users += [str(path.relative_to(ROOT)) for n in names if n in gui]
     assert not users, f"core files import the Slicer GUI side: {users}"
+
+
+def test_the_core_modules_slicer_loads_at_start_up_import_only_the_standard_library():
+    """BrainMeshLib.slicer.scene imports BrainMeshLib.core.run_paths when Slicer starts, before the install step
+    brings numpy's companions: it and the package files importing it pulls in may use only the standard library,
+    anywhere in the file, and importing it must load nothing else."""
+    packages = [ROOT / "BrainMeshModule" / "BrainMeshLib" / "__init__.py", CORES[0] / "core" / "__init__.py"]
+    stdlib = set(sys.stdlib_module_names)
+    for path in LOAD_TIME_CORE_FILES + packages:
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        other = [(ln, n) for ln, n in all_imports(tree) if n.split(".")[0] not in stdlib]
+        assert not other, f"{path.relative_to(ROOT)} imports more than the standard library: {other}"
+    code = ("import sys; before = set(sys.modules); " + "; ".join(f"import {m}" for m in sorted(LOAD_TIME_CORE))
+            + "; print(sorted(m for m in set(sys.modules) - before if m.split('.')[0] not in sys.stdlib_module_names"
+              " and m.split('.')[0] != 'BrainMeshLib'))")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                         env=dict(os.environ, PYTHONPATH=str(ROOT / "BrainMeshModule")))
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "[]", f"importing {sorted(LOAD_TIME_CORE)} loads {run.stdout.strip()}"
 
 
 def test_no_core_file_imports_slicer_except_the_mrml_adapter_lazily():

@@ -10,12 +10,13 @@ import argparse
 import os
 import sys
 import traceback
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import List, Optional
 
 from BrainMeshLib.core.errors import Cancelled, InputError
 from BrainMeshLib.core.parallel import thread_count
 from BrainMeshLib.core.progress import Progress
+from BrainMeshLib.core.run_paths import NAMES, RunPaths
 
 
 class _Parser(argparse.ArgumentParser):
@@ -150,7 +151,9 @@ def cmd_demo(args, progress: Progress) -> None:
 # ---------------------------------------------------------------- parser
 
 _OUT_HELP = "output folder (created if missing)"
-_CENTERLINES_HELP = "centerlines.vtp of brainmesh vessels (point data Radius, mm)"
+_CENTERLINES_HELP = f"{NAMES.centerlines} of brainmesh vessels (point data Radius, mm)"
+#: the output files as the help texts name them
+_OUT = RunPaths(PurePosixPath("OUT"))
 
 
 def _freesurfer_options(p: argparse.ArgumentParser) -> None:
@@ -205,8 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("compartments", parents=[common], help="scalp, skull, CSF, grey and white matter labels",
                        description="Segment the head into the labels of docs/DESIGN.md on the T1 grid (bias "
                                    "correction, brain extraction, grey/white matter, CSF and ventricles, skull "
-                                   "and scalp); writes OUT/labels.nii.gz, OUT/compartments.seg.nrrd and "
-                                   "OUT/biometrics.tsv. A brain-extracted T1 gets no scalp or skull.")
+                                   f"and scalp); writes {_OUT.labels}, {_OUT.compartments_seg} and "
+                                   f"{_OUT.biometrics}. A brain-extracted T1 gets no scalp or skull.")
     p.add_argument("--t1", required=True, help="T1-weighted volume (NIfTI, NRRD, MHA or a DICOM series folder): "
                                                "every label is on its grid")
     p.add_argument("--t2", default=None, help="T2 (any grid; it is registered to the T1) for CSF")
@@ -216,9 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("surfaces", parents=[common], help="surfaces and tetrahedral head mesh from a label map",
                        description="Closed, nested, intersection-free surfaces (0.2 mm apart) of every compartment "
-                                   "and the tetrahedral head mesh conforming to them; writes OUT/surfaces/<name>.vtp "
-                                   "(and .stl), OUT/head_mesh.vtu and .msh, OUT/mesh_quality.tsv.")
-    p.add_argument("--labels", required=True, help="label map with the values of docs/DESIGN.md (e.g. labels.nii.gz "
+                                   f"and the tetrahedral head mesh conforming to them; writes {_OUT.surface('<name>')} "
+                                   f"(and .stl), {_OUT.head_mesh} and .msh, {_OUT.mesh_quality}.")
+    p.add_argument("--labels", required=True, help=f"label map with the values of docs/DESIGN.md (e.g. {NAMES.labels} "
                                                    "of brainmesh compartments, or an edited one)")
     p.add_argument("--out", required=True, help=_OUT_HELP)
     p.set_defaults(func=cmd_surfaces)
@@ -226,8 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("vessels", parents=[common], help="arteries and veins, centerlines, vessel graph",
                        description="Segment arteries (and veins) by Hessian vesselness, fast marching and a "
                                    "geodesic active contour; centerlines with radii and the branch graph; writes "
-                                   "OUT/vessel_labels.nii.gz, OUT/vessels.seg.nrrd, OUT/surfaces/arteries.vtp "
-                                   "(veins.vtp), OUT/centerlines.vtp, OUT/centerlines.mrk.json, OUT/branches.tsv.")
+                                   f"{_OUT.vessel_labels}, {_OUT.vessels_seg}, {_OUT.surface('arteries')} "
+                                   f"({NAMES.surface('veins').name}), {_OUT.centerlines}, {_OUT.centerlines_mrk}, "
+                                   f"{_OUT.branches}.")
     p.add_argument("--mra", required=True, help="time-of-flight MR angiogram (arteries bright)")
     p.add_argument("--mrv", default=None, help="MR venogram (veins bright); without it the veins are not segmented")
     p.add_argument("--reference", default=None, help="grid to write vessel labels on (usually the T1)")
@@ -239,8 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("hexmesh", parents=[common], help="structured hexahedral vessel mesh from centerlines",
                        description="Structured hexahedral mesh of the vessel lumen swept along the centerlines "
-                                   "(butterfly cross-sections, meshed junctions); writes OUT/hexmesh.vtu and "
-                                   "OUT/hex_quality.tsv.")
+                                   f"(butterfly cross-sections, meshed junctions); writes {_OUT.hexmesh} and "
+                                   f"{_OUT.hex_quality}.")
     p.add_argument("--centerlines", required=True, help=_CENTERLINES_HELP)
     p.add_argument("--out", required=True, help=_OUT_HELP)
     p.set_defaults(func=cmd_hexmesh)
@@ -248,7 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("flow", parents=[common], help="Poiseuille network flow and dye transport",
                        description="Steady Poiseuille flow through the vessel graph (conductance from each "
                                    "segment's radius and length) and the transport of a dye bolus along it; "
-                                   "writes OUT/flow.tsv and OUT/dye.tsv.")
+                                   f"writes {_OUT.flow} and {_OUT.dye}.")
     p.add_argument("--centerlines", required=True, help=_CENTERLINES_HELP)
     p.add_argument("--out", required=True, help=_OUT_HELP)
     p.set_defaults(func=cmd_flow)
@@ -256,7 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", parents=[common], help="every stage on one subject",
                        description="Every stage on one subject into one results folder: registration of T2, "
                                    "MRA and MRV to the T1, compartments, vessels, surfaces and tetrahedra, hex "
-                                   "mesh, flow, biometrics, report.html and scene.mrml/scene.mrb for Slicer. "
+                                   f"mesh, flow, biometrics, {NAMES.report} and {NAMES.scene_mrml}/{NAMES.scene_mrb} for Slicer. "
                                    "Stages whose inputs did not change since the last run are reused.")
     p.add_argument("--t1", required=True, help="T1-weighted volume: the reference grid of every result")
     p.add_argument("--t2", default=None, help="T2 for the CSF (optional; without it CSF comes from the T1)")
@@ -279,7 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_update)
 
     p = sub.add_parser("demo", parents=[common], help="phantom + run: the README's first command",
-                       description="Write the digital head phantom into OUT/phantom and run every stage on it "
+                       description=f"Write the digital head phantom into {_OUT.phantom_dir} and run every stage on it "
                                    "into OUT; the phantom's truth/ makes the results' accuracy measurable.")
     p.add_argument("--out", default="demo", help="output folder (default ./demo)")
     p.add_argument("--seed", type=int, default=0, help="phantom random seed (default 0)")

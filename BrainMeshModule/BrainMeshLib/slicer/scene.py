@@ -13,6 +13,12 @@ import re
 
 import vtk
 
+from BrainMeshLib.core.run_paths import NAMES, RunPaths
+
+#: folders whose files never become nodes (inputs, the Slicer review copies, scene copies, stage records)
+_NOT_RESULTS = tuple(f"{d}/" for d in (NAMES.inputs_dir, NAMES.review_dir, NAMES.scene_dir, NAMES.cache_dir))
+
+
 def rereadChangedFiles(scene, files) -> list:
     """Let nodes whose storage file is one of *files* read it again; returns the files no node shows yet."""
     wanted = {str(pathlib.Path(f).resolve()): pathlib.Path(f) for f in files}
@@ -62,7 +68,7 @@ def resultKind(path: pathlib.Path, resultsDir: pathlib.Path):
     except ValueError:
         relative = path.name
     name = path.name
-    if relative.startswith(("inputs/", "review/", "scene/", ".brainmesh/")) or name.startswith(".tmp-"):
+    if relative.startswith(_NOT_RESULTS) or name.startswith(".tmp-"):
         return None
     if name.endswith(".seg.nrrd"):
         return "segmentation", name[:-len(".seg.nrrd")]
@@ -72,13 +78,13 @@ def resultKind(path: pathlib.Path, resultsDir: pathlib.Path):
         return None
     if name.endswith(".tsv"):
         return "table", name[:-len(".tsv")]
-    if path.suffix in (".tfm", ".h5") and relative.startswith("registration/"):
+    if path.suffix in (".tfm", ".h5") and relative.startswith(f"{NAMES.registration_dir}/"):
         return "transform", f"{name.split('.')[0]} to T1"
-    if name.endswith((".nii.gz", ".nrrd", ".nii")) and relative.startswith("registration/"):
+    if name.endswith((".nii.gz", ".nrrd", ".nii")) and relative.startswith(f"{NAMES.registration_dir}/"):
         return "volume", f"{_modality(name)} on T1"   # registration/<M>_on_T1.nii.gz (pipeline.run_all's name)
     if path.suffix == ".stl" and path.with_suffix(".vtp").is_file():
         return None   # the STL export of a surface that is there as .vtp: one model per surface
-    if path.suffix in (".vtp", ".vtu", ".vtk", ".stl") and name != "centerlines.vtp":
+    if path.suffix in (".vtp", ".vtu", ".vtk", ".stl") and name != NAMES.centerlines.name:
         return "model", name.split(".")[0]
     return None
 
@@ -86,7 +92,7 @@ def resultKind(path: pathlib.Path, resultsDir: pathlib.Path):
 #: the node attribute that marks the nodes a run added (registerAllLoaded never registers them again)
 CREATED_BY_RUN = "BrainMesh.CreatedByRun"
 #: inputs/<this file>: the node name of each other loaded volume exportInputs wrote (file stem -> name)
-VOLUME_NAMES_FILE = "volume-names.json"
+VOLUME_NAMES_FILE = NAMES.volume_names.name
 
 
 def volumesToRegister(scene, chosen) -> list:
@@ -133,7 +139,8 @@ def addResultFilesToScene(scene, files, resultsDir: pathlib.Path, folderName: st
     from BrainMeshLib.slicer import mrml
     createdByRun = CREATED_BY_RUN
     resultsDir = pathlib.Path(resultsDir)
-    namesFile = resultsDir / "inputs" / VOLUME_NAMES_FILE
+    layout = RunPaths(resultsDir)
+    namesFile = layout.volume_names
     names = json.loads(namesFile.read_text(encoding="utf-8")) if namesFile.is_file() else {}
     builder = mrml.SceneBuilder(folderName)
     adders = {"segmentation": builder.add_segmentation, "model": builder.add_model, "curves": builder.add_curves,
@@ -146,21 +153,21 @@ def addResultFilesToScene(scene, files, resultsDir: pathlib.Path, folderName: st
         modality = _modality(path.name)
         name = names.get(modality, modality)
         if kind[0] == "transform":
-            moving = resultsDir / "inputs" / f"{modality}.nrrd"
+            moving = layout.input_copy(modality, ".nrrd")
             if moving.is_file():
                 builder.add_volume(f"{name} moved", moving)
                 builder.add_transform(f"{name} to T1", path, applies_to=[f"{name} moved"])
             else:
                 builder.add_transform(f"{name} to T1", path)
-        elif kind[0] == "volume" and (resultsDir / "inputs" / f"{_modality(path.name)}.nrrd").is_file() \
+        elif kind[0] == "volume" and layout.input_copy(_modality(path.name), ".nrrd").is_file() \
                 and any(f.suffix == ".tfm" and _modality(f.name) == _modality(path.name) for f in files):
             continue   # the moved volume under its transform shows the same, at its own resolution
         elif kind[0] == "volume":
             builder.add_volume(f"{name} on T1", path)
         elif kind == ("model", "centerlines_flow"):   # the flow network, colored by flow (mL/min)
             builder.add_model(kind[1], path, scalars=mrml.FLOW_ARRAY)
-        elif kind == ("model", "dye") and (resultsDir / "dye.tsv").is_file():
-            builder.add_dye_sequence("dye", resultsDir / "dye.tsv", path)   # the angiogram: a time slider
+        elif kind == ("model", "dye") and layout.dye.is_file():
+            builder.add_dye_sequence("dye", layout.dye, path)   # the angiogram: a time slider
         else:
             adders[kind[0]](kind[1], path)
     sh = slicer.vtkMRMLSubjectHierarchyNode.ResolveSubjectHierarchy(scene)
@@ -181,7 +188,7 @@ def addResultFilesToScene(scene, files, resultsDir: pathlib.Path, folderName: st
                   and scene.GetNthNode(i).GetAttribute(createdByRun) == folderName]
                  if any(item.kind == "curves" for item in builder.items) else [])
     try:
-        builder.build(resultsDir / "scene", scene=scene)
+        builder.build(layout.scene_dir, scene=scene)
         added = [scene.GetNthNode(i) for i in range(scene.GetNumberOfNodes())]
         added = [n for n in added if n.GetID() not in nodesBefore and n.IsA("vtkMRMLStorableNode")
                  and n.GetStorageNode() is not None]

@@ -15,8 +15,10 @@ from typing import Callable, Dict, Iterable, List, Optional
 
 from BrainMeshLib import __version__
 from BrainMeshLib.core.atomic import write_text
+from BrainMeshLib.core.run_paths import NAMES
 
-RECORD = Path(".brainmesh") / "stages.json"
+#: the stage records, relative to the results folder
+RECORD = Path(NAMES.stage_record)
 
 
 def file_digest(path: Path, chunk: int = 1 << 20) -> str:

@@ -8,10 +8,11 @@ from pathlib import Path
 from typing import List, Optional
 
 from BrainMeshLib.core.progress import Progress, silent
+from BrainMeshLib.core.run_paths import NAMES, RunPaths
 
 
 def run_compartments(t1, t2, out_dir: Path, progress: Optional[Progress] = None,
-                     t2_transform=None, biometrics_name: str = "biometrics.tsv",
+                     t2_transform=None, biometrics_name: str = NAMES.biometrics.name,
                      aseg=None, ribbon=None) -> dict:
     """T1 (and T2) -> out_dir/labels.nii.gz, compartments.seg.nrrd, biometrics.tsv, quality.json.
 
@@ -53,14 +54,15 @@ def run_compartments(t1, t2, out_dir: Path, progress: Optional[Progress] = None,
         quality["brain_labels"] = dict(fs_quality, source="FreeSurfer", aseg=str(aseg),
                                        ribbon=str(ribbon) if ribbon else None)
     out = Path(out_dir)
+    layout = RunPaths(out)
     rows = volume_biometrics(labels)
     quality["flags"] = [f"{r['structure']} {r['quantity']} {r['value']} {r['unit']} outside "
                         f"{r['reference_low']}-{r['reference_high']}" for r in rows if r["status"] == "out-of-range"]
     paths = {
-        "labels": write_image(labels, out / "labels.nii.gz"),
-        "segmentation": write_label_seg_nrrd(labels, out / "compartments.seg.nrrd"),
+        "labels": write_image(labels, layout.labels),
+        "segmentation": write_label_seg_nrrd(labels, layout.compartments_seg),
         "biometrics": write_biometrics_tsv(rows, out / biometrics_name),
-        "quality": write_quality(quality, out / "quality.json"),
+        "quality": write_quality(quality, layout.quality),
     }
     progress(1.0, f"compartments written to {out}")
     return paths
@@ -96,6 +98,7 @@ def run_surfaces(labels, out_dir: Path, progress: Optional[Progress] = None) -> 
 
     progress = progress or silent()
     out_dir = Path(out_dir)
+    layout = RunPaths(out_dir)
     if isinstance(labels, sitk.Image):
         image = validate_image(labels, "--labels", pixel_type=sitk.sitkUInt8, allow_constant=False)
     else:
@@ -122,16 +125,16 @@ def run_surfaces(labels, out_dir: Path, progress: Optional[Progress] = None) -> 
     progress(0.9, "writing files")
     files = {}
     for name, poly in surfaces.items():
-        files[f"surfaces/{name}.vtp"] = write_mesh(poly, out_dir / "surfaces" / f"{name}.vtp")
+        files[str(NAMES.surface(name))] = write_mesh(poly, layout.surface(name))
     if grid is not None:
-        files["head_mesh.vtu"] = write_mesh(grid, out_dir / "head_mesh.vtu")
+        files[str(NAMES.head_mesh)] = write_mesh(grid, layout.head_mesh)
     else:
-        (out_dir / "head_mesh.vtu").unlink(missing_ok=True)  # never leave a stale mesh beside new surfaces
-        (out_dir / "head_mesh.msh").unlink(missing_ok=True)
-    files["mesh_quality.tsv"] = write_quality_tsv(quality, out_dir / "mesh_quality.tsv")
-    files["surface_biometrics.tsv"] = write_surface_biometrics(biometrics, out_dir / "surface_biometrics.tsv")
-    if (out_dir / "biometrics.tsv").is_file():
-        files["biometrics.tsv"] = merge_biometrics_tsv(biometrics, out_dir / "biometrics.tsv")
+        layout.head_mesh.unlink(missing_ok=True)  # never leave a stale mesh beside new surfaces
+        layout.head_mesh_msh.unlink(missing_ok=True)
+    files[str(NAMES.mesh_quality)] = write_quality_tsv(quality, layout.mesh_quality)
+    files[str(NAMES.surface_biometrics)] = write_surface_biometrics(biometrics, layout.surface_biometrics)
+    if layout.biometrics.is_file():
+        files[str(NAMES.biometrics)] = merge_biometrics_tsv(biometrics, layout.biometrics)
     files.update(write_exports(surfaces, grid, out_dir))
     for problem in checks["problems"]:
         progress(0.99, f"warning: {problem}")
@@ -147,9 +150,9 @@ def _register_modality(t1_path: Path, moving_path: Path, name: str, out_dir: Pat
                        progress: Progress) -> List[Path]:
     """registration/<name>.tfm (+ .json quality record) and <name>_on_T1.nii.gz."""
     from BrainMeshLib.registration.rigid import register_files
-    reg = out_dir / "registration"
-    written = register_files(t1_path, moving_path, reg / f"{name}.tfm",
-                             out_volume=reg / f"{name}_on_T1.nii.gz", progress=progress)
+    layout = RunPaths(out_dir)
+    written = register_files(t1_path, moving_path, layout.transform(name),
+                             out_volume=layout.on_t1(name), progress=progress)
     return [written["transform"], written["quality"], written["volume"]]
 
 
@@ -211,7 +214,7 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
     given = _readable_copies(given, out_dir)
     cache = StageCache(out_dir)
     t1_path = given["T1"]
-    reg = out_dir / "registration"
+    layout = RunPaths(out_dir)
     weights = {"register": 1.0, "compartments": 3.0, "vessels": 4.0, "surfaces": 3.0,
                "hexmesh": 1.5, "flow": 0.3, "biometrics": 0.1, "report": 0.5, "scene": 0.5}
     plan = [f"register {m}" for m in ("T2", "MRA", "MRV") if m in given] + ["compartments"]
@@ -234,20 +237,20 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
                       lambda name=name, p=p: _register_modality(t1_path, given[name], name, out_dir, p))
 
     p = sub("compartments")
-    t2_tfm = reg / "T2.tfm" if "T2" in given else None
+    t2_tfm = layout.transform("T2") if "T2" in given else None
     fs_inputs = [Path(x) for x in (aseg, ribbon) if x is not None]
     cache.run("compartments", [t1_path, given.get("T2"), t2_tfm] + fs_inputs, {},
               lambda: _written(run_compartments(t1_path, given.get("T2"), out_dir, progress=p,
-                                                t2_transform=t2_tfm, biometrics_name="volume_biometrics.tsv",
+                                                t2_transform=t2_tfm, biometrics_name=NAMES.volume_biometrics.name,
                                                 aseg=aseg, ribbon=ribbon)))
 
     if "MRA" in given:
         from BrainMeshLib.workflow.vessel_stage import run_vessels
         p = sub("vessels")
-        mrv_tfm = reg / "MRV.tfm" if "MRV" in given else None
-        cache.run("vessels", [given["MRA"], given.get("MRV"), t1_path, reg / "MRA.tfm", mrv_tfm], {},
+        mrv_tfm = layout.transform("MRV") if "MRV" in given else None
+        cache.run("vessels", [given["MRA"], given.get("MRV"), t1_path, layout.transform("MRA"), mrv_tfm], {},
                   lambda: _written(run_vessels(given["MRA"], given.get("MRV"), out_dir, reference=t1_path,
-                                               mra_transform=reg / "MRA.tfm", mrv_transform=mrv_tfm,
+                                               mra_transform=layout.transform("MRA"), mrv_transform=mrv_tfm,
                                                progress=p)))
 
     _write_run_inputs(out_dir, given)
@@ -266,7 +269,7 @@ def _readable_copies(given: dict, out_dir: Path) -> dict:
     out = dict(given)
     for name, path in given.items():
         if path.name.lower().endswith(NIBABEL_SUFFIXES):
-            out[name] = write_image(read_image(path, name, pixel_type=None), out_dir / "inputs" / f"{name}.nii.gz")
+            out[name] = write_image(read_image(path, name, pixel_type=None), RunPaths(out_dir).input_copy(name))
     return out
 
 
@@ -289,6 +292,7 @@ def _run_downstream(cache, out_dir: Path, given: dict, sub, vessels: bool, compa
 
     plan = [s for s in _downstream_plan(vessels, "T1" in given, compartments) if s not in skip]
     seconds = {}
+    layout = RunPaths(out_dir)
 
     def run(stage, inputs, compute):
         started = time.perf_counter()
@@ -298,10 +302,10 @@ def _run_downstream(cache, out_dir: Path, given: dict, sub, vessels: bool, compa
     if "surfaces" in plan:
         p = sub("surfaces")
         # biometrics.tsv, which run_surfaces also updates, is the biometrics stage's output, not this one's
-        run("surfaces", [out_dir / "labels.nii.gz"],
-            lambda: [f for f in _written(run_surfaces(out_dir / "labels.nii.gz", out_dir, progress=p))
-                     if f.name != "biometrics.tsv"])
-    centerlines = out_dir / "centerlines.vtp"
+        run("surfaces", [layout.labels],
+            lambda: [f for f in _written(run_surfaces(layout.labels, out_dir, progress=p))
+                     if f.name != layout.biometrics.name])
+    centerlines = layout.centerlines
     if "hexmesh" in plan:
         from BrainMeshLib.workflow.vessel_stage import run_hexmesh
         p = sub("hexmesh")
@@ -312,9 +316,9 @@ def _run_downstream(cache, out_dir: Path, given: dict, sub, vessels: bool, compa
         run("flow", [centerlines], lambda: _written(run_flow(centerlines, out_dir, progress=p)))
     if "biometrics" in plan:
         p = sub("biometrics")
-        bio_inputs = [out_dir / "volume_biometrics.tsv", out_dir / "surface_biometrics.tsv"]
-        if (out_dir / "vessel_labels.nii.gz").is_file():
-            bio_inputs.append(out_dir / "vessel_labels.nii.gz")
+        bio_inputs = [layout.volume_biometrics, layout.surface_biometrics]
+        if layout.vessel_labels.is_file():
+            bio_inputs.append(layout.vessel_labels)
         run("biometrics", bio_inputs, lambda: [_merge_biometrics(out_dir, p)])
     if "report" in plan:
         t1_path = given["T1"]
@@ -328,7 +332,7 @@ def _run_downstream(cache, out_dir: Path, given: dict, sub, vessels: bool, compa
 
 
 #: the single stages whose results the review loop may reuse, and their cache inputs in a results folder
-RECORDED_STAGES = {"surfaces": "labels.nii.gz", "hexmesh": "centerlines.vtp", "flow": "centerlines.vtp"}
+RECORDED_STAGES = {"surfaces": NAMES.labels.name, "hexmesh": NAMES.centerlines.name, "flow": NAMES.centerlines.name}
 
 
 def record_stage(out_dir: Path, stage: str, input_path: Path, result) -> None:
@@ -340,11 +344,11 @@ def record_stage(out_dir: Path, stage: str, input_path: Path, result) -> None:
     if stage not in RECORDED_STAGES:
         return
     cache = StageCache(out_dir)
-    outputs = [f for f in _written(result) if f.name != "biometrics.tsv" and Path(f).is_file()]
+    outputs = [f for f in _written(result) if f.name != NAMES.biometrics.name and Path(f).is_file()]
     cache.record(stage, cache.key(stage, [Path(input_path)], {}), outputs)
 
 #: the run's input paths, kept so that the review loop can rebuild report and scene
-RUN_INPUTS = Path(".brainmesh") / "inputs.json"
+RUN_INPUTS = Path(NAMES.run_inputs)
 
 
 def _write_run_inputs(out_dir: Path, given: dict) -> None:
@@ -435,7 +439,8 @@ def run_update(out_dir: Path, labels=None, vessel_labels=None, progress: Optiona
 
     progress = progress or silent()
     out_dir = Path(out_dir)
-    current_path, current_vessels = out_dir / "labels.nii.gz", out_dir / "vessel_labels.nii.gz"
+    layout = RunPaths(out_dir)
+    current_path, current_vessels = layout.labels, layout.vessel_labels
     if labels is None and vessel_labels is None:
         raise InputError("nothing to update: give the edited --labels or --vessel-labels")
     if labels is not None and not current_path.is_file():
@@ -451,7 +456,7 @@ def run_update(out_dir: Path, labels=None, vessel_labels=None, progress: Optiona
                if vessel_labels is not None else None)
     cache = StageCache(out_dir)
     given = _read_run_inputs(out_dir)
-    has_compartments, has_vessels = current_path.is_file(), (out_dir / "centerlines.vtp").is_file() or vessels is not None
+    has_compartments, has_vessels = current_path.is_file(), layout.centerlines.is_file() or vessels is not None
     plan = (["compartments"] if compartments is not None else []) + (["vessels"] if vessels is not None else [])
     plan += [s for s in _downstream_plan(has_vessels, "T1" in given, has_compartments) if s not in skip]
     step = {stage: (i / len(plan), (i + 1) / len(plan)) for i, stage in enumerate(plan)}
@@ -464,7 +469,7 @@ def run_update(out_dir: Path, labels=None, vessel_labels=None, progress: Optiona
         """The edit equals the reviewer's last edit of this stage, or the file when that is the
         stage's recorded result."""
         edit = sitk.GetArrayFromImage(image)   # copies: a view of a temporary image would dangle
-        last = out_dir / ".brainmesh" / f"edited_{path.name}"
+        last = layout.edited(path.name)
         if last.is_file() and np.array_equal(edit, sitk.GetArrayFromImage(sitk.ReadImage(str(last), sitk.sitkUInt8))):
             return True
         recorded = cache.records.get(stage, {}).get("outputs", {}).get(path.name)
@@ -478,18 +483,18 @@ def run_update(out_dir: Path, labels=None, vessel_labels=None, progress: Optiona
             cache.log.append(("compartments", "unchanged"))
         else:  # also a labels.nii.gz edited in place: its stage record follows the edit
             outputs = [write_image(compartments, current_path),
-                       write_label_seg_nrrd(compartments, out_dir / "compartments.seg.nrrd")]
+                       write_label_seg_nrrd(compartments, layout.compartments_seg)]
             rows = volume_biometrics(compartments)
-            outputs.append(write_biometrics_tsv(rows, out_dir / "volume_biometrics.tsv"))
-            if not (out_dir / "surface_biometrics.tsv").is_file():  # a folder of `brainmesh compartments`
-                outputs.append(write_biometrics_tsv(rows, out_dir / "biometrics.tsv"))
+            outputs.append(write_biometrics_tsv(rows, layout.volume_biometrics))
+            if not layout.surface_biometrics.is_file():  # a folder of `brainmesh compartments`
+                outputs.append(write_biometrics_tsv(rows, layout.biometrics))
             cache.adopt("compartments", outputs)
-            write_image(compartments, out_dir / ".brainmesh" / "edited_labels.nii.gz")
+            write_image(compartments, layout.edited(layout.labels.name))
             cache.log.append(("compartments", "edited"))
             seconds["compartments"] = time.perf_counter() - started
-    if has_compartments and not (out_dir / "volume_biometrics.tsv").is_file():  # folders written stage by stage
+    if has_compartments and not layout.volume_biometrics.is_file():  # folders written stage by stage
         write_biometrics_tsv(volume_biometrics(sitk.ReadImage(str(current_path), sitk.sitkUInt8)),
-                             out_dir / "volume_biometrics.tsv")
+                             layout.volume_biometrics)
     if vessels is not None:
         started = time.perf_counter()
         p = sub("vessels")
@@ -498,7 +503,7 @@ def run_update(out_dir: Path, labels=None, vessel_labels=None, progress: Optiona
             p(1.0, "the vessels are as they were")
         else:
             from BrainMeshLib.workflow.vessel_stage import run_vessels_from_labels
-            edited = write_image(vessels, out_dir / ".brainmesh" / "edited_vessel_labels.nii.gz")
+            edited = write_image(vessels, layout.edited(layout.vessel_labels.name))
             cache.adopt("vessels", _written(run_vessels_from_labels(edited, out_dir, reference=grid_path,
                                                                     progress=p)))
             cache.log.append(("vessels", "edited"))
@@ -521,31 +526,32 @@ def _merge_biometrics(out_dir: Path, progress: Progress) -> Path:
     from BrainMeshLib.surfaces.metrics import merge_biometrics_tsv
 
     progress(0.0, "biometrics")
-    target = out_dir / "biometrics.tsv"
-    volume = out_dir / "volume_biometrics.tsv"
-    vessels = out_dir / "vessel_labels.nii.gz"
+    layout = RunPaths(out_dir)
+    target = layout.biometrics
+    volume = layout.volume_biometrics
+    vessels = layout.vessel_labels
     if vessels.is_file():
         rows = [r for r in volume_biometrics(sitk.ReadImage(str(vessels), sitk.sitkUInt8))
                 if r["structure"] in ("arteries", "veins")]
-        tmp = out_dir / ".brainmesh" / "biometrics_merge.tsv"
+        tmp = layout.biometrics_merge
         shutil.copyfile(volume, tmp)
         merge_biometrics_tsv(rows, tmp)
     else:
         tmp = volume
     with atomic_path(target) as t:
         shutil.copyfile(tmp, t)
-    surface = out_dir / "surface_biometrics.tsv"
+    surface = layout.surface_biometrics
     if surface.is_file():
         from BrainMeshLib.io.tables import read_table_tsv
         merge_biometrics_tsv(read_table_tsv(surface).rows(), target)
-    progress(1.0, "biometrics.tsv written")
+    progress(1.0, f"{target.name} written")
     return target
 
 
 def _report_inputs(out_dir: Path) -> List[Path]:
-    names = ["labels.nii.gz", "biometrics.tsv", "mesh_quality.tsv", "quality.json"]
-    files = [out_dir / n for n in names if (out_dir / n).is_file()]
-    return files + sorted((out_dir / "surfaces").glob("*.vtp"))
+    layout = RunPaths(out_dir)
+    files = [p for p in (layout.labels, layout.biometrics, layout.mesh_quality, layout.quality) if p.is_file()]
+    return files + sorted(layout.surfaces_dir.glob("*.vtp"))
 
 
 def _write_run_report(out_dir: Path, t1_path: Path, progress: Progress) -> List[Path]:
@@ -558,28 +564,30 @@ def _write_run_report(out_dir: Path, t1_path: Path, progress: Progress) -> List[
     from BrainMeshLib.io.vtkio import read_mesh
 
     progress(0.0, "report")
-    labels = sitk.ReadImage(str(out_dir / "labels.nii.gz"), sitk.sitkUInt8)
-    vessel_labels = out_dir / "vessel_labels.nii.gz"
+    layout = RunPaths(out_dir)
+    labels = sitk.ReadImage(str(layout.labels), sitk.sitkUInt8)
+    vessel_labels = layout.vessel_labels
     if vessel_labels.is_file():  # vessels drawn over the compartments in the overlays
         v = sitk.ReadImage(str(vessel_labels), sitk.sitkUInt8)
         labels = sitk.Mask(labels, sitk.Equal(v, 0)) + v
-    surfaces = {p.stem: read_mesh(p) for p in sorted((out_dir / "surfaces").glob("*.vtp"))}
-    rows = lambda name: read_table_tsv(out_dir / name).rows() if (out_dir / name).is_file() else []  # noqa: E731
-    quality = out_dir / "quality.json"
+    surfaces = {p.stem: read_mesh(p) for p in sorted(layout.surfaces_dir.glob("*.vtp"))}
+    rows = lambda path: read_table_tsv(path).rows() if path.is_file() else []  # noqa: E731
+    quality = layout.quality
     html = write_report(out_dir, sitk.ReadImage(str(t1_path), sitk.sitkFloat32), labels, surfaces,
-                        rows("biometrics.tsv"), rows("mesh_quality.tsv"),
+                        rows(layout.biometrics), rows(layout.mesh_quality),
                         run_quality=json.loads(quality.read_text(encoding="utf-8")) if quality.is_file() else None)
     progress(1.0, f"wrote {html}")
-    return [html] + sorted((out_dir / "report_files").glob("*"))
+    return [html] + sorted(layout.report_files.glob("*"))
 
 
 def _scene_inputs(out_dir: Path, given: dict) -> List[Path]:
     """Every file the scene references (its key changes when any of them does)."""
     files = list(given.values())
+    left_out = tuple(d.name for d in (NAMES.cache_dir, NAMES.report_files, NAMES.curves_dir))
     for p in sorted(out_dir.rglob("*")):
         rel = p.relative_to(out_dir).parts
-        if (p.is_file() and not p.name.startswith(".") and rel[0] not in (".brainmesh", "report_files", "centerlines")
-                and not p.name.startswith("scene")
+        if (p.is_file() and not p.name.startswith(".") and rel[0] not in left_out
+                and not p.name.startswith(NAMES.scene_mrml.stem)
                 and p.suffix in (".gz", ".nrrd", ".vtp", ".vtu", ".tsv", ".tfm", ".json")):
             files.append(p)
     return files
@@ -595,38 +603,39 @@ def write_run_scene(out_dir: Path, given: dict, progress: Progress) -> List[Path
     """
     from BrainMeshLib.slicer.mrml import SceneBuilder
     progress(0.0, "building the scene")
+    layout = RunPaths(out_dir)
     builder = SceneBuilder("BrainMesh")
     for name, path in given.items():
         builder.add_volume(name, path)
     for name in ("T2", "MRA", "MRV"):
-        tfm = out_dir / "registration" / f"{name}.tfm"
+        tfm = layout.transform(name)
         if name in given and tfm.is_file():
             builder.add_transform(f"{name} to T1", tfm, applies_to=[name])
-    for seg, title in (("compartments.seg.nrrd", "compartments"), ("vessels.seg.nrrd", "vessels")):
-        if (out_dir / seg).is_file():
-            builder.add_segmentation(title, out_dir / seg, reference_volume="T1")
-    for vtp in sorted((out_dir / "surfaces").glob("*.vtp")):
+    for seg, title in ((layout.compartments_seg, "compartments"), (layout.vessels_seg, "vessels")):
+        if seg.is_file():
+            builder.add_segmentation(title, seg, reference_volume="T1")
+    for vtp in sorted(layout.surfaces_dir.glob("*.vtp")):
         builder.add_model(vtp.stem, vtp, folder="surfaces")
-    for mesh, title, color in (("head_mesh.vtu", "head tetrahedral mesh", (200, 180, 160)),
-                               ("hexmesh.vtu", "vessel hexahedral mesh", (230, 80, 80))):
-        if (out_dir / mesh).is_file():
-            builder.add_model(title, out_dir / mesh, color=color, folder="meshes")
+    for mesh, title, color in ((layout.head_mesh, "head tetrahedral mesh", (200, 180, 160)),
+                               (layout.hexmesh, "vessel hexahedral mesh", (230, 80, 80))):
+        if mesh.is_file():
+            builder.add_model(title, mesh, color=color, folder="meshes")
     from BrainMeshLib.slicer.mrml import FLOW_ARRAY
-    if (out_dir / "centerlines_flow.vtp").is_file():   # coloured by flow (mL/min)
-        builder.add_model("centerlines with flow", out_dir / "centerlines_flow.vtp", color=(255, 255, 0),
+    if layout.centerlines_flow.is_file():   # coloured by flow (mL/min)
+        builder.add_model("centerlines with flow", layout.centerlines_flow, color=(255, 255, 0),
                           folder="flow", scalars=FLOW_ARRAY)
-    if (out_dir / "dye.tsv").is_file() and (out_dir / "dye.vtp").is_file():   # the artificial angiogram
-        builder.add_dye_sequence("dye", out_dir / "dye.tsv", out_dir / "dye.vtp", folder="flow")
-    for table in ("biometrics", "mesh_quality", "branches", "flow", "dye", "hex_quality"):
-        if (out_dir / f"{table}.tsv").is_file():
-            builder.add_table(table, out_dir / f"{table}.tsv")
-    if (out_dir / "centerlines.mrk.json").is_file():
-        builder.add_curves("centerlines", out_dir / "centerlines.mrk.json")
-    builder.write(out_dir / "scene.mrml", out_dir / "scene.mrb")  # curves go to centerlines/<curve>.mrk.json
+    if layout.dye.is_file() and layout.dye_vtp.is_file():   # the artificial angiogram
+        builder.add_dye_sequence("dye", layout.dye, layout.dye_vtp, folder="flow")
+    for table in (layout.biometrics, layout.mesh_quality, layout.branches, layout.flow, layout.dye, layout.hex_quality):
+        if table.is_file():
+            builder.add_table(table.stem, table)
+    if layout.centerlines_mrk.is_file():
+        builder.add_curves("centerlines", layout.centerlines_mrk)
+    builder.write(layout.scene_mrml, layout.scene_mrb)  # curves go to centerlines/<curve>.mrk.json
     progress(1.0, "scene written")
-    extra = [out_dir / f for f in ("dye.seq.mrb", "dye_frame.vtk", "BrainMeshViridis.ctbl") if (out_dir / f).is_file()]
-    return ([out_dir / "scene.mrml", out_dir / "scene.mrb"] + extra
-            + sorted((out_dir / "centerlines").glob("*.mrk.json")))
+    extra = [f for f in (layout.dye_sequence, layout.dye_frame, layout.color_table) if f.is_file()]
+    return ([layout.scene_mrml, layout.scene_mrb] + extra
+            + sorted(layout.curves_dir.glob("*.mrk.json")))
 
 
 #: T1 voxel size of the demo phantom (mm): the whole demo in a few minutes on 2 cores
@@ -645,7 +654,7 @@ def run_demo(out_dir: Path, seed: int = 0, spacing_mm: Optional[float] = DEMO_SP
 
     progress = progress or silent()
     out_dir = Path(out_dir)
-    phantom_dir = out_dir / "phantom"
+    phantom_dir = RunPaths(out_dir).phantom_dir
     p = progress.sub("phantom", 0.0, 0.2)
     StageCache(out_dir).run("phantom", [], {"seed": seed, "spacing_mm": spacing_mm},
                             lambda: list(write_phantom(phantom_dir, seed=seed, spacing_mm=spacing_mm,

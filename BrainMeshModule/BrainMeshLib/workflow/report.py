@@ -18,6 +18,7 @@ import vtk
 
 from BrainMeshLib.core import labels as L
 from BrainMeshLib.core.atomic import atomic_path, write_text
+from BrainMeshLib.core.run_paths import RunPaths
 
 PathLike = Union[str, os.PathLike]
 
@@ -214,7 +215,7 @@ def write_report(out_dir: PathLike, t1: Optional[sitk.Image], labels: sitk.Image
     Path of report.html.
     """
     out_dir = Path(out_dir)
-    pics = out_dir / "report_files"
+    pics = RunPaths(out_dir).report_files
     pics.mkdir(parents=True, exist_ok=True)
     if t1 is None:
         t1 = sitk.Cast(labels, sitk.sitkFloat32) * 0.0
@@ -249,4 +250,4 @@ th {{ background: #eee; }} .ok {{ color: #176317; }} .bad {{ color: #a01010; fon
 {_table(quality_rows, ['mesh', 'measure', 'min', 'mean', 'max', 'fraction_ok'])}
 </body></html>
 """
-    return write_text(out_dir / "report.html", page)
+    return write_text(RunPaths(out_dir).report, page)

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Optional
 
 from BrainMeshLib.core.progress import Progress
+from BrainMeshLib.core.run_paths import RunPaths
 
 
 # ---- vessels (owner: vessel segmentation) ----
@@ -258,18 +259,19 @@ def _vessel_outputs(labels, systems, out_dir: Path, progress: Progress, summary_
     rows = branch_rows(centerlines)
 
     progress(0.95, "writing")
-    paths = {"labels": write_image(labels, out_dir / "vessel_labels.nii.gz"),
-             "seg": write_label_seg_nrrd(labels, out_dir / "vessels.seg.nrrd", label_values=[L.ARTERIES, L.VEINS])}
+    layout = RunPaths(out_dir)
+    paths = {"labels": write_image(labels, layout.vessel_labels),
+             "seg": write_label_seg_nrrd(labels, layout.vessels_seg, label_values=[L.ARTERIES, L.VEINS])}
     for name, surf in surfaces.items():
-        paths[name] = write_mesh(surf, out_dir / "surfaces" / f"{name}.vtp")
-    paths["centerlines"] = write_mesh(centerlines, out_dir / "centerlines.vtp")
-    paths["markups"] = write_centerlines_mrk_json(centerlines, out_dir / "centerlines.mrk.json")
-    paths["branches"] = write_branches_tsv(rows, out_dir / "branches.tsv")
+        paths[name] = write_mesh(surf, layout.surface(name))
+    paths["centerlines"] = write_mesh(centerlines, layout.centerlines)
+    paths["markups"] = write_centerlines_mrk_json(centerlines, layout.centerlines_mrk)
+    paths["branches"] = write_branches_tsv(rows, layout.branches)
     volumes = system_volumes_ml(labels)
     summary = {"volumes_ml": volumes, "n_branches": len(rows), **summary_extra,
                "centerline_pieces_done": report.pieces_done, "centerline_failures": report.failures,
                "centerline_recovered": report.recovered}
-    paths["report"] = write_text(out_dir / "vessels.json", json.dumps(summary, indent=2, default=str) + "\n")
+    paths["report"] = write_text(layout.vessels_json, json.dumps(summary, indent=2, default=str) + "\n")
     progress(1.0, f"arteries {volumes['artery']:.1f} mL, veins {volumes['vein']:.1f} mL, {len(rows)} branches")
     return {"paths": paths, "labels": labels, "centerlines": centerlines, "surfaces": surfaces,
             "rows": rows, "centerline_report": report, "summary": summary}
@@ -315,11 +317,12 @@ def run_hexmesh(centerlines, out_dir: Path, progress: Optional[Progress] = None)
     table = quality_table(quality_rows(result.grid, extra=extra))
     progress(0.85, "writing")
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = {"hexmesh.vtu": write_mesh(result.grid, out_dir / "hexmesh.vtu"),
-             "hexmesh_boundary.vtp": write_mesh(result.boundary, out_dir / "hexmesh_boundary.vtp")}
-    write_gmsh(result, out_dir / "hexmesh.msh")
-    paths["hexmesh.msh"] = out_dir / "hexmesh.msh"
-    paths["hex_quality.tsv"] = write_text(out_dir / "hex_quality.tsv", table)
+    layout = RunPaths(out_dir)
+    paths = {layout.hexmesh.name: write_mesh(result.grid, layout.hexmesh),
+             layout.hexmesh_boundary.name: write_mesh(result.boundary, layout.hexmesh_boundary)}
+    write_gmsh(result, layout.hexmesh_msh)
+    paths[layout.hexmesh_msh.name] = layout.hexmesh_msh
+    paths[layout.hex_quality.name] = write_text(layout.hex_quality, table)
     progress(1.0, f"{result.grid.GetNumberOfCells()} hexahedra, {result.segments_meshed}/{result.segments_total} "
                   f"segments, {result.junctions_meshed}/{result.junctions_total} junctions")
     return {"paths": paths, "result": result, "notes": result.notes}
@@ -350,14 +353,15 @@ def run_flow(centerlines, out_dir: Path, progress: Optional[Progress] = None) ->
     progress(0.4, "dye transport, 10 s")
     dye = run_dye(flow)
     progress(0.7, "writing")
-    texts = {"flow.tsv": flow_table(flow), "dye.tsv": dye_table(dye)}
-    meshes = {"centerlines_flow.vtp": flow_polydata(flow), "dye.vtp": dye_polydata(dye)}
+    layout = RunPaths(out_dir)
+    texts = {layout.flow: flow_table(flow), layout.dye: dye_table(dye)}
+    meshes = {layout.centerlines_flow: flow_polydata(flow), layout.dye_vtp: dye_polydata(dye)}
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {}
-    for name, text in texts.items():
-        paths[name] = write_text(out_dir / name, text)
-    for name, mesh in meshes.items():
-        paths[name] = write_mesh(mesh, out_dir / name)
+    for path, text in texts.items():
+        paths[path.name] = write_text(path, text)
+    for path, mesh in meshes.items():
+        paths[path.name] = write_mesh(mesh, path)
     progress(1.0, f"inflow {flow.total_inflow_ml_min('artery'):.1f} mL/min, "
                   f"junction mass error {flow.junction_mass_error():.1e}")
     return {"paths": paths, "flow": flow, "dye": dye, "notes": flow.notes}
