@@ -30,6 +30,7 @@ import numpy as np
 from BrainMeshLib.core.atomic import write_text
 
 from BrainMeshLib.flow.network import FlowResult
+from BrainMeshLib.flow.network import flow_polydata
 
 
 class StepSignal:
@@ -264,7 +265,6 @@ def dye_polydata(result: DyeResult):
     """The centerline model with one point array per output time, ``Concentration_t000`` ...
     (index i is time i * dt; the times are in the field array ``TimeValues``), for animation."""
     from vtk.util import numpy_support
-    from BrainMeshLib.flow.network import flow_polydata
     width = max(3, len(str(len(result.times_s) - 1)))
     pdata = {f"Concentration_t{i:0{width}d}": [pc[i] for pc in result.point_concentration]
              for i in range(len(result.times_s))}

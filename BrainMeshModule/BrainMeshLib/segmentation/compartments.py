@@ -38,6 +38,8 @@ from BrainMeshLib.core.progress import Progress, silent
 from BrainMeshLib.segmentation.sulcal_seam import sulcal_seam
 from BrainMeshLib.segmentation.skull_scalp import head_mask, outer_skull, skull_from_t1
 from BrainMeshLib.segmentation.tissues import CSF_CLASS, GM_CLASS, WM_CLASS, classify_tissues, refine_grey_white
+from BrainMeshLib.registration.rigid import register_rigid
+from BrainMeshLib.segmentation.learned_brain import learned_brain_available, learned_brain_mask, learned_brain_reason
 
 #: the choices of each option that takes a name, and the message refusing another one
 _CHOICES = {
@@ -179,7 +181,6 @@ def t2_onto_t1(t1: sitk.Image, t2: sitk.Image, t2_to_t1: Optional[sitk.Transform
     if t2_to_t1 is None:
         if same_grid(t1, t2):
             return sitk.Cast(t2, sitk.sitkFloat32)
-        from BrainMeshLib.registration.rigid import register_rigid
         t2_to_t1 = register_rigid(t1, t2, progress=progress).transform
     return sitk.Resample(sitk.Cast(t2, sitk.sitkFloat32), t1, t2_to_t1, interp, 0.0, sitk.sitkFloat32)
 
@@ -347,7 +348,6 @@ def guided_brain(classical: np.ndarray, learned: np.ndarray, spacing_mm, margin_
 
 def _learned_brain(t1: sitk.Image, head: np.ndarray, method: str, progress: Progress):
     """(brain mask or None, what ran) for the option *method*: "auto", "learned" or "classical"."""
-    from BrainMeshLib.segmentation.learned_brain import learned_brain_available, learned_brain_mask, learned_brain_reason
     if method not in ("auto", "learned", "classical"):
         raise InputError(f"brain_extraction: {method!r}; choose auto, learned or classical")
     if method == "classical":
@@ -503,13 +503,13 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
                 [t1_tissue, t2_tissue], icv_img, sigmas=[sigma, noise_sigma(t2_tissue, icv_img)])
         else:
             t1_tissue = denoise_nonlocal(t1_tissue, icv_img, sigma=sigma)
+    tis = None
     for it in range(int(opt.tissue_bias_iterations) + 1):
-        if it:
+        if tis is not None:
             # residual bias measured on the classified grey and white matter (Wells 1996)
             t1_tissue = bias_from_tissues(t1_tissue, tis.classes, tis.posteriors)
             if t2_tissue is not None and not noisy:
-                # (classes of a noisy T1 put partial-volume CSF, bright on T2, into the T2
-                # field: phantom at 9 % noise, residual T2 field 0.96-1.04 -> 0.93-1.06)
+                # a noisy T1's classes put partial-volume CSF, bright on T2, into the T2 field
                 t2_tissue = bias_from_tissues(t2_tissue, tis.classes, tis.posteriors)
         last = it == int(opt.tissue_bias_iterations)
         # the passes before the last only measure the residual field (20 mm smooth, from the

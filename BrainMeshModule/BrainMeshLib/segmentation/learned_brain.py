@@ -28,6 +28,7 @@ import numpy as np
 import SimpleITK as sitk
 
 from BrainMeshLib.core.errors import InputError
+from BrainMeshLib.core.atomic import atomic_path
 
 #: deepbet's model files inside its installed distribution (the wheel puts them at site-packages/data/)
 BBOX_MODEL = "data/models/bbox_model.pt"
@@ -323,7 +324,6 @@ def _graph_bytes(model_path: Path, rebuild: bool = False) -> bytes:
         return cached.read_bytes()
     data = _linknet_onnx(read_torchscript(model_path)[0])
     try:
-        from BrainMeshLib.core.atomic import atomic_path
         with atomic_path(cached) as tmp:
             tmp.write_bytes(data)
     except OSError:

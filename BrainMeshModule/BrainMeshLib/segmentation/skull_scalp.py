@@ -29,6 +29,8 @@ from scipy import ndimage as ndi
 
 from BrainMeshLib.segmentation.brain import _margin_vox, close_mm, dilate_mm, erode_mm, largest_component, open_mm
 from BrainMeshLib.core.masks import bounding_box
+from BrainMeshLib.segmentation.brain import estimate_intensities
+from BrainMeshLib.segmentation.bias import noise_sigma
 
 
 def _fill_holes_slicewise(mask: np.ndarray) -> np.ndarray:
@@ -289,7 +291,6 @@ def outer_table_along_normals(t1: np.ndarray, cavity: np.ndarray, head: np.ndarr
 
 def _head_intensities(t1: np.ndarray, head: np.ndarray, spacing_mm):
     """Grey/white T1 levels read 15 mm inside the head, away from the scalp's fat."""
-    from BrainMeshLib.segmentation.brain import estimate_intensities
     core = erode_mm(head, 15.0, spacing_mm)
     return estimate_intensities(t1, core if core.sum() > 1000 else head)
 
@@ -398,7 +399,6 @@ def outer_table_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
         return outer
     cavity = cavity_from_outer_table(outer, brain, h, sp, skull_thickness_mm=skull_thickness_mm,
                                      margin_mm=margin_mm)
-    from BrainMeshLib.segmentation.bias import noise_sigma
     return outer_table_along_normals(a, cavity, h, sp, outer, noise_sd=noise_sigma(t1, head),
                                      dark_below=dark_level) & h
 

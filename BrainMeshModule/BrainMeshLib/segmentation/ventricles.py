@@ -24,6 +24,9 @@ from scipy import ndimage as ndi
 from BrainMeshLib.core.labels import CSF, FOURTH_VENTRICLE, LATERAL_VENTRICLES, THIRD_VENTRICLE
 from BrainMeshLib.core.masks import bounding_box
 from BrainMeshLib.core.progress import Progress
+from BrainMeshLib.registration import atlas
+from BrainMeshLib.segmentation.csf import split_ventricles
+from BrainMeshLib.core.errors import InputError
 
 #: the atlas naming is trusted when this share of the lateral prior's core is CSF on the subject
 #: (a template registered to a head unlike a brain, as the phantom, places it partly on tissue)
@@ -214,9 +217,6 @@ def name_ventricles(mode: str, t1: sitk.Image, icv: np.ndarray, csf: np.ndarray,
     ``ventricle_naming`` ("atlas" or "geometry"), ``ventricle_sources`` (per ventricle, which
     naming it came from, :func:`combine_namings`), ``atlas_quality`` and ``atlas_note``.
     """
-    from BrainMeshLib.registration import atlas
-    from BrainMeshLib.segmentation.csf import split_ventricles
-    from BrainMeshLib.core.errors import InputError
     if mode not in ("auto", "atlas", "none"):
         raise InputError(f"atlas option {mode!r}: use 'auto', 'atlas' or 'none'")
     record = {"ventricle_naming": "geometry", "ventricle_sources": None, "atlas_quality": None, "atlas_note": ""}

@@ -7,8 +7,33 @@ Each function validates all its inputs before it writes anything.
 from pathlib import Path
 from typing import List, Optional
 
+from BrainMeshLib.core import labels as L
+from BrainMeshLib.core.atomic import atomic_path, write_text
+from BrainMeshLib.core.errors import InputError
 from BrainMeshLib.core.progress import Progress, silent
 from BrainMeshLib.core.run_paths import NAMES, RunPaths
+from BrainMeshLib.io.freesurfer import align_freesurfer_labels, read_freesurfer_labels, with_freesurfer_brain
+from BrainMeshLib.io.headgate import check_head
+from BrainMeshLib.io.imageio import NIBABEL_SUFFIXES, read_image, validate_image, write_image
+from BrainMeshLib.io.segio import read_seg_nrrd, write_label_seg_nrrd
+from BrainMeshLib.io.tables import read_table_tsv
+from BrainMeshLib.io.vtkio import read_mesh, write_mesh
+from BrainMeshLib.phantom.writer import write_phantom
+from BrainMeshLib.registration.rigid import register_files
+from BrainMeshLib.segmentation.compartments import segment_compartments
+from BrainMeshLib.slicer.mrml import SceneBuilder
+from BrainMeshLib.slicer.scalars import FLOW_ARRAY
+from BrainMeshLib.surfaces.checks import check_surfaces
+from BrainMeshLib.surfaces.extraction import extract_surfaces
+from BrainMeshLib.surfaces.metrics import merge_biometrics_tsv, surface_biometrics, write_surface_biometrics
+from BrainMeshLib.vessels.vmtk_shim import require_vmtk
+from BrainMeshLib.volume_mesh.exports import write_exports
+from BrainMeshLib.volume_mesh.quality import mesh_quality, surface_quality, write_quality_tsv
+from BrainMeshLib.volume_mesh.tetrahedra import mesh_notes, tetrahedralize
+from BrainMeshLib.workflow.biometrics import volume_biometrics, write_biometrics_tsv
+from BrainMeshLib.workflow.cache import file_digest, StageCache
+from BrainMeshLib.workflow.report import write_report
+from BrainMeshLib.workflow.vessel_stage import run_flow, run_hexmesh, run_vessels, run_vessels_from_labels
 
 
 def run_compartments(t1, t2, out_dir: Path, progress: Optional[Progress] = None,
@@ -24,10 +49,6 @@ def run_compartments(t1, t2, out_dir: Path, progress: Optional[Progress] = None,
     brain labels replace BrainMesh's inside the cranial cavity (:mod:`.freesurfer`); scalp,
     skull and the cavity stay BrainMesh's.
     """
-    from BrainMeshLib.workflow.biometrics import volume_biometrics, write_biometrics_tsv
-    from BrainMeshLib.segmentation.compartments import segment_compartments
-    from BrainMeshLib.io.imageio import read_image, write_image
-    from BrainMeshLib.io.segio import write_label_seg_nrrd
 
     progress = progress or silent()
     # every input is read and validated before anything is written
@@ -35,10 +56,8 @@ def run_compartments(t1, t2, out_dir: Path, progress: Optional[Progress] = None,
     t2_img = read_image(t2, "T2") if t2 is not None else None
     fs_labels = None
     if aseg is not None:
-        from BrainMeshLib.io.freesurfer import read_freesurfer_labels
         fs_labels = read_freesurfer_labels(aseg, ribbon)
     elif ribbon is not None:
-        from BrainMeshLib.core.errors import InputError
         raise InputError("--ribbon: needs --aseg (the ribbon refines an aseg's cortex)")
     if isinstance(t2_transform, (str, Path)):
         import SimpleITK as sitk
@@ -47,7 +66,6 @@ def run_compartments(t1, t2, out_dir: Path, progress: Optional[Progress] = None,
                                   progress=progress.sub("compartments", 0.0, 0.9))
     labels, quality = result.labels, dict(result.quality)
     if fs_labels is not None:
-        from BrainMeshLib.io.freesurfer import align_freesurfer_labels, with_freesurfer_brain
         progress(0.9, "FreeSurfer labels onto the T1")
         fs_on_t1, fs_quality = align_freesurfer_labels(fs_labels, labels)
         labels = with_freesurfer_brain(labels, fs_on_t1)
@@ -71,7 +89,6 @@ def run_compartments(t1, t2, out_dir: Path, progress: Optional[Progress] = None,
 def write_quality(quality: dict, path: Path) -> Path:
     """The run's quality record (head gate, brain extraction, atlas, flags) as JSON, atomically."""
     import json
-    from BrainMeshLib.core.atomic import write_text
     return write_text(Path(path), json.dumps(quality, indent=2, sort_keys=True, default=str) + "\n")
 
 
@@ -85,16 +102,6 @@ def run_surfaces(labels, out_dir: Path, progress: Optional[Progress] = None) -> 
     """
     import numpy as np
     import SimpleITK as sitk
-    from BrainMeshLib.core import labels as L
-    from BrainMeshLib.core.errors import InputError
-    from BrainMeshLib.volume_mesh.exports import write_exports
-    from BrainMeshLib.io.imageio import read_image, validate_image
-    from BrainMeshLib.volume_mesh.quality import mesh_quality, surface_quality, write_quality_tsv
-    from BrainMeshLib.surfaces.checks import check_surfaces
-    from BrainMeshLib.surfaces.metrics import merge_biometrics_tsv, surface_biometrics, write_surface_biometrics
-    from BrainMeshLib.surfaces.extraction import extract_surfaces
-    from BrainMeshLib.volume_mesh.tetrahedra import mesh_notes, tetrahedralize
-    from BrainMeshLib.io.vtkio import write_mesh
 
     progress = progress or silent()
     out_dir = Path(out_dir)
@@ -149,7 +156,6 @@ def run_surfaces(labels, out_dir: Path, progress: Optional[Progress] = None) -> 
 def _register_modality(t1_path: Path, moving_path: Path, name: str, out_dir: Path,
                        progress: Progress) -> List[Path]:
     """registration/<name>.tfm (+ .json quality record) and <name>_on_T1.nii.gz."""
-    from BrainMeshLib.registration.rigid import register_files
     layout = RunPaths(out_dir)
     written = register_files(t1_path, moving_path, layout.transform(name),
                              out_volume=layout.on_t1(name), progress=progress)
@@ -190,10 +196,6 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
     -------
     dict: "log" (list of (stage, "ran" | "reused")).
     """
-    from BrainMeshLib.workflow.cache import StageCache
-    from BrainMeshLib.core.errors import InputError
-    from BrainMeshLib.io.headgate import check_head
-    from BrainMeshLib.io.imageio import read_image
 
     progress = progress or silent()
     out_dir = Path(out_dir)
@@ -203,12 +205,10 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
         if name == "T1":
             check_head(image, name)
     if aseg is not None:
-        from BrainMeshLib.io.freesurfer import read_freesurfer_labels
         read_freesurfer_labels(aseg, ribbon)
     elif ribbon is not None:
         raise InputError("--ribbon: needs --aseg (the ribbon refines an aseg's cortex)")
     if "MRA" in given:   # the vessel stage's VMTK, before hours of the other stages
-        from BrainMeshLib.vessels.vmtk_shim import require_vmtk
         require_vmtk()
     out_dir.mkdir(parents=True, exist_ok=True)
     given = _readable_copies(given, out_dir)
@@ -245,7 +245,6 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
                                                 aseg=aseg, ribbon=ribbon)))
 
     if "MRA" in given:
-        from BrainMeshLib.workflow.vessel_stage import run_vessels
         p = sub("vessels")
         mrv_tfm = layout.transform("MRV") if "MRV" in given else None
         cache.run("vessels", [given["MRA"], given.get("MRV"), t1_path, layout.transform("MRA"), mrv_tfm], {},
@@ -265,7 +264,6 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
 def _readable_copies(given: dict, out_dir: Path) -> dict:
     """Inputs only nibabel reads (FreeSurfer .mgz) as NIfTI copies in out_dir/inputs/, so that
     every stage, the report and Slicer's storage nodes read them as they read any volume."""
-    from BrainMeshLib.io.imageio import NIBABEL_SUFFIXES, read_image, write_image
     out = dict(given)
     for name, path in given.items():
         if path.name.lower().endswith(NIBABEL_SUFFIXES):
@@ -307,11 +305,9 @@ def _run_downstream(cache, out_dir: Path, given: dict, sub, vessels: bool, compa
                      if f.name != layout.biometrics.name])
     centerlines = layout.centerlines
     if "hexmesh" in plan:
-        from BrainMeshLib.workflow.vessel_stage import run_hexmesh
         p = sub("hexmesh")
         run("hexmesh", [centerlines], lambda: _written(run_hexmesh(centerlines, out_dir, progress=p)))
     if "flow" in plan:
-        from BrainMeshLib.workflow.vessel_stage import run_flow
         p = sub("flow")
         run("flow", [centerlines], lambda: _written(run_flow(centerlines, out_dir, progress=p)))
     if "biometrics" in plan:
@@ -340,7 +336,6 @@ def record_stage(out_dir: Path, stage: str, input_path: Path, result) -> None:
     in the folder's stage cache, under the key ``run`` and ``update`` give it, so that a later
     review reuses it instead of recomputing it. Stages other than RECORDED_STAGES are ignored.
     """
-    from BrainMeshLib.workflow.cache import StageCache
     if stage not in RECORDED_STAGES:
         return
     cache = StageCache(out_dir)
@@ -354,7 +349,6 @@ RUN_INPUTS = Path(NAMES.run_inputs)
 def _write_run_inputs(out_dir: Path, given: dict) -> None:
     import json
 
-    from BrainMeshLib.core.atomic import write_text
     write_text(out_dir / RUN_INPUTS,
                json.dumps({k: str(Path(v).resolve()) for k, v in given.items()}, indent=1, sort_keys=True) + "\n")
 
@@ -375,9 +369,6 @@ def _edited_labels(edited, reference, what: str, allowed) -> "object":
     import numpy as np
     import SimpleITK as sitk
 
-    from BrainMeshLib.core.errors import InputError
-    from BrainMeshLib.io.imageio import read_image, validate_image
-    from BrainMeshLib.io.segio import read_seg_nrrd
 
     if isinstance(edited, sitk.Image):
         image = validate_image(edited, what, pixel_type=sitk.sitkUInt8, allow_constant=True)
@@ -430,12 +421,6 @@ def run_update(out_dir: Path, labels=None, vessel_labels=None, progress: Optiona
     import SimpleITK as sitk
     import numpy as np
 
-    from BrainMeshLib.core import labels as L
-    from BrainMeshLib.workflow.biometrics import volume_biometrics, write_biometrics_tsv
-    from BrainMeshLib.workflow.cache import StageCache, file_digest
-    from BrainMeshLib.core.errors import InputError
-    from BrainMeshLib.io.imageio import write_image
-    from BrainMeshLib.io.segio import write_label_seg_nrrd
 
     progress = progress or silent()
     out_dir = Path(out_dir)
@@ -502,7 +487,6 @@ def run_update(out_dir: Path, labels=None, vessel_labels=None, progress: Optiona
             cache.log.append(("vessels", "unchanged"))
             p(1.0, "the vessels are as they were")
         else:
-            from BrainMeshLib.workflow.vessel_stage import run_vessels_from_labels
             edited = write_image(vessels, layout.edited(layout.vessel_labels.name))
             cache.adopt("vessels", _written(run_vessels_from_labels(edited, out_dir, reference=grid_path,
                                                                     progress=p)))
@@ -521,9 +505,6 @@ def _merge_biometrics(out_dir: Path, progress: Progress) -> Path:
 
     import SimpleITK as sitk
 
-    from BrainMeshLib.core.atomic import atomic_path
-    from BrainMeshLib.workflow.biometrics import volume_biometrics, write_biometrics_tsv
-    from BrainMeshLib.surfaces.metrics import merge_biometrics_tsv
 
     progress(0.0, "biometrics")
     layout = RunPaths(out_dir)
@@ -542,7 +523,6 @@ def _merge_biometrics(out_dir: Path, progress: Progress) -> Path:
         shutil.copyfile(tmp, t)
     surface = layout.surface_biometrics
     if surface.is_file():
-        from BrainMeshLib.io.tables import read_table_tsv
         merge_biometrics_tsv(read_table_tsv(surface).rows(), target)
     progress(1.0, f"{target.name} written")
     return target
@@ -559,9 +539,6 @@ def _write_run_report(out_dir: Path, t1_path: Path, progress: Progress) -> List[
 
     import SimpleITK as sitk
 
-    from BrainMeshLib.workflow.report import write_report
-    from BrainMeshLib.io.tables import read_table_tsv
-    from BrainMeshLib.io.vtkio import read_mesh
 
     progress(0.0, "report")
     layout = RunPaths(out_dir)
@@ -601,7 +578,6 @@ def write_run_scene(out_dir: Path, given: dict, progress: Progress) -> List[Path
     surfaces, the tetrahedral and hexahedral meshes and the flow-coloured centerlines are
     models; centerlines are curves with a Radius measurement; tables carry units.
     """
-    from BrainMeshLib.slicer.mrml import SceneBuilder
     progress(0.0, "building the scene")
     layout = RunPaths(out_dir)
     builder = SceneBuilder("BrainMesh")
@@ -620,7 +596,6 @@ def write_run_scene(out_dir: Path, given: dict, progress: Progress) -> List[Path
                                (layout.hexmesh, "vessel hexahedral mesh", (230, 80, 80))):
         if mesh.is_file():
             builder.add_model(title, mesh, color=color, folder="meshes")
-    from BrainMeshLib.slicer.scalars import FLOW_ARRAY
     if layout.centerlines_flow.is_file():   # coloured by flow (mL/min)
         builder.add_model("centerlines with flow", layout.centerlines_flow, color=(255, 255, 0),
                           folder="flow", scalars=FLOW_ARRAY)
@@ -649,8 +624,6 @@ def run_demo(out_dir: Path, seed: int = 0, spacing_mm: Optional[float] = DEMO_SP
     Writes *out_dir*/phantom/ (the phantom and its truth, see ``brainmesh phantom``) and
     the run's outputs in *out_dir* itself.
     """
-    from BrainMeshLib.workflow.cache import StageCache
-    from BrainMeshLib.phantom.writer import write_phantom
 
     progress = progress or silent()
     out_dir = Path(out_dir)

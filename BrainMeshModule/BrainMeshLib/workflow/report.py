@@ -86,11 +86,9 @@ def _render(surfaces: Dict[str, vtk.vtkPolyData], path: Path, view: str, size=(6
     window.SetOffScreenRendering(1)
     window.SetSize(*size)
     window.AddRenderer(renderer)
-    bounds = None
     for name, poly in surfaces.items():
         data = poly
         if clip:
-            b = poly.GetBounds()
             plane = vtk.vtkPlane()
             center = next(iter(surfaces.values())).GetCenter()
             plane.SetOrigin(center)

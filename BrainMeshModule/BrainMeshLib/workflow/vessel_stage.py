@@ -6,8 +6,27 @@ Called by the ``brainmesh`` CLI (vessels, hexmesh, flow) and by the Slicer logic
 from pathlib import Path
 from typing import Optional
 
-from BrainMeshLib.core.progress import Progress
+from BrainMeshLib.core import labels as L
+from BrainMeshLib.core.atomic import write_text
+from BrainMeshLib.core.errors import InputError
+from BrainMeshLib.core.progress import Progress, silent
 from BrainMeshLib.core.run_paths import RunPaths
+from BrainMeshLib.flow.dye import dye_polydata, dye_table, run_dye
+from BrainMeshLib.flow.network import flow_polydata, flow_table, solve_flow
+from BrainMeshLib.hexmesh.builder import build_hexmesh, write_gmsh
+from BrainMeshLib.hexmesh.quality import quality_rows, quality_table
+from BrainMeshLib.io.imageio import read_image, validate_image, write_image
+from BrainMeshLib.io.markups import write_centerlines_mrk_json
+from BrainMeshLib.io.segio import write_label_seg_nrrd
+from BrainMeshLib.io.vtkio import write_mesh
+from BrainMeshLib.registration.rigid import register_rigid
+from BrainMeshLib.vessels.branches import branch_rows, system_volumes_ml, write_branches_tsv
+from BrainMeshLib.vessels.centerlines import ARTERY, branches_to_polydata, CenterlineReport, extract_centerlines, VEIN
+from BrainMeshLib.vessels.graph import read_graph, VesselGraph
+from BrainMeshLib.vessels.seeds import normalise_seeds, seeds_on_grid
+from BrainMeshLib.vessels.segmentation import segment_arteries_and_veins
+from BrainMeshLib.vessels.surfaces import mask_surface, transform_polydata, wall_surface
+from BrainMeshLib.vessels.vmtk_shim import require_vmtk
 
 
 # ---- vessels (owner: vessel segmentation) ----
@@ -35,12 +54,7 @@ def run_vessels(mra, mrv, out_dir: Path, reference=None, progress: Optional[Prog
     import numpy as np
     import SimpleITK as sitk
 
-    from BrainMeshLib.core import labels as L
-    from BrainMeshLib.io.imageio import read_image, validate_image
-    from BrainMeshLib.core.progress import silent
 
-    from BrainMeshLib.vessels.segmentation import segment_arteries_and_veins
-    from BrainMeshLib.vessels.vmtk_shim import require_vmtk
 
     require_vmtk()   # before any work: without it every centerline would fail, one by one
     progress = progress or silent()
@@ -61,8 +75,6 @@ def run_vessels(mra, mrv, out_dir: Path, reference=None, progress: Optional[Prog
         return sitk.ReadTransform(str(t)) if isinstance(t, (str, Path)) else t
 
     mra_transform, mrv_transform = transform_of(mra_transform), transform_of(mrv_transform)
-    if ref_img is not None or mrv_img is not None:
-        from BrainMeshLib.registration.rigid import register_rigid
     if ref_img is not None and mra_transform is not None:
         to_mra = mra_transform
     elif ref_img is not None:
@@ -78,7 +90,6 @@ def run_vessels(mra, mrv, out_dir: Path, reference=None, progress: Optional[Prog
         to_mrv = (sitk.CompositeTransform([mra_to_mrv, to_mra]) if to_mra is not None else mra_to_mrv)
     vein_grid_to = to_mrv if mrv_img is not None else to_mra
     # user seeds, on the grid of the image their system is segmented in
-    from BrainMeshLib.vessels.seeds import normalise_seeds, seeds_on_grid
     seeds = normalise_seeds(seeds_lps)
     a_pts = [s[:3] for s in seeds if s[3] == "artery"]
     v_pts = [s[:3] for s in seeds if s[3] == "vein"]
@@ -149,12 +160,7 @@ def run_vessels_from_labels(labels, out_dir: Path, reference=None, progress: Opt
     import numpy as np
     import SimpleITK as sitk
 
-    from BrainMeshLib.core import labels as L
-    from BrainMeshLib.core.errors import InputError
-    from BrainMeshLib.io.imageio import read_image, validate_image
-    from BrainMeshLib.core.progress import silent
 
-    from BrainMeshLib.vessels.vmtk_shim import require_vmtk
 
     require_vmtk()
     progress = progress or silent()
@@ -217,17 +223,7 @@ def _vessel_outputs(labels, systems, out_dir: Path, progress: Progress, summary_
     import numpy as np
     import SimpleITK as sitk
 
-    from BrainMeshLib.core import labels as L
-    from BrainMeshLib.core.atomic import write_text
-    from BrainMeshLib.core.errors import InputError
-    from BrainMeshLib.io.imageio import write_image
-    from BrainMeshLib.io.markups import write_centerlines_mrk_json
-    from BrainMeshLib.io.segio import write_label_seg_nrrd
-    from BrainMeshLib.io.vtkio import write_mesh
 
-    from BrainMeshLib.vessels.branches import branch_rows, system_volumes_ml, write_branches_tsv
-    from BrainMeshLib.vessels.centerlines import ARTERY, VEIN, CenterlineReport, branches_to_polydata, extract_centerlines
-    from BrainMeshLib.vessels.surfaces import mask_surface, transform_polydata, wall_surface
 
     out_dir = Path(out_dir)
     progress(0.0, "surfaces")
@@ -289,13 +285,6 @@ def run_hexmesh(centerlines, out_dir: Path, progress: Optional[Progress] = None)
     skew (whole mesh, lumen, wall), then segments_meshed, junctions_meshed and
     lumen_volume_ratio (lumen volume over the tube volume implied by the centerlines).
     """
-    from BrainMeshLib.core.atomic import write_text
-    from BrainMeshLib.core.errors import InputError
-    from BrainMeshLib.core.progress import silent
-    from BrainMeshLib.io.vtkio import write_mesh
-    from BrainMeshLib.vessels.graph import VesselGraph, read_graph
-    from BrainMeshLib.hexmesh.quality import quality_rows, quality_table
-    from BrainMeshLib.hexmesh.builder import build_hexmesh, write_gmsh
     progress = progress or silent()
     out_dir = Path(out_dir)
     progress(0.0, "reading the centerlines")
@@ -338,12 +327,6 @@ def run_flow(centerlines, out_dir: Path, progress: Optional[Progress] = None) ->
     point array Concentration_tNNN per time step (field data TimeValues) for animation.
     Everything is computed before the first file is written.
     """
-    from BrainMeshLib.core.progress import silent
-    from BrainMeshLib.io.vtkio import write_mesh
-    from BrainMeshLib.flow.dye import dye_polydata, dye_table, run_dye
-    from BrainMeshLib.flow.network import flow_polydata, flow_table, solve_flow
-    from BrainMeshLib.vessels.graph import VesselGraph, read_graph
-    from BrainMeshLib.core.atomic import write_text
     progress = progress or silent()
     out_dir = Path(out_dir)
     progress(0.0, "reading the centerlines")
