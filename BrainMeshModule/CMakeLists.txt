@@ -57,11 +57,20 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/slicer/mrml.py
   BrainMeshLib/slicer/scene.py
   BrainMeshLib/surfaces/__init__.py
+  BrainMeshLib/surfaces/arrays.py
+  BrainMeshLib/surfaces/cache.py
   BrainMeshLib/surfaces/checks.py
+  BrainMeshLib/surfaces/contouring.py
+  BrainMeshLib/surfaces/distances.py
   BrainMeshLib/surfaces/extraction.py
+  BrainMeshLib/surfaces/fields.py
   BrainMeshLib/surfaces/kernels.py
   BrainMeshLib/surfaces/metrics.py
+  BrainMeshLib/surfaces/pieces.py
   BrainMeshLib/surfaces/polish.py
+  BrainMeshLib/surfaces/remeshing.py
+  BrainMeshLib/surfaces/settling.py
+  BrainMeshLib/surfaces/tree.py
   BrainMeshLib/vessels/__init__.py
   BrainMeshLib/vessels/branches.py
   BrainMeshLib/vessels/centerline_recovery.py
@@ -75,6 +84,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/vessels/vmtk_shim.py
   BrainMeshLib/volume_mesh/__init__.py
   BrainMeshLib/volume_mesh/exports.py
+  BrainMeshLib/volume_mesh/grids.py
   BrainMeshLib/volume_mesh/quality.py
   BrainMeshLib/volume_mesh/tetrahedra.py
   BrainMeshLib/workflow/__init__.py

@@ -73,7 +73,7 @@ def _named_csf(labels: sitk.Image) -> sitk.Image:
 def phantom_tissue(phantom_dir):
     """The phantom's true labels with the vessel voxels given to the tissue around them, as
     the compartments stage sees the head (it labels no vessels)."""
-    from BrainMeshLib.surfaces.extraction import tissue_map
+    from BrainMeshLib.surfaces.fields import tissue_map
     truth = sitk.ReadImage(str(phantom_dir / "truth" / "labels.nii.gz"), sitk.sitkUInt8)
     out = sitk.GetImageFromArray(tissue_map(sitk.GetArrayFromImage(truth), np.array(truth.GetSpacing())[::-1]))
     out.CopyInformation(truth)

@@ -101,7 +101,8 @@ def test_the_seg3d_ventricle_surfaces_keep_the_ventricles_volumes(seg3d):
     -27 %, third -56 %, fourth -35 % on this head). The brain around the ventricles of the
     Seg3D segmentation, meshed: each ventricle surface encloses its label volume within 3 %."""
     from BrainMeshLib.core.masks import bounding_box
-    from BrainMeshLib.surfaces.extraction import extract_surfaces, signed_volume_mm3
+    from BrainMeshLib.surfaces.arrays import signed_volume_mm3
+    from BrainMeshLib.surfaces.extraction import extract_surfaces
     result, _ = seg3d
     lab = sitk.GetArrayFromImage(result.labels)
     box, _ = bounding_box(np.isin(lab, L.VENTRICLES), 12)

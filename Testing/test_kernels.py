@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from BrainMeshLib.surfaces.kernels import edge_neighbours, kuhn_volume, tangential_step, vertex_components
-from BrainMeshLib.surfaces.extraction import marching_tetrahedra, polydata_from_arrays, signed_volume_mm3
+from BrainMeshLib.surfaces.arrays import polydata_from_arrays, signed_volume_mm3
+from BrainMeshLib.surfaces.contouring import marching_tetrahedra
 
 
 def _numpy_marching_tetrahedra(field, min_abs=0.0):

@@ -15,8 +15,12 @@ from BrainMeshLib.volume_mesh.quality import mesh_quality
 from BrainMeshLib.phantom.writer import make_phantom
 from BrainMeshLib.core.progress import silent
 from BrainMeshLib.surfaces.checks import check_surfaces
-from BrainMeshLib.surfaces.extraction import (_contour, clean_triangles, extract_surfaces, point_to_surface_mm,
-                                   polydata_arrays, signed_volume_mm3, surface_label_sets, tissue_map)
+from BrainMeshLib.surfaces.arrays import clean_triangles, polydata_arrays, signed_volume_mm3
+from BrainMeshLib.surfaces.contouring import _contour
+from BrainMeshLib.surfaces.distances import point_to_surface_mm
+from BrainMeshLib.surfaces.extraction import extract_surfaces
+from BrainMeshLib.surfaces.fields import tissue_map
+from BrainMeshLib.surfaces.tree import surface_label_sets
 from BrainMeshLib.volume_mesh.tetrahedra import tetrahedralize
 
 GAP_MM = 0.2

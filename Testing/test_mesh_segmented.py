@@ -16,7 +16,7 @@ from vtk.util import numpy_support as nps
 from BrainMeshLib.core import labels as L
 from BrainMeshLib.workflow.pipeline import run_surfaces
 from BrainMeshLib.core.progress import silent
-from BrainMeshLib.surfaces.extraction import tissue_map
+from BrainMeshLib.surfaces.fields import tissue_map
 
 GAP_MM = 0.2
 

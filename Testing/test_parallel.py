@@ -83,7 +83,8 @@ def _nested_and_touching_labels() -> sitk.Image:
 
 def test_the_surfaces_are_the_same_on_one_thread_and_on_two(monkeypatch):
     from BrainMeshLib.surfaces.checks import check_surfaces
-    from BrainMeshLib.surfaces.extraction import extract_surfaces, polydata_arrays
+    from BrainMeshLib.surfaces.arrays import polydata_arrays
+    from BrainMeshLib.surfaces.extraction import extract_surfaces
     labels = _nested_and_touching_labels()
     runs = {}
     for threads in ("1", "2"):

@@ -168,7 +168,7 @@ def test_the_surface_models_lie_on_their_label_boundary_in_physical_space(brainm
     """A model must sit where its compartment is in the T1: points of each main surface, taken from the scene
     (RAS) back to LPS, lie within one voxel of the boundary of the labels it encloses. The same points read
     without the RAS-to-LPS flip must not (the check sees a mix-up of the two frames)."""
-    from BrainMeshLib.surfaces.extraction import SURFACE_TREE
+    from BrainMeshLib.surfaces.tree import SURFACE_TREE
     labels = sitk.ReadImage(str(brainmesh["out"] / "labels.nii.gz"), sitk.sitkUInt8)
     voxel_mm = max(labels.GetSpacing())
     children = {}

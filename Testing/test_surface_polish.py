@@ -13,7 +13,8 @@ import vtk
 
 from BrainMeshLib.surfaces import polish as SP
 from BrainMeshLib.surfaces.checks import self_intersecting_pairs
-from BrainMeshLib.surfaces.extraction import marching_tetrahedra, polydata_from_arrays, signed_volume_mm3
+from BrainMeshLib.surfaces.arrays import polydata_from_arrays, signed_volume_mm3
+from BrainMeshLib.surfaces.contouring import marching_tetrahedra
 
 MIN_ANGLE_DEG = 20.0
 MAX_SHIFT_MM = 0.25
@@ -276,7 +277,7 @@ sys.path.insert(0, {testing!r})
 from test_surface_polish import _bipyramid
 from BrainMeshLib.surfaces import polish as SP
 from BrainMeshLib.core.progress import Progress
-from BrainMeshLib.surfaces.extraction import polydata_from_arrays
+from BrainMeshLib.surfaces.arrays import polydata_from_arrays
 events = []
 progress = Progress(lambda stage, f, m: events.append((time.perf_counter(), m)), quiet=True)
 before = SP.kernels_compiled()

@@ -21,8 +21,10 @@ from BrainMeshLib.core.errors import InputError
 from BrainMeshLib.workflow.pipeline import run_surfaces
 from BrainMeshLib.core.progress import silent
 from BrainMeshLib.surfaces.checks import check_surfaces
-from BrainMeshLib.surfaces.extraction import (extract_surfaces, signed_volume_mm3, surface_label_sets,
-                                   tissue_map)
+from BrainMeshLib.surfaces.arrays import signed_volume_mm3
+from BrainMeshLib.surfaces.extraction import extract_surfaces
+from BrainMeshLib.surfaces.fields import tissue_map
+from BrainMeshLib.surfaces.tree import surface_label_sets
 
 GAP_MM = 0.2
 #: voxel size of the label map made from the Seg3D masks (coarser than the 1 mm scan, for speed)
@@ -138,8 +140,9 @@ def test_phantom_surfaces_lie_within_half_a_millimetre_of_the_truth_surface(phan
     """A smoothed surface that drifts from the labelled boundary misplaces the tissue interface:
     a pial surface that bridges the sulci or a white-matter surface that rounds off the gyral
     blades gives a simulation the wrong conductor where the current flows."""
-    from BrainMeshLib.surfaces.extraction import _contour, clean_triangles, polydata_arrays
-    from BrainMeshLib.surfaces.extraction import point_to_surface_mm
+    from BrainMeshLib.surfaces.arrays import clean_triangles, polydata_arrays
+    from BrainMeshLib.surfaces.contouring import _contour
+    from BrainMeshLib.surfaces.distances import point_to_surface_mm
     arr = sitk.GetArrayFromImage(phantom_truth)
     spacing = np.asarray(phantom_truth.GetSpacing())[::-1]
     tissue = np.pad(tissue_map(arr, spacing), 2)
@@ -157,7 +160,7 @@ def test_phantom_surfaces_lie_within_half_a_millimetre_of_the_truth_surface(phan
 
 
 def _smallest_angles_deg(poly):
-    from BrainMeshLib.surfaces.extraction import polydata_arrays
+    from BrainMeshLib.surfaces.arrays import polydata_arrays
     pts, tris = polydata_arrays(poly)
     p = pts[tris]
     angles = []
@@ -271,13 +274,14 @@ def test_labels_that_touch_get_surfaces_a_gap_apart():
 
 
 def test_the_implicit_field_says_inside_where_the_surface_encloses_on_an_oblique_grid():
-    """The remeshing finds thin parts from each surface's field (_field_inside): the field must
+    """The remeshing finds thin parts from each surface's field (field_inside): the field must
     be read at the same physical place the surface was contoured from, on any grid orientation,
     origin and anisotropic spacing, or thin sheets would be missed and coarse chords cut them."""
     from BrainMeshLib.core.masks import bounding_box
-    from BrainMeshLib.surfaces.extraction import (_coarse_steps, _field_inside, _tetra_surface,
-                                       _to_contour_grid, _vertex_normals_of, implicit_field,
-                                       polydata_arrays)
+    from BrainMeshLib.surfaces.arrays import polydata_arrays
+    from BrainMeshLib.surfaces.contouring import coarse_steps, field_inside, tetra_surface
+    from BrainMeshLib.surfaces.fields import implicit_field, to_contour_grid
+    from BrainMeshLib.surfaces.remeshing import _vertex_normals_of
     shape, spacing_xyz = (36, 30, 40), (0.9, 1.2, 1.0)         # (z, y, x) and (x, y, z)
     image = sitk.Image(shape[2], shape[1], shape[0], sitk.sitkUInt8)
     image.SetSpacing(spacing_xyz)
@@ -290,15 +294,15 @@ def test_the_implicit_field_says_inside_where_the_surface_encloses_on_an_oblique
     mask = (np.linalg.norm(phys - centre, axis=1) < 11.0).reshape(shape)
     pad = 6
     spacing_zyx = np.asarray(spacing_xyz)[::-1]
-    steps = _coarse_steps(spacing_zyx, 1.5)
+    steps = coarse_steps(spacing_zyx, 1.5)
     padded = np.pad(mask, pad)
     box = bounding_box(padded, pad - 1)[0]
-    field, cbox = _to_contour_grid(implicit_field(padded[box], spacing_zyx, 0.4), box, steps)
-    surface = _tetra_surface(field, cbox, steps, spacing_zyx, pad, image)
+    field, cbox = to_contour_grid(implicit_field(padded[box], spacing_zyx, 0.4), box, steps)
+    surface = tetra_surface(field, cbox, steps, spacing_zyx, pad, image)
     pts, tris = polydata_arrays(surface)
     radius = np.linalg.norm(pts - centre, axis=1)
     assert abs(radius.mean() - 11.0) < 0.6, f"the test sphere came out {radius.mean():.2f} mm, not 11"
-    inside = _field_inside(field, cbox, steps, spacing_zyx, pad, image)
+    inside = field_inside(field, cbox, steps, spacing_zyx, pad, image)
     normals = _vertex_normals_of(pts, tris)
     inward, outward = inside(pts - 0.6 * normals), inside(pts + 0.6 * normals)
     assert inward.mean() > 0.99 and outward.mean() < 0.01, (
@@ -338,7 +342,9 @@ def test_vertices_moved_across_a_thin_sheet_go_back_and_the_others_stay():
     (a gyral blade of white matter); such crossings must be undone where they are, without
     giving back the relaxation everywhere else."""
     from BrainMeshLib.surfaces.checks import self_intersecting_pairs
-    from BrainMeshLib.surfaces.extraction import _untangled, marching_tetrahedra, polydata_from_arrays
+    from BrainMeshLib.surfaces.arrays import polydata_from_arrays
+    from BrainMeshLib.surfaces.contouring import marching_tetrahedra
+    from BrainMeshLib.surfaces.remeshing import _untangled
     h = 0.5                                                   # grid step (mm)
     z, y, x = (np.mgrid[:9, :49, :49] - np.array([4, 24, 24])[:, None, None, None]) * h
     field = np.maximum(np.maximum(np.abs(x) - 10.0, np.abs(y) - 10.0), np.abs(z) - 0.6)
@@ -363,7 +369,8 @@ def test_the_gap_search_finds_the_same_vertices_as_exact_distances():
     """The exact checks give back every mended patch whose vertices come closer than the gap
     to the next surface: a vertex the search misses would leave surfaces closer than the
     gap (or crossing) in the mesh; one it finds wrongly gives back mending for nothing."""
-    from BrainMeshLib.surfaces.extraction import near_vertices, polydata_arrays, polydata_from_arrays
+    from BrainMeshLib.surfaces.arrays import polydata_arrays, polydata_from_arrays
+    from BrainMeshLib.surfaces.distances import near_vertices
     import vtk
 
     def sphere(radius_mm, resolution):
@@ -421,8 +428,8 @@ def test_meshes_of_one_triangulation_share_its_topology_but_each_has_its_own_poi
     shared them with another copy, would check a geometry other than the one written."""
     import meshlib.mrmeshnumpy as mn
     from BrainMeshLib.surfaces.checks import self_intersecting_pairs
-    from BrainMeshLib.surfaces.extraction import (_TOPOLOGY_CACHE, meshlib_mesh, polydata_arrays,
-                                       polydata_from_arrays)
+    from BrainMeshLib.surfaces.arrays import polydata_arrays, polydata_from_arrays
+    from BrainMeshLib.surfaces.cache import _TOPOLOGY_CACHE, meshlib_mesh
     from test_volume_mesh import _icosphere
     p, t = polydata_arrays(_icosphere(10.0, 3))
     _TOPOLOGY_CACHE.clear()
@@ -445,7 +452,7 @@ def test_remeshed_vertices_are_matched_to_the_kept_input_vertices_they_sit_on():
     """After remeshing, the vertices of the faces kept as they came are recognised by their
     float32 coordinates (they are held fixed by the relaxation); a vertex anywhere else, or a
     vertex of a face not kept, is no match."""
-    from BrainMeshLib.surfaces.extraction import _kept_vertices
+    from BrainMeshLib.surfaces.remeshing import _kept_vertices
     rng = np.random.default_rng(3)
     points = rng.normal(scale=20.0, size=(400, 3))
     points[7] = (0.0, -5.0, 2.5)
@@ -469,8 +476,9 @@ def test_a_fold_left_by_the_remeshing_is_mended_where_it_is_and_nowhere_else():
     elsewhere). The mend must leave no crossing, keep the surface closed and on the surface
     it was remeshed from, and leave every vertex away from the fold where it was."""
     from BrainMeshLib.surfaces.checks import edge_counts, self_intersecting_pairs
-    from BrainMeshLib.surfaces.extraction import (_kept_vertices, _mend_locally, meshlib_mesh,
-                                       polydata_arrays, polydata_from_arrays)
+    from BrainMeshLib.surfaces.arrays import polydata_arrays, polydata_from_arrays
+    from BrainMeshLib.surfaces.cache import meshlib_mesh
+    from BrainMeshLib.surfaces.remeshing import _kept_vertices, _mend_locally
     from test_volume_mesh import _icosphere
     reference = meshlib_mesh(*polydata_arrays(_icosphere(20.0, 5)))   # the surface remeshed
     p, t = polydata_arrays(_icosphere(20.0, 3))                         # its remeshing, 3 mm edges
@@ -498,7 +506,7 @@ def _spied_remeshing(monkeypatch, point, between: bool):
     also reports a problem at *point* on the inner one, a problem with the outer sphere when
     *between*, else a fold of its own; the levels and face centres of every whole remeshing
     and the number of local mends are recorded."""
-    from BrainMeshLib.surfaces import extraction as S
+    from BrainMeshLib.surfaces import remeshing as S
     from test_volume_mesh import _icosphere
     # one thread: the remeshings run in this process (on more, in child processes, where the
     # spies' records stay)
@@ -578,7 +586,7 @@ def _blades_label_map(n: int = 64) -> sitk.Image:
 
 def _share_thinner_than(poly, thickness_mm: float) -> float:
     """Share of the faces from whose centroid the point thickness_mm / 2 inward is outside."""
-    from BrainMeshLib.surfaces.extraction import polydata_arrays
+    from BrainMeshLib.surfaces.arrays import polydata_arrays
     p, t = polydata_arrays(poly)
     fn = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]])
     fn /= np.linalg.norm(fn, axis=1, keepdims=True)
@@ -619,7 +627,7 @@ def test_one_voxel_white_matter_blades_keep_a_thickness_the_contouring_grid_reso
     and comes out in pieces or as slivers under half a millimetre, whose needle triangles make
     tetrahedra over the quality bounds. The white-matter field is thickened where it is thin
     (thicken_thin_parts), so the blades keep 2 mm and the volume stays the label volume."""
-    from BrainMeshLib.surfaces.extraction import contour_spacing_for
+    from BrainMeshLib.surfaces.contouring import contour_spacing_for
     image = _blades_label_map()
     arr = sitk.GetArrayFromImage(image)
     assert contour_spacing_for(np.ones(3), 2.0) > 1.0, "1 mm labels are no longer contoured coarser"
@@ -644,7 +652,7 @@ def test_thickening_leaves_thick_parts_and_their_surroundings_as_they_were():
     """Only thin parts change: a 20 mm cube's field is the same within 2 mm of its surface
     (farther out it is lowered by half the thickness at most), a one-voxel sheet becomes as
     thick as asked."""
-    from BrainMeshLib.surfaces.extraction import implicit_field, thicken_thin_parts
+    from BrainMeshLib.surfaces.fields import implicit_field, thicken_thin_parts
     n = 48
     mask = np.zeros((n, n, n), bool)
     mask[6:26, 6:26, 6:26] = True                    # thick
@@ -665,7 +673,7 @@ def _bumpy_nested_spheres(seed: int = 3):
     """Two nested icospheres (radius 20 and 19 mm, 1.3 mm edges: clean, 1 mm apart), and the
     two with every vertex moved at random (0.3 mm outer, 0.5 mm inner): folds, crossings and
     gaps under 0.2 mm in many places, as a smoothing that went too far."""
-    from BrainMeshLib.surfaces.extraction import polydata_arrays, polydata_from_arrays
+    from BrainMeshLib.surfaces.arrays import polydata_arrays, polydata_from_arrays
     from test_volume_mesh import _icosphere
     raw = {"outer": _icosphere(20.0, 4), "inner": _icosphere(19.0, 4)}
     rng = np.random.default_rng(seed)
@@ -684,7 +692,8 @@ def test_the_searches_restricted_to_a_region_find_what_the_whole_search_finds_th
     surface's mesh when MeshLib did not keep the region's faces as given."""
     from BrainMeshLib.surfaces import checks as surface_checks
     from BrainMeshLib.surfaces.checks import intersecting_pairs, self_intersecting_pairs
-    from BrainMeshLib.surfaces.extraction import near_vertices, polydata_arrays
+    from BrainMeshLib.surfaces.arrays import polydata_arrays
+    from BrainMeshLib.surfaces.distances import near_vertices
     made = []            # whether each region mesh asked for was made (None: fall back)
     sub_mesh_of = surface_checks._sub_mesh
 
@@ -731,7 +740,8 @@ def test_settling_asked_only_around_what_moved_gives_what_asking_everything_give
     """After its first round the settling searches only near the vertices it put back; the
     surfaces must be exactly those of searching both surfaces whole every round, over several
     rounds, and clean."""
-    from BrainMeshLib.surfaces.extraction import polydata_arrays, settle_to_exact
+    from BrainMeshLib.surfaces.arrays import polydata_arrays
+    from BrainMeshLib.surfaces.settling import settle_to_exact
     raw, smooth = _bumpy_nested_spheres()
     rounds = []
 

@@ -14,8 +14,8 @@ from test_surfaces import phantom_run, phantom_truth  # noqa: F401  (module fixt
 
 from BrainMeshLib.core import labels as L
 from BrainMeshLib.volume_mesh.quality import mesh_quality, radius_edge_ratios
-from BrainMeshLib.surfaces.extraction import tissue_map
-from BrainMeshLib.volume_mesh.tetrahedra import grid_arrays, label_volumes_mm3, tet_volumes
+from BrainMeshLib.surfaces.fields import tissue_map
+from BrainMeshLib.volume_mesh.grids import grid_arrays, label_volumes_mm3, tet_volumes
 
 
 #: just below the share measured on the phantom truth (99.90 %, session 5)
@@ -89,7 +89,7 @@ def test_the_mesh_conforms_to_every_compartment_surface(phantom_run):
     # the surface triangles of every compartment are faces of the mesh (TetGen may split them,
     # so test that every surface vertex is a mesh node)
     from scipy.spatial import cKDTree
-    from BrainMeshLib.surfaces.extraction import polydata_arrays
+    from BrainMeshLib.surfaces.arrays import polydata_arrays
     tree = cKDTree(nodes)
     for name in ("skull", "grey_matter", "white_matter"):
         pts, _ = polydata_arrays(phantom_run["surfaces"][name])
@@ -102,7 +102,7 @@ def test_every_surface_triangle_is_a_face_of_the_tetrahedral_mesh(phantom_run):
     of a tetrahedron, so the tissue interfaces a solver sees are the surfaces the user checked
     (the graded interior sizes and the extra size triangles must not change that)."""
     from scipy.spatial import cKDTree
-    from BrainMeshLib.surfaces.extraction import polydata_arrays
+    from BrainMeshLib.surfaces.arrays import polydata_arrays
     from BrainMeshLib.volume_mesh.tetrahedra import _tet_faces
     nodes, elems, _ = grid_arrays(phantom_run["grid"])
     faces = _tet_faces(elems)
@@ -125,7 +125,7 @@ def test_the_tetrahedra_deep_in_the_white_matter_are_larger_than_at_its_surface(
     matter: the graded interior (sizes growing with the distance from the nearest surface) is
     what keeps the tetrahedron count, the solver's time and memory down."""
     from scipy.spatial import cKDTree
-    from BrainMeshLib.surfaces.extraction import polydata_arrays
+    from BrainMeshLib.surfaces.arrays import polydata_arrays
     nodes, elems, lab = grid_arrays(phantom_run["grid"])
     wm = elems[lab == L.WHITE_MATTER]
     surface = np.concatenate([polydata_arrays(phantom_run["surfaces"][n])[0]
@@ -174,7 +174,7 @@ def test_the_graded_interior_needs_far_fewer_tetrahedra_and_keeps_quality_and_vo
     """Fewer, larger tetrahedra away from the surfaces must not cost what the solver needs: the
     quality bounds (99.9 % with radius-edge <= 2 and dihedral >= 10 deg) and each region's volume."""
     from BrainMeshLib.volume_mesh.tetrahedra import quality_ok
-    from BrainMeshLib.surfaces.extraction import polydata_arrays
+    from BrainMeshLib.surfaces.arrays import polydata_arrays
     g_nodes, g_elems, g_region = graded_and_ungraded["graded"]
     u_nodes, u_elems, u_region = graded_and_ungraded["ungraded"]
     assert len(g_elems) <= 0.6 * len(u_elems), \
@@ -218,7 +218,7 @@ def test_the_vtu_on_disk_is_the_mesh_with_its_labels(phantom_run):
 
 def test_the_quality_measures_are_right_on_a_regular_tetrahedron():
     """The radius-edge ratio of the regular tetrahedron is sqrt(6)/4; its dihedral angle 70.53 deg."""
-    from BrainMeshLib.volume_mesh.tetrahedra import tet_grid
+    from BrainMeshLib.volume_mesh.grids import tet_grid
     nodes = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], float)
     elems = np.array([[0, 1, 2, 3]])
     if tet_volumes(nodes, elems)[0] < 0:
@@ -263,7 +263,7 @@ def monkeypatch_module():
 def test_the_4mm_phantom_gets_a_tetrahedral_mesh_that_conforms_to_its_surfaces(coarse_run):
     """Coarse label maps (quick previews, the 4 mm demo) must still give a head mesh, not an error."""
     from scipy.spatial import cKDTree
-    from BrainMeshLib.surfaces.extraction import polydata_arrays
+    from BrainMeshLib.surfaces.arrays import polydata_arrays
     from BrainMeshLib.volume_mesh.tetrahedra import mesh_notes
     nodes, elems, lab = grid_arrays(coarse_run["grid"])
     assert len(elems) > 1000, f"only {len(elems)} tetrahedra"
@@ -315,7 +315,7 @@ def _nested_spheres():
 def improved_spheres():
     """TetGen mesh of two nested spheres with the surfaces kept, before and after improve_quality."""
     from BrainMeshLib.volume_mesh.tetrahedra import (_plc_arrays, _run_tetgen, improve_quality, quality_ok,
-                                          tetgen_attempts)
+                                                     tetgen_attempts)
     points, faces = _plc_arrays(_nested_spheres())
     kept = tetgen_attempts(2.0, 10.0, None, surface_kept_first=True)[0][1]
     nodes, elems, attrib = _run_tetgen(points, faces, kept)
@@ -431,7 +431,7 @@ def test_surfaces_that_are_not_clean_are_refused_naming_the_failed_check(csf_cen
     """The surfaces stage guarantees clean surfaces; a mesh built on crossing or touching
     surfaces would assign tissue to the wrong side silently, so the mesher must refuse them
     with the check that failed, and must not move a single vertex of the caller's surfaces."""
-    from BrainMeshLib.surfaces.extraction import polydata_arrays
+    from BrainMeshLib.surfaces.arrays import polydata_arrays
     from BrainMeshLib.volume_mesh.tetrahedra import tetrahedralize
     surfaces = {"skull": _sphere((0.0, 0.0, 0.0), 10.0), "csf": _sphere(csf_center, csf_radius_mm)}
     before = {n: polydata_arrays(p)[0].copy() for n, p in surfaces.items()}
@@ -452,7 +452,7 @@ def test_clean_nested_surfaces_are_meshed_as_they_are():
     """A clean pair of nested surfaces must be meshed without any repair note and with every
     surface vertex a node of the mesh (the surfaces are the anatomy the user checked)."""
     from scipy.spatial import cKDTree
-    from BrainMeshLib.surfaces.extraction import polydata_arrays
+    from BrainMeshLib.surfaces.arrays import polydata_arrays
     from BrainMeshLib.volume_mesh.tetrahedra import mesh_notes, tetrahedralize
     surfaces = {"skull": _sphere((0.0, 0.0, 0.0), 10.0), "csf": _sphere((0.0, 0.0, 0.0), 7.0)}
     labels = _tiny_labels()
@@ -475,8 +475,8 @@ def test_clean_nested_surfaces_are_meshed_as_they_are():
 def test_each_surface_piece_knows_the_piece_that_encloses_it():
     """Gmsh meshes one region per surface piece, less the pieces directly inside it; a wrong
     nesting would fill a ventricle with white matter or leave a hole in the head mesh."""
-    from BrainMeshLib.surfaces.extraction import polydata_arrays, polydata_from_arrays
-    from BrainMeshLib.volume_mesh.tetrahedra import surface_components
+    from BrainMeshLib.surfaces.arrays import polydata_arrays, polydata_from_arrays
+    from BrainMeshLib.surfaces.pieces import surface_components
     outer = _sphere((0.0, 0.0, 0.0), 20.0)
     left, right = _sphere((-8.0, 0.0, 0.0), 6.0), _sphere((8.0, 0.0, 0.0), 6.0)
     core = _sphere((8.0, 0.5, 0.3), 3.0)

@@ -62,7 +62,8 @@ def main() -> None:
     from BrainMeshLib.core.progress import silent
     from BrainMeshLib.surfaces.checks import check_surfaces
     from BrainMeshLib.surfaces.extraction import extract_surfaces
-    from BrainMeshLib.volume_mesh.tetrahedra import INTERIOR_GROWTH, grid_arrays, mesh_notes, tetrahedralize
+    from BrainMeshLib.volume_mesh.grids import grid_arrays
+    from BrainMeshLib.volume_mesh.tetrahedra import INTERIOR_GROWTH, mesh_notes, tetrahedralize
     growth = INTERIOR_GROWTH if args.interior_growth is None else \
         (None if args.interior_growth.lower() == "none" else float(args.interior_growth))
 

@@ -6,6 +6,8 @@ outward-facing; nested surfaces must not cross each other and must keep a minimu
 Edges are counted with VTK's feature-edge filter; crossing triangles are found with
 MeshLib's collision search over bounding-box trees (under a second on a whole-head surface,
 where VTK's collision filter takes minutes); gaps are exact point-to-surface distances from VTK.
+:func:`exact_problems` gathers the points of every problem of a set of surfaces for the
+stages that mend them (remeshing, polish).
 
 References
 ----------
@@ -14,15 +16,18 @@ Si H. TetGen, a Delaunay-based quality tetrahedral mesh generator. ACM TOMS 2015
 doi:10.1145/2629697
 """
 
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import vtk
 from scipy.spatial import cKDTree
 
 from BrainMeshLib.core import labels as L
-from BrainMeshLib.surfaces.extraction import (MULTI_COMPONENT, SURFACE_TREE, cached, cached_meshlib_mesh, fingerprint,
-                       near_distances, polydata_arrays, signed_volume_mm3, surface_label_sets)
+from BrainMeshLib.core.parallel import map_items
+from BrainMeshLib.surfaces.arrays import polydata_arrays, signed_volume_mm3
+from BrainMeshLib.surfaces.cache import cached, cached_meshlib_mesh, fingerprint
+from BrainMeshLib.surfaces.distances import near_distances, near_vertices
+from BrainMeshLib.surfaces.tree import MULTI_COMPONENT, SURFACE_TREE, surface_label_sets
 
 VESSEL_SURFACES = ("arteries", "veins")
 _SELF_CACHE: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
@@ -309,3 +314,62 @@ def check_surfaces(surfaces: Dict[str, vtk.vtkPolyData], gap_mm: float = 0.2) ->
             report["problems"].append(f"{b} is not inside {a}")
     report["ok"] = not report["problems"]
     return report
+
+
+def check_cost(faces: Dict[str, int]):
+    """The cost of an exact-check item for :func:`map_items`: the faces of a surface (its
+    self-check) or of both surfaces of a pair."""
+    return lambda item: sum(faces[n] for n in item) if isinstance(item, tuple) else faces[item]
+
+
+
+def pair_problems(pa: vtk.vtkPolyData, pb: vtk.vtkPolyData, gap_mm: float) -> List[np.ndarray]:
+    """Points where two surfaces cross or come closer than *gap_mm* (empty: the pair is clean)."""
+    where = []
+    i, j = intersecting_pairs(pa, pb)
+    if len(i):
+        xa, ta = polydata_arrays(pa)
+        xb, tb = polydata_arrays(pb)
+        where.append(np.concatenate([xa[ta[i]].reshape(-1, 3), xb[tb[j]].reshape(-1, 3)]))
+    for x, y in ((pa, pb), (pb, pa)):
+        px, _ = polydata_arrays(x)
+        idx = near_vertices(x, y, gap_mm * (1 + 1e-3))   # float32 search: a margin
+        if len(idx):
+            where.append(px[idx])
+    return where
+
+
+
+def exact_problems(current: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[str, str]],
+                   gap_mm: float, changed, self_check=None,
+                   between: Optional[set] = None) -> Dict[str, List[np.ndarray]]:
+    """Points (mm) of every problem the exact checks find, per surface: the triangles that
+    cross in each *changed* surface (or each of *self_check*, when given), and, for every pair
+    with a changed member, the triangles that cross the other surface and the vertices closer
+    to it than *gap_mm* (a pair's points go to both). Surfaces not changed since they passed
+    are not checked again, nor pairs of two of them. *between*: a set that receives the names
+    of the surfaces with a problem with another surface."""
+    problems: Dict[str, List[np.ndarray]] = {n: [] for n in current}
+    checked = [n for n in current if n in (changed if self_check is None else self_check)]
+    asked = [pair for pair in pairs if pair[0] in changed or pair[1] in changed]
+
+    def check(item):
+        if isinstance(item, tuple):
+            return pair_problems(current[item[0]], current[item[1]], gap_mm)
+        i, j = self_intersecting_pairs(current[item])
+        if not len(i):
+            return []
+        p, t = polydata_arrays(current[item])
+        return [p[t[np.concatenate([i, j])].ravel()]]
+
+    found = map_items(check, checked + asked,
+                      cost=check_cost({n: current[n].GetNumberOfPolys() for n in current}))
+    for n in checked:
+        problems[n].extend(found[n])
+    for a, b in asked:
+        where = found[(a, b)]
+        problems[a].extend(where)
+        problems[b].extend(where)
+        if where and between is not None:
+            between.update((a, b))
+    return problems

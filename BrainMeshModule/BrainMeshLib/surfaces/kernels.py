@@ -148,7 +148,7 @@ def _nudged(field: np.ndarray, min_abs: float):
 
 
 def kuhn_volume(field: np.ndarray, min_abs: float = 0.0) -> float:
-    """Volume (in grid cells) that :func:`BrainMeshLib.surfaces.extraction.marching_tetrahedra` of *field*
+    """Volume (in grid cells) that :func:`BrainMeshLib.surfaces.contouring.marching_tetrahedra` of *field*
     (with the same *min_abs*) encloses: the calibration of a level needs the volume only."""
     f = _nudged(field, min_abs)
     return 0.0 if f is None else float(_kuhn_volume(f))

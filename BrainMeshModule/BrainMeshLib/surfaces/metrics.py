@@ -22,7 +22,8 @@ from typing import Dict, List, Optional, Union
 import vtk
 
 from BrainMeshLib import RESOURCES
-from BrainMeshLib.surfaces.extraction import signed_volume_mm3, surface_area_mm2
+from BrainMeshLib.core.atomic import write_text
+from BrainMeshLib.surfaces.arrays import signed_volume_mm3, surface_area_mm2
 
 PathLike = Union[str, os.PathLike]
 
@@ -91,7 +92,6 @@ def _tsv(rows: List[dict]) -> str:
 
 def write_surface_biometrics(rows: List[dict], path: PathLike) -> Path:
     """Write the surface rows as a tab-separated table (biometrics.tsv columns), atomically."""
-    from BrainMeshLib.core.atomic import write_text
     return write_text(path, _tsv(rows))
 
 
@@ -100,7 +100,6 @@ def merge_biometrics_tsv(rows: List[dict], path: PathLike) -> Path:
 
     The file keeps its header; its rows of the same (structure, quantity) are replaced.
     """
-    from BrainMeshLib.core.atomic import write_text
     path = Path(path)
     lines = path.read_text(encoding="utf-8").splitlines()
     header = lines[0].split("\t")

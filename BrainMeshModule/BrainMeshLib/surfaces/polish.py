@@ -29,11 +29,15 @@ from typing import Dict, Optional, Sequence, Tuple
 
 import numpy as np
 import vtk
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
-from BrainMeshLib.surfaces.kernels import compiled
 from BrainMeshLib.core.parallel import map_items
 from BrainMeshLib.core.progress import Progress, silent
-from BrainMeshLib.surfaces.extraction import _rings, exact_problems, polydata_arrays, polydata_from_arrays
+from BrainMeshLib.surfaces.arrays import grow_rings, polydata_arrays, polydata_from_arrays
+from BrainMeshLib.surfaces.checks import exact_problems
+from BrainMeshLib.surfaces.kernels import compiled
 
 #: the kernels compile once per machine (numba's disk cache); plain Python without numba
 _kernel = compiled
@@ -574,12 +578,10 @@ def _improve_patches(points: np.ndarray, tris: np.ndarray, seeds: np.ndarray, *,
     (same vertex indices; dead faces flagged in *alive*), the patch of every input face and
     of every vertex (-1 outside every patch), and the counts of :func:`polish_sweeps`.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
     n = len(points)
     inner = np.zeros(n, dtype=bool)
     inner[tris[seeds].ravel()] = True
-    inner = _rings(tris, inner, rings - 1)
+    inner = grow_rings(tris, inner, rings - 1)
 
     def patches(inner):
         # patches as small as they can be, so that a problem gives back little: faces
@@ -717,7 +719,6 @@ def polish_to_exact(surfaces: Dict[str, vtk.vtkPolyData], pairs: Sequence[Tuple[
     -------
     (surfaces, mended): name -> surface, and name -> number of patches kept.
     """
-    from scipy.spatial import cKDTree
     progress = progress or silent()
     if patch_cell_mm is None:
         patch_cell_mm = PATCH_CELL_MM

@@ -24,7 +24,7 @@ import vtk
 
 from BrainMeshLib.core import labels as L
 from BrainMeshLib.core.atomic import atomic_path
-from BrainMeshLib.volume_mesh.tetrahedra import grid_arrays
+from BrainMeshLib.volume_mesh.grids import grid_arrays
 from BrainMeshLib.io.vtkio import write_mesh
 
 PathLike = Union[str, os.PathLike]

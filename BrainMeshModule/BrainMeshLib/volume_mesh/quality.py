@@ -19,10 +19,14 @@ from typing import Dict, List, Optional
 import numpy as np
 import SimpleITK as sitk
 import vtk
+from scipy.spatial import cKDTree
 from vtk.util import numpy_support as nps
 
 from BrainMeshLib.core import labels as L
-from BrainMeshLib.volume_mesh.tetrahedra import grid_arrays, tet_volumes
+from BrainMeshLib.core.atomic import write_text
+from BrainMeshLib.surfaces.arrays import polydata_arrays
+from BrainMeshLib.surfaces.fields import tissue_map
+from BrainMeshLib.volume_mesh.grids import grid_arrays, tet_grid, tet_volumes
 
 RADIUS_EDGE_MAX = 2.0
 MIN_DIHEDRAL_DEG = 10.0
@@ -93,9 +97,6 @@ def bad_tetrahedra_causes(nodes: np.ndarray, elems: np.ndarray, surfaces,
     dict of boolean masks over the tetrahedra: ``bad``, ``surface_triangle``,
     ``surface_edge``, ``interior`` (the last three split ``bad``).
     """
-    from scipy.spatial import cKDTree
-    from BrainMeshLib.surfaces.extraction import polydata_arrays
-    from BrainMeshLib.volume_mesh.tetrahedra import tet_grid
     rer = radius_edge_ratios(nodes, elems)
     dih = min_dihedral_angles_deg(tet_grid(nodes, elems, np.zeros(len(elems), np.uint8)))
     bad = ~((rer <= radius_edge) & (dih >= min_dihedral_deg))
@@ -173,7 +174,6 @@ def mesh_quality(grid: vtk.vtkUnstructuredGrid, labels: Optional[sitk.Image] = N
          "max": float(len(elems)), "fraction_ok": 1.0},
     ]
     if labels is not None:
-        from BrainMeshLib.surfaces.extraction import tissue_map
         arr = sitk.GetArrayViewFromImage(labels)
         tissue = tissue_map(np.asarray(arr), np.asarray(labels.GetSpacing())[::-1])
         voxel = float(np.prod(labels.GetSpacing()))
@@ -213,7 +213,6 @@ def surface_quality(check_report: dict) -> List[dict]:
 
 def write_quality_tsv(rows: List[dict], path) -> "Path":
     """Write mesh_quality.tsv (tab-separated, header row, docs/DESIGN.md columns) atomically."""
-    from BrainMeshLib.core.atomic import write_text
     lines = ["\t".join(COLUMNS)]
     for r in rows:
         lines.append("\t".join([str(r["mesh"]), str(r["measure"])]

@@ -52,10 +52,16 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import SimpleITK as sitk
 import vtk
-from vtk.util import numpy_support as nps
 
+from BrainMeshLib.core.parallel import in_slicer_application
 from BrainMeshLib.core.progress import Progress, silent
-from BrainMeshLib.surfaces.extraction import SURFACE_TREE, polydata_arrays, tissue_map
+from BrainMeshLib.surfaces.arrays import polydata_arrays
+from BrainMeshLib.surfaces.checks import check_surfaces
+from BrainMeshLib.surfaces.fields import tissue_map
+from BrainMeshLib.surfaces.pieces import surface_components
+from BrainMeshLib.surfaces.tree import SURFACE_TREE
+from BrainMeshLib.volume_mesh.grids import tet_grid, tet_volumes
+from BrainMeshLib.volume_mesh.quality import min_dihedral_angles_deg, radius_edge_ratios
 
 #: quality asked of TetGen: the bounds checked in mesh_quality.tsv (2.0, 10 degrees)
 TETGEN_RADIUS_EDGE = 2.0
@@ -218,7 +224,6 @@ def require_clean(surfaces: Dict[str, vtk.vtkPolyData], gap_mm: float = 0.2) -> 
     crossing, a gap under *gap_mm* mm) would make TetGen fail or mesh the wrong region, so
     it is refused with the failed checks named, not repaired here.
     """
-    from BrainMeshLib.surfaces.checks import check_surfaces
     report = check_surfaces(surfaces, gap_mm=gap_mm)
     if not report["ok"]:
         problems = report["problems"]
@@ -252,55 +257,6 @@ def tetgen_attempts(radius_edge: float, min_dihedral_deg: float,
         ("without quality refinement, surface kept (-Y)", {**base, "nobisect": True}),
     ]
     return attempts[-1:] + attempts[:-1] if surface_kept_first else attempts
-
-
-def surface_components(polys: Sequence[vtk.vtkPolyData]) -> Tuple[List[Tuple[np.ndarray, np.ndarray]], np.ndarray]:
-    """The connected pieces of the surfaces and which piece directly encloses each.
-
-    Returns
-    -------
-    (pieces, parent): pieces is a list of (points (n, 3) mm, triangles (m, 3)); parent[i] is
-    the index of the innermost piece that encloses piece i (-1 for the outermost). Enclosure
-    is decided by the parity of the crossings of rays from one vertex (:func:`BrainMeshLib.surfaces.kernels.ray_votes`,
-    three axes, majority), tried only where the bounding boxes nest.
-    """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from BrainMeshLib.surfaces.kernels import ray_votes
-    pieces = []
-    for poly in polys:
-        pts, tris = polydata_arrays(poly)
-        n = len(pts)
-        graph = coo_matrix((np.ones(2 * len(tris)), (np.concatenate([tris[:, 0], tris[:, 1]]),
-                                                     np.concatenate([tris[:, 1], tris[:, 2]]))), shape=(n, n))
-        _, comp = connected_components(graph, directed=False)
-        tri_comp = comp[tris[:, 0]]
-        for c in np.unique(tri_comp):
-            sel = tris[tri_comp == c]
-            used = np.unique(sel)
-            local = np.full(n, -1, dtype=np.int64)
-            local[used] = np.arange(len(used))
-            pieces.append((pts[used], local[sel]))
-    lo = np.array([p.min(axis=0) for p, _ in pieces])
-    hi = np.array([p.max(axis=0) for p, _ in pieces])
-    # rays along three fixed oblique directions: surfaces with vertices on a plane of the
-    # grid (a meridian at y = 0) would put the ray exactly on their edges
-    turn, _ = np.linalg.qr(np.array([[0.87, 0.31, -0.38], [0.12, 0.93, 0.35], [0.47, -0.19, 0.86]]))
-    inside = np.zeros((len(pieces), len(pieces)), dtype=bool)
-    probes = np.array([pts[0] for pts, _ in pieces]) @ turn
-    for j in range(len(pieces)):       # every piece whose box is in j's box, in one pass over j
-        around = np.all(lo >= lo[j], axis=1) & np.all(hi <= hi[j], axis=1)
-        around[j] = False
-        if around.any():
-            tri = (pieces[j][0] @ turn)[pieces[j][1]]
-            inside[around, j] = ray_votes(probes[around], tri, tri.min(axis=1).T, tri.max(axis=1).T) >= 2
-    depth = inside.sum(axis=1)
-    parent = np.full(len(pieces), -1, dtype=np.int64)
-    for i in range(len(pieces)):
-        around = np.nonzero(inside[i])[0]
-        if len(around):
-            parent[i] = around[np.argmax(depth[around])]
-    return pieces, parent
 
 
 def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
@@ -611,7 +567,6 @@ def _in_child(worker, *args, crashed: str, meanwhile: Optional[Callable[[], None
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
     from concurrent.futures.process import BrokenProcessPool
-    from BrainMeshLib.core.parallel import in_slicer_application
     method = "fork" if "fork" in mp.get_all_start_methods() and not in_slicer_application() else "spawn"
     with tempfile.TemporaryDirectory(prefix="brainmesh_mesher_") as tmp:
         log = os.path.join(tmp, "child.log")
@@ -695,7 +650,6 @@ def _tetgen_worker(points, faces, kw):
 def quality_ok(nodes: np.ndarray, elems: np.ndarray, radius_edge: float = TETGEN_RADIUS_EDGE,
                min_dihedral_deg: float = TETGEN_MIN_DIHEDRAL_DEG) -> np.ndarray:
     """Which tetrahedra meet both bounds (radius-edge <= *radius_edge*, dihedral >= *min_dihedral_deg*)."""
-    from BrainMeshLib.volume_mesh.quality import min_dihedral_angles_deg, radius_edge_ratios
     rer = radius_edge_ratios(nodes, elems)
     dih = min_dihedral_angles_deg(tet_grid(nodes, elems, np.zeros(len(elems), np.uint8)))
     return (rer <= radius_edge) & (dih >= min_dihedral_deg)
@@ -851,7 +805,7 @@ def mesh_notes(grid: vtk.vtkUnstructuredGrid) -> List[str]:
 
 def label_tissue(labels: sitk.Image) -> np.ndarray:
     """The label array (z, y, x) with the vessels given to the tissue around them
-    (:func:`BrainMeshLib.surfaces.extraction.tissue_map`)."""
+    (:func:`BrainMeshLib.surfaces.fields.tissue_map`)."""
     return tissue_map(np.asarray(sitk.GetArrayViewFromImage(labels)), np.asarray(labels.GetSpacing())[::-1])
 
 
@@ -887,47 +841,3 @@ def _continuous_index(image: sitk.Image, points: np.ndarray) -> np.ndarray:
     direction = np.asarray(image.GetDirection()).reshape(3, 3)
     spacing = np.asarray(image.GetSpacing())
     return ((points - np.asarray(image.GetOrigin())) @ direction) / spacing
-
-
-def tet_volumes(nodes: np.ndarray, elems: np.ndarray) -> np.ndarray:
-    """Signed volume of each tetrahedron (mm^3)."""
-    a, b, c, d = (nodes[elems[:, k]] for k in range(4))
-    return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
-
-
-def tet_grid(nodes: np.ndarray, elems: np.ndarray, tet_label: np.ndarray) -> vtk.vtkUnstructuredGrid:
-    """vtkUnstructuredGrid of linear tetrahedra with cell data "label"."""
-    grid = vtk.vtkUnstructuredGrid()
-    pts = vtk.vtkPoints()
-    pts.SetData(nps.numpy_to_vtk(np.ascontiguousarray(nodes, dtype=np.float64), deep=True))
-    grid.SetPoints(pts)
-    n = len(elems)
-    conn = np.ascontiguousarray(elems, dtype=np.int64).ravel()
-    offsets = np.arange(0, 4 * n + 1, 4, dtype=np.int64)
-    cells = vtk.vtkCellArray()
-    cells.SetData(nps.numpy_to_vtkIdTypeArray(offsets, deep=True),
-                  nps.numpy_to_vtkIdTypeArray(conn, deep=True))
-    grid.SetCells(vtk.VTK_TETRA, cells)
-    lab = nps.numpy_to_vtk(np.ascontiguousarray(tet_label, dtype=np.uint8), deep=True,
-                           array_type=vtk.VTK_UNSIGNED_CHAR)
-    lab.SetName("label")
-    grid.GetCellData().AddArray(lab)
-    grid.GetCellData().SetActiveScalars("label")
-    return grid
-
-
-def grid_arrays(grid: vtk.vtkUnstructuredGrid):
-    """(nodes (n, 3), tetrahedra (m, 4), labels (m,)) of a tetrahedral grid."""
-    nodes = nps.vtk_to_numpy(grid.GetPoints().GetData()).astype(np.float64)
-    conn = nps.vtk_to_numpy(grid.GetCells().GetConnectivityArray()).astype(np.int64)
-    elems = conn.reshape(-1, 4)
-    arr = grid.GetCellData().GetArray("label")
-    lab = nps.vtk_to_numpy(arr).astype(np.int64) if arr is not None else np.zeros(len(elems), np.int64)
-    return nodes, elems, lab
-
-
-def label_volumes_mm3(grid: vtk.vtkUnstructuredGrid) -> Dict[int, float]:
-    """Total tetrahedron volume (mm^3) of each label of the mesh."""
-    nodes, elems, lab = grid_arrays(grid)
-    vol = np.abs(tet_volumes(nodes, elems))
-    return {int(v): float(vol[lab == v].sum()) for v in np.unique(lab)}
