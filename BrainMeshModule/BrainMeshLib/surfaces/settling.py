@@ -110,7 +110,7 @@ def settle_to_exact(raw: Dict[str, vtk.vtkPolyData], smooth: Dict[str, vtk.vtkPo
         def faces(n, mask):
             return None if mask is None else mask[arrays[n][1]].any(axis=1)
 
-        def check(item):
+        def check(item, zone=zone):   # run within this round (map_items below)
             if not isinstance(item, tuple):
                 return self_intersecting_pairs(current[item], region=faces(item, zone.get((item, item))))
             a, b = item

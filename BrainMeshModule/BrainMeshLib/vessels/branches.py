@@ -25,8 +25,9 @@ import numpy as np
 import SimpleITK as sitk
 
 from BrainMeshLib.core import labels as L
-
+from BrainMeshLib.io.tables import write_table_tsv
 from BrainMeshLib.vessels.graph import VesselGraph
+
 
 #: branches.tsv columns of docs/DESIGN.md, in order
 COLUMNS = ("branch_id", "system", "start_node", "end_node", "kind", "length_mm",
@@ -69,6 +70,5 @@ def system_volumes_ml(labels: sitk.Image) -> Dict[str, float]:
 
 def write_branches_tsv(rows: List[Dict[str, object]], path: Path) -> Path:
     """Write branches.tsv (docs/DESIGN.md columns, units in the Slicer schema) atomically."""
-    from BrainMeshLib.io.tables import write_table_tsv
     table = [{k: r[k] for k in COLUMNS} for r in rows] if rows else {k: [] for k in COLUMNS}
     return write_table_tsv(table, path)

@@ -52,6 +52,7 @@ from scipy.spatial import cKDTree
 from vtk.util import numpy_support
 
 from BrainMeshLib.core.errors import InputError
+from BrainMeshLib.io.vtkio import read_mesh
 
 SYSTEMS = {0: "artery", 1: "vein"}
 SYSTEM_CODES = {"artery": 0, "vein": 1}
@@ -515,7 +516,6 @@ def _add_array(data, name: str, values) -> None:
 
 def read_graph(path, merge_tolerance_mm: float = 1e-3, merge_within_radius: bool = False) -> VesselGraph:
     """Read a centerline model (.vtp/.vtk) and build its graph; InputError when unusable."""
-    from BrainMeshLib.io.vtkio import read_mesh
     data = read_mesh(path, what="centerlines")
     if not data.IsA("vtkPolyData"):
         raise InputError(f"centerlines: {path}: is not a polyline model (vtkPolyData)")

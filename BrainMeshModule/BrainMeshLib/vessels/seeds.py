@@ -21,6 +21,7 @@ import numpy as np
 import SimpleITK as sitk
 
 from BrainMeshLib.core.errors import InputError
+from BrainMeshLib.io.markups import read_markups_document
 
 #: the systems a seed can start
 SYSTEMS = ("artery", "vein")
@@ -68,7 +69,6 @@ def read_seed_points(path: Union[str, Path], with_system: bool = False) -> list:
     list of (x, y, z) (or (x, y, z, system)) tuples, LPS mm. InputError when the file is not
     markups JSON or holds no control point.
     """
-    from BrainMeshLib.io.markups import read_markups_document
     what = "--seeds"
     document = read_markups_document(path, what)
     points = []

@@ -29,8 +29,9 @@ import SimpleITK as sitk
 
 from BrainMeshLib.core.errors import InputError
 from BrainMeshLib.core.progress import Progress, silent
-
+from BrainMeshLib.vessels.sinuses import bright_pieces_apart, find_sinuses_in_mra, SinusReport, venous_pieces
 from BrainMeshLib.vessels.vesselness import candidate_threshold, vesselness as compute_vesselness
+
 
 
 @dataclass
@@ -425,7 +426,6 @@ def segment_arteries_and_veins(mra: sitk.Image, mrv: Optional[sitk.Image] = None
     an MRV) are user seeds (:func:`BrainMeshLib.vessels.seeds.seeds_on_grid`): the front starts there
     as well and the pieces they reach stay in their system.
     """
-    from BrainMeshLib.vessels.sinuses import SinusReport, bright_pieces_apart, find_sinuses_in_mra, venous_pieces
     progress = progress or silent()
     notes: List[str] = []
     mra = sitk.Cast(mra, sitk.sitkFloat32)

@@ -30,6 +30,8 @@ from typing import List, Optional
 import numpy as np
 import SimpleITK as sitk
 
+from BrainMeshLib.vessels.vesselness import vesselness
+
 
 @dataclass
 class SinusReport:
@@ -192,7 +194,6 @@ def thick_tube_cores(image: sitk.Image, level: float, radius_min_mm: float = 2.0
     -------
     sitk.Image uint8 on the grid of *image*, 1 where the sinus-scale vesselness >= *vesselness_min*.
     """
-    from BrainMeshLib.vessels.vesselness import vesselness
     img = sitk.Cast(image, sitk.sitkFloat32)
     size = [max(4, int(round(s * p / spacing_mm))) for s, p in zip(img.GetSize(), img.GetSpacing())]
     small = sitk.Resample(sitk.SmoothingRecursiveGaussian(img, 0.5 * spacing_mm), size, sitk.Transform(),

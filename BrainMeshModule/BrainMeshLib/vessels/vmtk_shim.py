@@ -24,6 +24,8 @@ import importlib.util
 import types
 from functools import lru_cache
 
+from BrainMeshLib.core.errors import InputError
+
 #: the kits of the SlicerVMTK layout, in dependency order; the first two are required
 SLICER_VMTK_KITS = (
     "vtkvmtkCommonPython",
@@ -119,6 +121,5 @@ def require_vmtk() -> None:
     BrainMeshLib.core.errors.InputError
         Neither the wheel nor SlicerVMTK's kits import.
     """
-    from BrainMeshLib.core.errors import InputError
     if not vmtk_available():
         raise InputError(REFUSAL)

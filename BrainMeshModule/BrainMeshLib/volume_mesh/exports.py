@@ -14,7 +14,6 @@ Khronos Group. glTF 2.0 specification (coordinate system and units), 2021.
 """
 
 import os
-import shutil
 import tempfile
 from pathlib import Path
 from typing import Dict, Union

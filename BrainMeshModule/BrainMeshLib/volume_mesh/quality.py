@@ -14,6 +14,7 @@ and quality measures. 2002. https://people.eecs.berkeley.edu/~jrs/papers/elemj.p
 Si H. TetGen. ACM TOMS 2015;41(2):11. doi:10.1145/2629697
 """
 
+from pathlib import Path
 from typing import Dict, List, Optional
 
 import numpy as np
@@ -211,7 +212,7 @@ def surface_quality(check_report: dict) -> List[dict]:
     return rows
 
 
-def write_quality_tsv(rows: List[dict], path) -> "Path":
+def write_quality_tsv(rows: List[dict], path) -> Path:
     """Write mesh_quality.tsv (tab-separated, header row, docs/DESIGN.md columns) atomically."""
     lines = ["\t".join(COLUMNS)]
     for r in rows:
