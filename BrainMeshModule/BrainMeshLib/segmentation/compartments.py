@@ -78,7 +78,7 @@ class CompartmentOptions:
     grey_white_t2: bool = True          # with a T2: grey and white split again on T1 and T2 together
     tissue_bias_iterations: int = 2     # residual bias removed with the tissue classes as model, then reclassified
     nonlocal_below_cnr: float = 3.5     # non-local means (T1 with T2) when grey/white contrast / noise is below this (0: never)
-    brain_extraction: str = "auto"      # "learned" (deepbet's networks, learned_brain.py), "classical" (brain.py), "auto": learned when installed
+    brain_extraction: str = "auto"      # "learned" (deepbet's networks, segmentation/learned_brain.py), "classical" (segmentation/brain.py), "auto": learned when installed
     learned_margin_mm: float = 3.0      # the classical brain is kept within this of the learned mask, mm ...
     learned_core_mm: float = 3.0        # ... and holds the learned mask eroded by this, mm (cerebellum, brainstem)
     brain_erosion_mm: float = 3.5       # erosion that cuts the brain from the scalp, mm (brain.py)
@@ -408,10 +408,8 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     t1c = correct_bias(t1, head).corrected
     # the tissue mixture reads the image on which grey and white separate best; brain,
     # cavity and skull use the corrected one (a strong bias moves their thresholds more).
-    # N4 with control points 60 mm apart and a second level at 30 mm fits part of the
-    # white core / grey rim layout as bias: the phantom's grey/white ratio 1.22 becomes
-    # 1.11-1.15 (at 9 % noise, 40 % bias, GM/WM contrast lost to noise); one level at 100 mm
-    # keeps 1.19-1.23 and leaves a smaller residual field, which the tissue classes remove
+    # A fine N4 grid fits part of the white core / grey rim layout as bias; one coarse level
+    # keeps the grey/white contrast (docs/validation.md, "Figures behind the constants")
     t1_tissue = t1c
     plain_won = False
     if opt.tissue_bias_spline_mm:

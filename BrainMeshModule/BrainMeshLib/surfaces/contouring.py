@@ -21,11 +21,8 @@ from BrainMeshLib.surfaces.arrays import (clean_triangles, polydata_from_arrays,
                                           smooth_surface, surface_area_mm2)
 from BrainMeshLib.surfaces.kernels import kuhn_surface, kuhn_volume
 
-#: contouring step (in target edges) of labels finer than 0.75 target edge. 1 mm phantom, target
-#: 2 mm, labels to tetrahedra (two runs each, this machine): 1.5 mm grid 42-45 s, white matter
-#: 0.38 mm and grey matter 0.32 mm from the truth, 99.92 % of 1.73 M tetrahedra within both
-#: bounds, CSF volume -1.9 %; 1.75 mm grid 38.5-39.3 s, 0.41 and 0.35 mm, 99.96 % of 1.68 M,
-#: CSF +0.3 %; 2 mm grid 42-46 s (more mends), 0.44 and 0.37 mm, 99.92 %
+#: contouring step (in target edges) of labels finer than 0.75 target edge: the fastest of the
+#: grids tried with the same accuracy (docs/validation.md, "Figures behind the constants")
 FINE_LABELS_CONTOUR_EDGES = 0.875
 
 

@@ -85,27 +85,21 @@ from BrainMeshLib.surfaces.tree import surface_label_sets
 
 #: surfaces whose thin parts are thickened (:func:`BrainMeshLib.surfaces.fields.thicken_thin_parts`):
 #: the gyral blades of white matter, a voxel thin on 1 mm labels, come out of a 1.5 mm contouring grid as
-#: slivers (thickening the slit ventricles too moved their surfaces 0.36 -> 0.54 mm from the
-#: truth on the 1 mm phantom, and their triangles were fine without)
+#: slivers; thickening the slit ventricles too moved them from the truth (docs/validation.md, "Figures behind the constants")
 THICKENED = ("white_matter",)
 #: children that share the field gap with their parent where their wall runs along the parent's
 #: (the ventricles against the deep grey matter: the white-matter surface runs along their
 #: wall there, and the nesting kept them the whole gap inside it, their calibration giving the
-#: volume back elsewhere; 1 mm phantom, mean distance to the truth: lateral ventricles 0.52 ->
-#: 0.31 mm, third 0.38 -> 0.30; sharing at every level moved no other surface nearer)
+#: volume back elsewhere; sharing at every level moved no other surface nearer: docs/validation.md, "Figures behind the constants")
 SHARE_GAP_WITH_PARENT = ("lateral_ventricles", "third_ventricle", "fourth_ventricle")
 #: how far (mm, in the parent's raw field) a thickened part stays inside its parent's surface:
 #: a thickened blade near the pial surface makes the grey-matter triangles there finer and its
-#: mends fail (stroke head, bad tetrahedra: 1371 unthickened, 2213 thickened with no clearance,
-#: 1636 with 1 mm, 1020 with 2 mm; with the cube patches of the polish, 775 unthickened)
+#: mends fail (docs/validation.md, "Figures behind the constants")
 THICKENING_CLEARANCE_MM = 2.0
 #: the thinnest part of a :data:`THICKENED` compartment, in target edges: a part thinner than
-#: about 1.3 contouring steps can fall between the grid's nodes (1 mm phantom on a 1.5 mm grid:
-#: 1.5 mm thickness left 261 triangles under 14.5 degrees on the white matter, 2 mm 43, none
-#: 368). One target edge is 4/3 of the 1.5 mm grid's step and 8/7 of the 1.75 mm grid that 1 mm
-#: labels now get (:func:`BrainMeshLib.surfaces.contouring.contour_spacing_for`): at 1.75 mm,
-#: thickening to 2 mm kept the white matter 0.41 mm from the truth and 99.96 % of the
-#: tetrahedra within both bounds, thickening to 4/3 steps (2.33 mm) put it 0.46 mm away
+#: about 1.3 contouring steps can fall between the grid's nodes. One target edge is 4/3 of the 1.5 mm
+#: grid's step and 8/7 of the 1.75 mm grid that 1 mm labels get
+#: (:func:`BrainMeshLib.surfaces.contouring.contour_spacing_for`); docs/validation.md, "Figures behind the constants"
 MIN_THICKNESS_EDGES = 1.0
 _PAD = 4  # voxels of background around every cropped field, so surfaces always close
 

@@ -72,8 +72,8 @@ GMSH_OPTIMIZE_THRESHOLD = 0.2
 #: Graded interior: sizes grow by this many mm per mm of distance from the nearest surface
 #: triangle and from the nearest short surface edge, up to INTERIOR_MAX_MM (None: the sizes HXT
 #: interpolates from the surface triangles, about the surface edge throughout, and the
-#: short-edge ramps alone). 0.25 keeps the 1.5 mm phantom above the 99.9 % bound for fewer tetrahedra
-#: than no grading (docs/validation.md, "Tetrahedral mesh: trials").
+#: short-edge ramps alone). 0.25 keeps the quality bound for fewer tetrahedra than no grading
+#: (docs/validation.md, "Tetrahedral mesh: trials").
 INTERIOR_GROWTH: Optional[float] = 0.25
 INTERIOR_MAX_MM = 6.0
 
@@ -151,8 +151,8 @@ def tetrahedralize(surfaces: Dict[str, vtk.vtkPolyData], labels: sitk.Image, *,
     if mesher == "gmsh" and not improve and max_volume_mm3 is None:
         progress(0.05, f"Gmsh (HXT) on {n_tri} surface triangles")
         try:
-            # the surfaces are checked while Gmsh meshes them in its child process (3.7 s
-            # of the tetrahedra step on the 1 mm phantom); a failed check stops Gmsh
+            # the surfaces are checked while Gmsh meshes them in its child process (the check's
+            # time hides behind Gmsh's); a failed check stops Gmsh
             nodes, elems, region = gmsh_tetrahedra([surfaces[n] for n in names],
                                                    interior_growth=interior_growth, meanwhile=meanwhile)
         except (ImportError, RuntimeError) as exc:
@@ -335,18 +335,15 @@ def gmsh_tetrahedra(polys: Sequence[vtk.vtkPolyData], *, optimize: bool = True,
 
 #: a surface node is "short" when its shortest edge is under this share of its mean edge
 SHORT_EDGE_RATIO = 0.8
-#: sizes near a short edge: grow by this many mm per mm of distance, over this reach (mm).
-#: 1.5 mm phantom truth (99.66 % within both bounds without the grading, 1.98 M tetrahedra):
-#: 0.5 / 2 mm 99.82 % (2.01 M); 0.35 / 3 mm 99.90 % (2.18 M); 0.3 / 3 mm 99.903 % (2.32 M);
-#: 0.3 / 2.5 mm 99.90 % (2.28 M); 0.2 / 4 mm 99.88 % (3.13 M: the size drop makes its own bad ones)
+#: sizes near a short edge: grow by this many mm per mm of distance, over this reach (mm); the
+#: pair tried that keeps the quality bound with the fewest tetrahedra (docs/validation.md, "Figures behind the constants")
 SIZE_GROWTH = 0.3
 SIZE_REACH_MM = 3.0
 #: short-edge sizes are grouped in classes this wide (mm), one Gmsh distance field each
 SIZE_CLASS_MM = 0.2
 #: graded interior: the short-edge classes in this many groups, one Gmsh Extend field each
-#: (the nearest short-edge point of a group sizes a point). 1 mm phantom at growth 0.3:
-#: 1 group 1.88 M tetrahedra, 99.848 % within both bounds; 3 groups 2.03 M, 99.865 %;
-#: 11 groups 2.19 M, 99.868 % (about 2800-2900 bad tetrahedra in each).
+#: (the nearest short-edge point of a group sizes a point); more groups cost tetrahedra and
+#: gained no quality (docs/validation.md, "Figures behind the constants")
 SHORT_EDGE_GROUPS = 1
 
 
