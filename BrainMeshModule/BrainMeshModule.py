@@ -39,10 +39,10 @@ from slicer.ScriptedLoadableModule import (
 )
 from slicer.util import VTKObservationMixin
 
+from BrainMeshLib.core.run_paths import RunPaths
 from BrainMeshLib.slicer.background import BackgroundRun, raiseIfFailed
 from BrainMeshLib.slicer.controls import RunControls, fitViews
 from BrainMeshLib.slicer.scene import (
-    VOLUME_NAMES_FILE,
     addResultFilesToScene,
     rereadChangedFiles,
     resultFiles,
@@ -317,7 +317,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
 
     def hasResults(self, parameters) -> bool:
         chosen = str(parameters.outputDirectory or "")
-        return chosen not in ("", ".") and (pathlib.Path(chosen) / "labels.nii.gz").exists()
+        return chosen not in ("", ".") and RunPaths(chosen).labels.exists()
 
     # ---- running
 
@@ -348,7 +348,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         for name, node in chosen + extra:
             if node.GetImageData() is None:
                 raise InputError(f"{name} volume '{node.GetName()}': holds no image")
-            path = outDir / "inputs" / f"{name}.nrrd"
+            path = RunPaths(outDir).input_copy(name, ".nrrd")
             path.parent.mkdir(parents=True, exist_ok=True)
             # a fresh properties dict each call: exportNode stores the file format in it
             if not slicer.util.exportNode(node, str(path), {}, world=True):
@@ -356,7 +356,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
             paths[name] = path
         if extra:
             from BrainMeshLib.core.atomic import write_text
-            write_text(outDir / "inputs" / VOLUME_NAMES_FILE,
+            write_text(RunPaths(outDir).volume_names,
                        json.dumps({name: node.GetName() for name, node in extra}, indent=2, sort_keys=True) + "\n")
         return paths
 
@@ -428,15 +428,15 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
             t2 = t2 if (p.runRegistration and t2.exists()) else inputs.get("T2")
             return pipeline.run_compartments(inputs["T1"], t2, outDir, progress=progress, aseg=self.asegPath(p))
         if stage == "surfaces":
-            return pipeline.run_surfaces(outDir / "labels.nii.gz", outDir, progress=progress)
+            return pipeline.run_surfaces(RunPaths(outDir).labels, outDir, progress=progress)
         from BrainMeshLib.workflow import vessel_stage as vessel_pipeline
         if stage == "vessels":
             return vessel_pipeline.run_vessels(inputs.get("MRA"), inputs.get("MRV"), outDir,
                                                reference=inputs["T1"], progress=progress)
         if stage == "hexmesh":
-            return vessel_pipeline.run_hexmesh(outDir / "centerlines.vtp", outDir, progress=progress)
+            return vessel_pipeline.run_hexmesh(RunPaths(outDir).centerlines, outDir, progress=progress)
         if stage == "flow":
-            return vessel_pipeline.run_flow(outDir / "centerlines.vtp", outDir, progress=progress)
+            return vessel_pipeline.run_flow(RunPaths(outDir).centerlines, outDir, progress=progress)
         raise ValueError(f"unknown stage {stage!r}")
 
     def commands(self, parameters, stages, inputs: dict, outDir: pathlib.Path) -> list:
@@ -476,7 +476,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
                 command += aseg
                 commands.append(command)
             elif stage == "surfaces":
-                commands.append(["surfaces", "--labels", str(outDir / "labels.nii.gz"), "--out", out])
+                commands.append(["surfaces", "--labels", str(RunPaths(outDir).labels), "--out", out])
             elif stage == "vessels":
                 command = ["vessels", "--reference", str(inputs["T1"]), "--out", out]
                 for name in ("MRA", "MRV"):
@@ -484,7 +484,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
                         command += [f"--{name.lower()}", str(inputs[name])]
                 commands.append(command)
             elif stage in ("hexmesh", "flow"):
-                commands.append([stage, "--centerlines", str(outDir / "centerlines.vtp"), "--out", out])
+                commands.append([stage, "--centerlines", str(RunPaths(outDir).centerlines), "--out", out])
         return commands
 
     def startInBackground(self, parameters, stages) -> "BackgroundRun":
@@ -515,7 +515,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         if segmentation is None or not self.hasResults(parameters):
             raise InputError("no compartments to update from: run the compartments first")
         outDir = self.resultsDirectory(parameters)
-        edited = outDir / "review" / "compartments.seg.nrrd"
+        edited = RunPaths(outDir).review_compartments
         edited.parent.mkdir(parents=True, exist_ok=True)
         if not slicer.util.exportNode(segmentation, str(edited), {}, world=True):
             raise InputError(f"segmentation '{segmentation.GetName()}': could not be written to {edited}")

@@ -40,10 +40,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 BRAINMESH_NAMES = ["BrainMeshModuleLogic"]
 #: the same for VesselModuleLogic
 VESSEL_NAMES = ["VesselModuleLogic", "writeSeedPoints"]
-#: what both module files import from the shared Slicer-side package (their load-time imports)
-SHARED_NAMES = {"BrainMeshLib.slicer.background": ["BackgroundRun", "raiseIfFailed"],
-                "BrainMeshLib.slicer.scene": ["CREATED_BY_RUN", "VOLUME_NAMES_FILE", "addResultFilesToScene",
-                                          "rereadChangedFiles", "resultFiles", "showResults", "volumesToRegister"]}
+#: the load-time imports of the module files that need the Slicer GUI (Qt widgets): not compiled here
+GUI_ONLY = {"BrainMeshLib.slicer.controls"}
 #: the phantom the Logic tests run on (mm): the coarsest the phantom allows, to stay within the test budget
 PHANTOM_SPACING_MM = 4.0
 
@@ -101,9 +99,17 @@ def module_functions(module: str, names, namespace: dict) -> dict:
 
 
 def _shared() -> dict:
+    """What both module files import from BrainMeshLib when Slicer loads them, read from their top-level
+    imports (so a new import there needs no change here)."""
     import importlib
-    return {name: getattr(importlib.import_module(module), name)
-            for module, names in SHARED_NAMES.items() for name in names}
+    found = {}
+    for module in ("BrainMeshModule", "VesselModule"):
+        for node in ast.parse(module_file(module).read_text(encoding="utf-8")).body:
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("BrainMeshLib") \
+                    and node.module not in GUI_ONLY:
+                found.update({a.asname or a.name: getattr(importlib.import_module(node.module), a.name)
+                              for a in node.names})
+    return found
 
 
 def _namespace():

@@ -815,7 +815,8 @@ def _logic_method(module: str, method: str):
     constants = {t.id: ast.literal_eval(s.value) for s in logic.body if isinstance(s, ast.Assign)
                  for t in s.targets if isinstance(t, ast.Name) and t.id.isupper()}
     function = next(f for f in logic.body if isinstance(f, ast.FunctionDef) and f.name == method)
-    namespace = {"pathlib": __import__("pathlib")}
+    from BrainMeshLib.core.run_paths import RunPaths
+    namespace = {"pathlib": __import__("pathlib"), "RunPaths": RunPaths}
     exec(compile(ast.Module(body=[function], type_ignores=[]), str(module_file(module)), "exec"), namespace)
     return types.MethodType(namespace[method], types.SimpleNamespace(**constants))
 

@@ -34,6 +34,7 @@ from slicer.ScriptedLoadableModule import (
 )
 from slicer.util import VTKObservationMixin
 
+from BrainMeshLib.core.run_paths import RunPaths
 from BrainMeshLib.slicer.background import BackgroundRun, raiseIfFailed
 from BrainMeshLib.slicer.controls import RunControls, fitViews
 from BrainMeshLib.slicer.scene import addResultFilesToScene, rereadChangedFiles, resultFiles, showResults
@@ -265,7 +266,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
                 continue
             if node.GetImageData() is None:
                 raise InputError(f"{name} volume '{node.GetName()}': holds no image")
-            path = outDir / "inputs" / f"{name}.nrrd"
+            path = RunPaths(outDir).input_copy(name, ".nrrd")
             path.parent.mkdir(parents=True, exist_ok=True)
             # a fresh properties dict each call: exportNode stores the file format in it
             if not slicer.util.exportNode(node, str(path), {}, world=True):
@@ -273,7 +274,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
             paths[name] = path
         seeds = getattr(parameters, "seedMarkups", None)
         if seeds is not None and seeds.GetNumberOfControlPoints() > 0:
-            paths["seeds"] = writeSeedPoints(seeds, outDir / "inputs" / "seeds.mrk.json")
+            paths["seeds"] = writeSeedPoints(seeds, RunPaths(outDir).inputs_dir / "seeds.mrk.json")
         return paths
 
     def _resultsDirectory(self, parameters) -> pathlib.Path:
@@ -312,7 +313,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
                     command += ["--seeds", str(inputs["seeds"])]
                 commands.append(command)
             else:
-                commands.append([stage, "--centerlines", str(outDir / "centerlines.vtp"), "--out", str(outDir)])
+                commands.append([stage, "--centerlines", str(RunPaths(outDir).centerlines), "--out", str(outDir)])
         return commands
 
     def startInBackground(self, parameters, stages):
@@ -334,7 +335,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         outDir = self._resultsDirectory(parameters)
         progress = self._reporter(progressCallback)
         inputs = self._exportVolumes(parameters, outDir)
-        centerlines = outDir / "centerlines.vtp"
+        centerlines = RunPaths(outDir).centerlines
         results, self.stageLog = {}, []
         for i, stage in enumerate(stages):
             sub = progress.sub(stage, i / len(stages), (i + 1) / len(stages))
@@ -372,7 +373,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         if segmentation is None:
             raise InputError("no vessel segmentation to update from: run the vessels first")
         outDir = self._resultsDirectory(parameters)
-        edited = outDir / "review" / "vessels.seg.nrrd"
+        edited = RunPaths(outDir).review_vessels
         edited.parent.mkdir(parents=True, exist_ok=True)
         if not slicer.util.exportNode(segmentation, str(edited), {}, world=True):
             raise InputError(f"segmentation '{segmentation.GetName()}': could not be written to {edited}")
