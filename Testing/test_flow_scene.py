@@ -1,4 +1,4 @@
-"""Flow, pressure and the dye run in the Slicer scene (issue 7's Slicer part).
+"""Flow, pressure and the dye run in the Slicer scene.
 
 The user opens the run in Slicer and must see the centerline model colored by blood flow
 (or pressure) over the whole range of the run, and play the artificial angiogram with the

@@ -18,7 +18,7 @@ from BrainMeshLib.surfaces.fields import tissue_map
 from BrainMeshLib.volume_mesh.grids import grid_arrays, label_volumes_mm3, tet_volumes
 
 
-#: just below the share measured on the phantom truth (99.90 %, session 5)
+#: just below the share measured on the phantom truth (docs/validation.md, "Figures behind the constants")
 FLOOR_BOTH_BOUNDS = 0.9985
 
 
@@ -27,11 +27,8 @@ def _rows(run):
 
 
 def test_at_least_999_per_mille_of_tetrahedra_meet_radius_edge_2_and_dihedral_10(phantom_run):
-    """Slivers and needles make the stiffness matrix ill-conditioned and the solution wrong.
-    (Met in session 5 by grading the sizes from the short surface edges: 99.90 % of 2.32 M on
-    the 1.5 mm phantom truth, 99.66 % without; the bad ones left: 10 % on a surface triangle with
-    an angle under 14.5 deg, 54 % with a short surface edge, 36 % the mesher's own. Session 7,
-    graded interior: 99.91 % of 1.85 M; 99.94 % of 2.29 M without the grading.)"""
+    """Slivers and needles make the stiffness matrix ill-conditioned and the solution wrong
+    (met by grading the sizes from the short surface edges; figures in docs/validation.md)."""
     rows = _rows(phantom_run)
     rer = rows[("head_mesh", "radius_edge_ratio")]
     dih = rows[("head_mesh", "min_dihedral_deg")]
@@ -45,9 +42,7 @@ def test_at_least_999_per_mille_of_tetrahedra_meet_radius_edge_2_and_dihedral_10
 def test_at_least_99_85_percent_of_tetrahedra_meet_both_bounds(phantom_run):
     """Floor just under the measured share: the target above is met with a thin margin, so a
     change of the surfaces may tip it; a real regression (the grading lost, a mesher option
-    gone wrong) drops below this floor. (Measured 99.90 % with
-    Gmsh and graded sizes on the session-5 surfaces, 99.55 % without the grading, 99.50 % in
-    session 4; it was 95.5 % with TetGen on the marching-tetrahedra surfaces of 5831e5c.)"""
+    gone wrong) drops below this floor."""
     both = _rows(phantom_run)[("head_mesh", "both_bounds")]
     assert both["fraction_ok"] >= FLOOR_BOTH_BOUNDS, \
         f"only {100 * both['fraction_ok']:.2f} % of tetrahedra meet both bounds"

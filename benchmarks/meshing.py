@@ -2,7 +2,7 @@
 
 Prints one JSON object: wall time of each step (s), peak resident memory (MiB), sizes and the
 quality figures; CPU seconds beside the wall times (other jobs share these 2 cores: the
-load average before and after is printed). Target (issue 5): at most 40 s on 2 cores from labels to the tet mesh
+load average before and after is printed). Target: at most 40 s on 2 cores from labels to the tet mesh
 (brain2mesh reports under 40 s). Input: the phantom's truth labels at 1 mm (made once into
 benchmarks/_output/phantom_1mm), or a label map given with --labels.
 
