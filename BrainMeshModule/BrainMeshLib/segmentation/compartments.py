@@ -29,11 +29,12 @@ from BrainMeshLib.core import labels as L
 from BrainMeshLib.segmentation.bias import bias_from_tissues, correct_bias, denoise_nonlocal, denoise_nonlocal_joint, noise_sigma
 from BrainMeshLib.segmentation.brain import close_mm, dilate_mm, erode_mm, extract_brain, is_brain_extracted, largest_component
 from BrainMeshLib.segmentation.csf import csf_from_t2, resolve_ventricle_lining
-from BrainMeshLib.segmentation.ventricles import name_ventricles
+from BrainMeshLib.segmentation.ventricles import fit_atlas, name_ventricles
 from BrainMeshLib.core.errors import InputError
 from BrainMeshLib.io.headgate import check_grid, check_head
 from BrainMeshLib.io.imageio import validate_image
 from BrainMeshLib.core.masks import bounding_box
+from BrainMeshLib.core.parallel import Background
 from BrainMeshLib.core.progress import Progress, silent
 from BrainMeshLib.segmentation.sulcal_seam import sulcal_seam
 from BrainMeshLib.segmentation.skull_scalp import head_mask, outer_skull, skull_from_t1
@@ -346,21 +347,76 @@ def guided_brain(classical: np.ndarray, learned: np.ndarray, spacing_mm, margin_
                              | erode_mm(learned, core_mm, spacing_mm))
 
 
-def _learned_brain(t1: sitk.Image, head: np.ndarray, method: str, progress: Progress):
-    """(brain mask or None, what ran) for the option *method*: "auto", "learned" or "classical"."""
+def _learned_plan(method: str) -> Optional[str]:
+    """None when the learned brain extraction is to run for the option *method* ("auto",
+    "learned" or "classical"), else what runs instead; InputError when "learned" cannot run."""
     if method not in ("auto", "learned", "classical"):
         raise InputError(f"brain_extraction: {method!r}; choose auto, learned or classical")
     if method == "classical":
-        return None, "classical"
+        return "classical"
     if not learned_brain_available():
         if method == "learned":
             raise InputError(f"learned brain extraction unavailable: {learned_brain_reason()}")
-        return None, f"classical (learned unavailable: {learned_brain_reason()})"
-    mask = (sitk.GetArrayFromImage(learned_brain_mask(t1, progress=progress)) > 0) & head
+        return f"classical (learned unavailable: {learned_brain_reason()})"
+    return None
+
+
+def _learned_in_head(learned: sitk.Image, head: np.ndarray, t1: sitk.Image):
+    """(brain mask or None, what ran) from the learned mask image, kept inside *head*."""
+    mask = (sitk.GetArrayFromImage(learned) > 0) & head
     volume_ml = float(mask.sum() * np.prod(t1.GetSpacing())) / 1000.0
     if not LEARNED_BRAIN_ML[0] <= volume_ml <= LEARNED_BRAIN_ML[1]:
         return None, f"classical (the learned mask held {volume_ml:.0f} mL)"
     return mask, "learned (deepbet 1.0.2 networks on ONNX Runtime)"
+
+
+def _tissue_image(t1: sitk.Image, t1c: Optional[sitk.Image], head: sitk.Image, head_arr: np.ndarray,
+                  opt: CompartmentOptions, extracted: bool):
+    """(T1 the tissue mixture reads, whether the uncorrected one won); *t1c*, the cavity's N4
+    image, is read only without a tissue N4 (``tissue_bias_spline_mm`` 0)."""
+    t1_tissue = t1c
+    plain_won = False
+    if opt.tissue_bias_spline_mm:
+        t1_tissue = correct_bias(t1, head, iterations=(40,),
+                                 spline_distance_mm=float(opt.tissue_bias_spline_mm)).corrected
+    if opt.check_bias_correction and not extracted:
+        def plain(image):
+            return sitk.CurvatureFlow(sitk.Cast(image, sitk.sitkFloat32), timeStep=0.0625, numberOfIterations=3)
+        corrected = t1_tissue
+        t1_tissue = sharper_tissue_contrast(corrected, plain, t1, head_arr, t1.GetSpacing())
+        plain_won = t1_tissue is not corrected
+    return t1_tissue, plain_won
+
+
+def _classify(opt: CompartmentOptions, t1_tissue: sitk.Image, t2_tissue: Optional[sitk.Image],
+              icv_img: sitk.Image, noisy: bool, before_last: Callable[[sitk.Image], None]):
+    """The tissue mixture with its residual bias removed ``tissue_bias_iterations`` times:
+    (TissueResult, final T1, final T2). *before_last* is called with the final T1 before the
+    last (longest) classification, which does not change it any more."""
+    tis = None
+    for it in range(int(opt.tissue_bias_iterations) + 1):
+        if tis is not None:
+            # residual bias measured on the classified grey and white matter (Wells 1996)
+            t1_tissue = bias_from_tissues(t1_tissue, tis.classes, tis.posteriors)
+            if t2_tissue is not None and not noisy:
+                # a noisy T1's classes put partial-volume CSF, bright on T2, into the T2 field
+                t2_tissue = bias_from_tissues(t2_tissue, tis.classes, tis.posteriors)
+        last = it == int(opt.tissue_bias_iterations)
+        if last:
+            before_last(t1_tissue)
+        # the passes before the last only measure the residual field (20 mm smooth, from the
+        # confident voxels): half the EM iterations serve them
+        tis = classify_tissues(t1_tissue, icv_img, t2_tissue if opt.use_t2_channel else None,
+                               mrf_beta=opt.mrf_beta, pv_majority=opt.pv_majority,
+                               iterations=12 if last else 6)
+        if t2_tissue is not None and opt.grey_white_t2 and not opt.use_t2_channel:
+            joint = None
+            if noisy:
+                # the T1's own "pure" voxels are picked by its noise: take them from T1+T2
+                joint = classify_tissues(t1_tissue, icv_img, t2_tissue, mrf_beta=opt.mrf_beta,
+                                         pv_majority=opt.pv_majority)
+            tis = refine_grey_white(tis, t1_tissue, t2_tissue, mrf_beta=opt.mrf_beta, pure_from=joint)
+    return tis, t1_tissue, t2_tissue
 
 
 def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
@@ -398,43 +454,38 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
 
     progress(0.0, "bias correction")
     extracted = is_brain_extracted(t1)
-    if extracted:
-        fg = sitk.GetArrayViewFromImage(t1) > float(sitk.GetArrayViewFromImage(t1).min())
-        head_arr = ndi.binary_fill_holes(largest_component(close_mm(fg, 2.0, sp)))
-        head = _image(head_arr, t1)
-    else:
-        head = head_mask(t1)
-        head_arr = sitk.GetArrayFromImage(head) > 0
-    t1c = correct_bias(t1, head).corrected
-    # the tissue mixture reads the image on which grey and white separate best; brain,
-    # cavity and skull use the corrected one (a strong bias moves their thresholds more).
-    # A fine N4 grid fits part of the white core / grey rim layout as bias; one coarse level
-    # keeps the grey/white contrast (docs/validation.md, "Figures behind the constants")
-    t1_tissue = t1c
-    plain_won = False
-    if opt.tissue_bias_spline_mm:
-        t1_tissue = correct_bias(t1, head, iterations=(40,),
-                                 spline_distance_mm=float(opt.tissue_bias_spline_mm)).corrected
-    if opt.check_bias_correction and not extracted:
-        def plain(image):
-            return sitk.CurvatureFlow(sitk.Cast(image, sitk.sitkFloat32), timeStep=0.0625, numberOfIterations=3)
-        corrected = t1_tissue
-        t1_tissue = sharper_tissue_contrast(corrected, plain, t1, head_arr, sp)
-        plain_won = t1_tissue is not corrected
-    progress(0.2, "T2 onto T1")
-    t2c = None
-    if t2 is not None:
-        t2r = t2_onto_t1(t1, t2, t2_to_t1, progress=progress.sub("T2 registration", 0.2, 0.3),
-                         interpolation=opt.t2_interpolation)
-        inside = _image(head_arr & (sitk.GetArrayViewFromImage(t2r) > 0), t1)
-        t2c = correct_bias(t2r, inside).corrected if np.any(sitk.GetArrayViewFromImage(inside)) else t2r
-
-    progress(0.35, "brain extraction")
-    extraction = "none (brain-extracted input)"
+    extraction = "none (brain-extracted input)" if extracted else _learned_plan(opt.brain_extraction)
+    with Background() as bg:
+        if extraction is None:
+            # deepbet's networks read the T1 alone: they run while the bias is corrected
+            bg.submit("learned", learned_brain_mask, t1)
+        if extracted:
+            fg = sitk.GetArrayViewFromImage(t1) > float(sitk.GetArrayViewFromImage(t1).min())
+            head_arr = ndi.binary_fill_holes(largest_component(close_mm(fg, 2.0, sp)))
+            head = _image(head_arr, t1)
+        else:
+            head = head_mask(t1)
+            head_arr = sitk.GetArrayFromImage(head) > 0
+        # the tissue mixture reads the image on which grey and white separate best; brain,
+        # cavity and skull use the corrected one (a strong bias moves their thresholds more).
+        # A fine N4 grid fits part of the white core / grey rim layout as bias; one coarse level
+        # keeps the grey/white contrast (docs/validation.md, "Figures behind the constants")
+        if opt.tissue_bias_spline_mm:
+            bg.submit("tissue", _tissue_image, t1, None, head, head_arr, opt, extracted)
+        t1c = correct_bias(t1, head).corrected
+        progress(0.2, "T2 onto T1")
+        t2c = None
+        if t2 is not None:
+            t2r = t2_onto_t1(t1, t2, t2_to_t1, progress=progress.sub("T2 registration", 0.2, 0.3),
+                             interpolation=opt.t2_interpolation)
+            inside = _image(head_arr & (sitk.GetArrayViewFromImage(t2r) > 0), t1)
+            t2c = correct_bias(t2r, inside).corrected if np.any(sitk.GetArrayViewFromImage(inside)) else t2r
+        progress(0.35, "brain extraction")
+        done = bg.results()
+    t1_tissue, plain_won = done["tissue"] if "tissue" in done else _tissue_image(t1, t1c, head, head_arr, opt, extracted)
     learned = None
-    if not extracted:
-        learned, extraction = _learned_brain(t1, head_arr, opt.brain_extraction,
-                                             progress.sub("learned brain extraction", 0.35, 0.45))
+    if "learned" in done:
+        learned, extraction = _learned_in_head(done["learned"], head_arr, t1)
     if extracted:
         brain_arr = head_arr.copy()
     else:
@@ -501,52 +552,38 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
                 [t1_tissue, t2_tissue], icv_img, sigmas=[sigma, noise_sigma(t2_tissue, icv_img)])
         else:
             t1_tissue = denoise_nonlocal(t1_tissue, icv_img, sigma=sigma)
-    tis = None
-    for it in range(int(opt.tissue_bias_iterations) + 1):
-        if tis is not None:
-            # residual bias measured on the classified grey and white matter (Wells 1996)
-            t1_tissue = bias_from_tissues(t1_tissue, tis.classes, tis.posteriors)
-            if t2_tissue is not None and not noisy:
-                # a noisy T1's classes put partial-volume CSF, bright on T2, into the T2 field
-                t2_tissue = bias_from_tissues(t2_tissue, tis.classes, tis.posteriors)
-        last = it == int(opt.tissue_bias_iterations)
-        # the passes before the last only measure the residual field (20 mm smooth, from the
-        # confident voxels): half the EM iterations serve them
-        tis = classify_tissues(t1_tissue, icv_img, t2_tissue if opt.use_t2_channel else None,
-                               mrf_beta=opt.mrf_beta, pv_majority=opt.pv_majority,
-                               iterations=12 if last else 6)
-        if t2_tissue is not None and opt.grey_white_t2 and not opt.use_t2_channel:
-            joint = None
-            if noisy:
-                # the T1's own "pure" voxels are picked by its noise: take them from T1+T2
-                joint = classify_tissues(t1_tissue, icv_img, t2_tissue, mrf_beta=opt.mrf_beta,
-                                         pv_majority=opt.pv_majority)
-            tis = refine_grey_white(tis, t1_tissue, t2_tissue, mrf_beta=opt.mrf_beta, pure_from=joint)
-    post = tis.posteriors
-    cls = sitk.GetArrayViewFromImage(tis.classes)
-    if csf_t2 is not None and opt.csf_source == "t2_otsu":
-        # the paper's CSF: T2 above the second of three Otsu thresholds
-        csf = csf_t2 & icv
-        rest = icv & ~csf
-        white = rest & (post[WM_CLASS - 1] > post[GM_CLASS - 1])
-        grey = rest & ~white
-    else:
-        # T2 has drawn the cavity (CSF against bone, which T1 cannot tell apart); inside it
-        # the T1 mixture, on the T1's own finer grid, tells CSF from grey matter
-        csf = icv & (cls == CSF_CLASS)
-        white = icv & (cls == WM_CLASS)
-        grey = icv & (cls == GM_CLASS)
-    check_brain_tissue(grey, white, float(np.prod(sp)) / 1000.0)
-    if opt.separate_sulci:
-        seam = sulcal_seam(grey, largest_component(white), sp, csf_evidence=post[CSF_CLASS - 1],
-                           min_evidence=opt.seam_min_csf_posterior)
-        grey &= ~seam
-        csf |= seam
+    with Background() as bg:
+        def start_atlas(final_t1):
+            # the template's registration reads the final T1 and the cavity alone: it runs
+            # while the last mixture is fitted
+            bg.submit("atlas", fit_atlas, opt.atlas, final_t1, icv)
+        tis, t1_tissue, t2_tissue = _classify(opt, t1_tissue, t2_tissue, icv_img, noisy, start_atlas)
+        post = tis.posteriors
+        cls = sitk.GetArrayViewFromImage(tis.classes)
+        if csf_t2 is not None and opt.csf_source == "t2_otsu":
+            # the paper's CSF: T2 above the second of three Otsu thresholds
+            csf = csf_t2 & icv
+            rest = icv & ~csf
+            white = rest & (post[WM_CLASS - 1] > post[GM_CLASS - 1])
+            grey = rest & ~white
+        else:
+            # T2 has drawn the cavity (CSF against bone, which T1 cannot tell apart); inside it
+            # the T1 mixture, on the T1's own finer grid, tells CSF from grey matter
+            csf = icv & (cls == CSF_CLASS)
+            white = icv & (cls == WM_CLASS)
+            grey = icv & (cls == GM_CLASS)
+        check_brain_tissue(grey, white, float(np.prod(sp)) / 1000.0)
+        if opt.separate_sulci:
+            seam = sulcal_seam(grey, largest_component(white), sp, csf_evidence=post[CSF_CLASS - 1],
+                               min_evidence=opt.seam_min_csf_posterior)
+            grey &= ~seam
+            csf |= seam
 
-    progress(0.75, "ventricles")
+        progress(0.75, "ventricles")
+        fit = bg.results()["atlas"]
     csf_named, grey, white, naming = name_ventricles(
         opt.atlas, t1_tissue, icv, csf, grey, white, t2=t2_tissue, grey_level=float(tis.means[GM_CLASS - 1, 0]),
-        progress=progress.sub("atlas", 0.75, 0.8))
+        fit=fit)
     for _ in range(int(opt.ventricle_lining)):
         csf_named, grey, white = resolve_ventricle_lining(
             csf_named, grey, white, sitk.GetArrayViewFromImage(t1_tissue), float(tis.means[WM_CLASS - 1, 0]), sp)
