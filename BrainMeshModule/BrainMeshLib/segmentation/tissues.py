@@ -28,6 +28,7 @@ import SimpleITK as sitk
 from scipy import ndimage as ndi
 
 from BrainMeshLib.core.masks import bounding_box
+from BrainMeshLib.core.parallel import map_items
 
 #: class indices of :class:`TissueResult.classes`
 BACKGROUND, CSF_CLASS, GM_CLASS, WM_CLASS = 0, 1, 2, 3
@@ -70,16 +71,22 @@ def _rowwise_max(a: np.ndarray) -> np.ndarray:
     return out
 
 
-def _mrf_posteriors(logp: np.ndarray, post_vol: np.ndarray, mask: np.ndarray, beta: float) -> np.ndarray:
+def _mrf_posteriors(logp: np.ndarray, post_vol: np.ndarray, mask: np.ndarray, beta: float,
+                    index: Optional[np.ndarray] = None) -> np.ndarray:
     """Mean-field E-step of the Potts prior: add ``beta`` times each class's neighbour
     posterior sum (26 neighbours, scaled by 6 / 26 so that beta is a 6-neighbour Potts
     weight) to the log-likelihoods *logp* (n_voxels, k), normalise, and write the
-    posteriors back into *post_vol* (k, z, y, x) at *mask*. Returns the (n_voxels, k)
-    posteriors; *logp* is modified in place."""
+    posteriors back into *post_vol* (k, z, y, x) at *mask*. *index*: ``np.flatnonzero(mask)``
+    when the caller has it. Returns the (n_voxels, k) posteriors; *logp* is modified in place."""
+    idx = np.flatnonzero(mask) if index is None else index
     if beta > 0:
+        def neighbours(j):
+            # read at the mask's voxels only (flat indices: a boolean mask rescans the box)
+            return np.take(ndi.uniform_filter(post_vol[j], size=3, mode="constant").reshape(-1), idx) * 27.0 \
+                - np.take(post_vol[j].reshape(-1), idx)
+        sums = map_items(neighbours, range(logp.shape[1]))
         for j in range(logp.shape[1]):
-            nb = ndi.uniform_filter(post_vol[j], size=3, mode="constant") * 27.0 - post_vol[j]
-            logp[:, j] += beta * (6.0 / 26.0) * nb[mask]
+            logp[:, j] += beta * (6.0 / 26.0) * sums[j]
     logp -= _rowwise_max(logp)[:, None]
     p = np.exp(logp)
     total = p[:, 0].copy()
@@ -87,7 +94,7 @@ def _mrf_posteriors(logp: np.ndarray, post_vol: np.ndarray, mask: np.ndarray, be
         total += p[:, j]
     p /= total[:, None]
     for j in range(logp.shape[1]):
-        post_vol[j][mask] = p[:, j]
+        post_vol[j].reshape(-1)[idx] = p[:, j]
     return p
 
 
@@ -135,6 +142,7 @@ def classify_tissues(t1: sitk.Image, mask: sitk.Image, t2: Optional[sitk.Image] 
     post_vol = np.zeros((k,) + m.shape, np.float32)
     for j in range(k):
         post_vol[j][m] = (lab == j)
+    index = np.flatnonzero(m)
     n_it = 0
     for n_it in range(1, iterations + 1):
         # E-step: Gaussian likelihood x MRF prior (mean field over the 26-neighbourhood)
@@ -144,7 +152,7 @@ def classify_tissues(t1: sitk.Image, mask: sitk.Image, t2: Optional[sitk.Image] 
             diff = xn - means[j]
             maha = np.einsum("ni,ij,nj->n", diff, inv, diff)
             logp[:, j] = -0.5 * maha - 0.5 * np.log(np.linalg.det(covs[j])) + np.log(props[j] + 1e-12)
-        p = _mrf_posteriors(logp, post_vol, m, mrf_beta)
+        p = _mrf_posteriors(logp, post_vol, m, mrf_beta, index)
         # M-step
         w = p.sum(axis=0) + 1e-12
         new_means = (p.T @ xn) / w[:, None]
@@ -171,7 +179,7 @@ def classify_tissues(t1: sitk.Image, mask: sitk.Image, t2: Optional[sitk.Image] 
             for j in range(k):
                 diff = xn - means[j]
                 logp[:, j] = -0.5 * np.einsum("ni,ij,nj->n", diff, inv, diff)
-            _mrf_posteriors(logp, post_vol, m, mrf_beta)
+            _mrf_posteriors(logp, post_vol, m, mrf_beta, index)
     posteriors = np.zeros((3,) + m_full.shape, np.float32)
     for out_index, j in enumerate(rank):
         posteriors[out_index][box] = post_vol[j]
@@ -240,10 +248,11 @@ def refine_grey_white(result: TissueResult, t1: sitk.Image, t2: sitk.Image, *,
     post_vol = np.zeros((2,) + m.shape, np.float32)
     post_vol[0][m] = c == GM_CLASS
     post_vol[1][m] = c == WM_CLASS
+    index = np.flatnonzero(m)
     p = None
     for it in range(iterations):
         logp = np.stack([-0.5 * np.einsum("ni,ij,nj->n", x - mu, inv, x - mu) for mu in means], axis=1)
-        p = _mrf_posteriors(logp + log_prior, post_vol, m, mrf_beta)
+        p = _mrf_posteriors(logp + log_prior, post_vol, m, mrf_beta, index)
         if it < em_iterations:
             # M-step: means, pooled covariance and proportions from the posteriors
             w = p.sum(axis=0) + 1e-12
