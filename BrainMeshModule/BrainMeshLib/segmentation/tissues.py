@@ -28,7 +28,6 @@ import SimpleITK as sitk
 from scipy import ndimage as ndi
 
 from BrainMeshLib.core.masks import bounding_box
-from BrainMeshLib.core.parallel import map_items
 
 #: class indices of :class:`TissueResult.classes`
 BACKGROUND, CSF_CLASS, GM_CLASS, WM_CLASS = 0, 1, 2, 3
@@ -84,9 +83,8 @@ def _mrf_posteriors(logp: np.ndarray, post_vol: np.ndarray, mask: np.ndarray, be
             # read at the mask's voxels only (flat indices: a boolean mask rescans the box)
             return np.take(ndi.uniform_filter(post_vol[j], size=3, mode="constant").reshape(-1), idx) * 27.0 \
                 - np.take(post_vol[j].reshape(-1), idx)
-        sums = map_items(neighbours, range(logp.shape[1]))
         for j in range(logp.shape[1]):
-            logp[:, j] += beta * (6.0 / 26.0) * sums[j]
+            logp[:, j] += beta * (6.0 / 26.0) * neighbours(j)
     logp -= _rowwise_max(logp)[:, None]
     p = np.exp(logp)
     total = p[:, 0].copy()
