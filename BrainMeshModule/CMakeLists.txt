@@ -27,6 +27,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/hexmesh/quality.py
   BrainMeshLib/hexmesh/templates.py
   BrainMeshLib/io/__init__.py
+  BrainMeshLib/io/dicom.py
   BrainMeshLib/io/freesurfer.py
   BrainMeshLib/io/headgate.py
   BrainMeshLib/io/imageio.py
@@ -36,6 +37,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/io/vtkio.py
   BrainMeshLib/phantom/__init__.py
   BrainMeshLib/phantom/anatomy.py
+  BrainMeshLib/phantom/ct.py
   BrainMeshLib/phantom/mri.py
   BrainMeshLib/phantom/vessels.py
   BrainMeshLib/phantom/writer.py

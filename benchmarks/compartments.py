@@ -4,7 +4,7 @@ and the phantom (time, peak memory, accuracy against what truth each case has), 
 against ANTs Atropos (antspyx, k-means initialised, 3 classes, in the same brain mask) on the
 1 mm phantom. Prints one JSON object.
 
-    .venv/bin/python benchmarks/compartments.py [--out DIR] [--skip-peer] [--cases a,b] [--variants a,b]
+    .venv/bin/python benchmarks/compartments.py [--out DIR] [--skip-peer] [--cases a,b] [--variants a,b] [--json FILE]
 
 Cases: phantom_1mm (T1+T2, truth labels), seg3d (T1; intracranial and skull masks: Dice whole,
 vault above 20 mm below the intracranial centroid, base), chris (T1), colin27 (SPM's single
@@ -21,6 +21,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -162,10 +163,14 @@ def main() -> None:
     ap.add_argument("--skip-peer", action="store_true")
     ap.add_argument("--cases", default=None, help="comma-separated case names (default: all available)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated variants")
+    ap.add_argument("--json", default=None, help="also write the report to this file (e.g. benchmarks/results/compartments.json)")
     a = ap.parse_args()
     out = Path(a.out or tempfile.mkdtemp(prefix="bm-compartments-"))
     out.mkdir(parents=True, exist_ok=True)
-    report = {"stage": "compartments", "cores": os.cpu_count(), "load_average_1min": round(os.getloadavg()[0], 2),
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip()
+    report = {"stage": "compartments", "date": time.strftime("%Y-%m-%d"), "commit": commit,
+              "cores": os.cpu_count(), "load_average_1min": round(os.getloadavg()[0], 2),
               "variants": VARIANTS, "cases": {}}
     cases = _cases(out)
     wanted = a.cases.split(",") if a.cases else list(cases)
@@ -193,7 +198,11 @@ def main() -> None:
         report["atropos_phantom_1mm"] = dict(peer, grey_dice=dice((seg == 2) & tissue, (truth == 4) & tissue),
                                              white_dice=dice((seg == 3) & tissue, (truth == 5) & tissue))
     report["targets"] = {"seconds": 60, "peak_rss_mb": 4096}
-    print(json.dumps(report, indent=2, default=str))
+    text = json.dumps(report, indent=2, default=str)
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(text + "\n", encoding="utf-8")
+    print(text)
 
 
 if __name__ == "__main__":

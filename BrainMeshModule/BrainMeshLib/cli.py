@@ -88,8 +88,8 @@ def cmd_register(args, progress: Progress) -> None:
 def cmd_compartments(args, progress: Progress) -> None:
     from BrainMeshLib.workflow.pipeline import run_compartments
     out = Path(args.out)
-    _check_outputs_apart(out, [args.t1, args.t2, args.aseg, args.ribbon])
-    run_compartments(args.t1, args.t2, out, progress=progress, aseg=args.aseg, ribbon=args.ribbon)
+    _check_outputs_apart(out, [args.t1, args.t2, args.aseg, args.ribbon, args.ct])
+    run_compartments(args.t1, args.t2, out, progress=progress, aseg=args.aseg, ribbon=args.ribbon, ct=args.ct)
 
 
 def cmd_surfaces(args, progress: Progress) -> None:
@@ -131,9 +131,9 @@ def cmd_flow(args, progress: Progress) -> None:
 def cmd_run(args, progress: Progress) -> None:
     from BrainMeshLib.workflow.pipeline import run_all
     out = Path(args.out)
-    _check_outputs_apart(out, [args.t1, args.t2, args.mra, args.mrv, args.aseg, args.ribbon])
+    _check_outputs_apart(out, [args.t1, args.t2, args.mra, args.mrv, args.aseg, args.ribbon, args.ct])
     run_all(out, t1=args.t1, t2=args.t2, mra=args.mra, mrv=args.mrv, progress=progress,
-            aseg=args.aseg, ribbon=args.ribbon)
+            aseg=args.aseg, ribbon=args.ribbon, ct=args.ct)
 
 
 def cmd_update(args, progress: Progress) -> None:
@@ -152,6 +152,8 @@ def cmd_demo(args, progress: Progress) -> None:
 
 _OUT_HELP = "output folder (created if missing)"
 _CENTERLINES_HELP = f"{NAMES.centerlines} of brainmesh vessels (point data Radius, mm)"
+_CT_HELP = ("head CT in Hounsfield units (optional; any grid, registered to the T1): the skull and the head's "
+            "outline from it instead of the MRI")
 #: the output files as the help texts name them
 _OUT = RunPaths(PurePosixPath("OUT"))
 
@@ -213,6 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--t1", required=True, help="T1-weighted volume (NIfTI, NRRD, MHA or a DICOM series folder): "
                                                "every label is on its grid")
     p.add_argument("--t2", default=None, help="T2 (any grid; it is registered to the T1) for CSF")
+    p.add_argument("--ct", default=None, help=_CT_HELP)
     _freesurfer_options(p)
     p.add_argument("--out", required=True, help=_OUT_HELP)
     p.set_defaults(func=cmd_compartments)
@@ -266,6 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--t2", default=None, help="T2 for the CSF (optional; without it CSF comes from the T1)")
     p.add_argument("--mra", default=None, help="time-of-flight MR angiogram for the arteries (optional)")
     p.add_argument("--mrv", default=None, help="MR venogram for the veins (optional; used together with --mra)")
+    p.add_argument("--ct", default=None, help=_CT_HELP)
     _freesurfer_options(p)
     p.add_argument("--out", required=True, help="results folder (created if missing; re-used on a re-run)")
     p.set_defaults(func=cmd_run)

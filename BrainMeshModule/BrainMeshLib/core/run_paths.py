@@ -21,7 +21,7 @@ class RunPaths:
 
     ``RunPaths(out_dir).labels`` is ``out_dir / "labels.nii.gz"``; ``NAMES`` (a
     ``RunPaths(PurePosixPath())``) gives the same names relative to the folder, with ``/``
-    on every system (help texts, stage-record keys). *modality* is T1, T2, MRA or MRV;
+    on every system (help texts, stage-record keys). *modality* is T1, T2, MRA, MRV or CT;
     *name* a compartment or vessel system (docs/DESIGN.md labels).
     """
     root: Union[Path, PurePath]
@@ -33,7 +33,7 @@ class RunPaths:
     # ---- folders
     @property
     def registration_dir(self):
-        """registration/: rigid registrations of T2, MRA, MRV to the T1."""
+        """registration/: rigid registrations of T2, MRA, MRV, CT to the T1."""
         return self.root / "registration"
 
     @property

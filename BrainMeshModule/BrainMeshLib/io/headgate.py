@@ -137,3 +137,17 @@ def check_head(image: sitk.Image, what: str = "T1") -> HeadMeasures:
     if fail:
         raise InputError(f"{what}: not a head scan: {fail}")
     return m
+
+
+#: a CT in Hounsfield units holds air, near -1000 HU, around the head: its lowest value is below this
+CT_AIR_BELOW_HU = -500.0
+
+
+def check_hounsfield(image: sitk.Image, what: str = "CT") -> None:
+    """Refuse a volume given as CT that is not in Hounsfield units (an MRI, or raw stored values
+    without the rescale intercept): air around a head is near -1000 HU."""
+    lowest = float(np.min(sitk.GetArrayViewFromImage(image)))
+    if lowest > CT_AIR_BELOW_HU:
+        raise InputError(f"{what}: its lowest value is {lowest:g}, so it is not in Hounsfield units "
+                         "(air around a head is near -1000 HU; an MRI given as CT, or stored values without "
+                         "the rescale intercept?)")

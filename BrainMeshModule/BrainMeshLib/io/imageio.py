@@ -2,8 +2,9 @@
 
 Every command and the Slicer logic read their images through :func:`read_image`, so the
 same bad input gives the same one-line :class:`~BrainMeshLib.core.errors.InputError` everywhere.
-Readable: whatever SimpleITK reads (NIfTI, NRRD, MHA/MHD, ...), a DICOM series folder, and
-FreeSurfer's .mgz/.mgh (through nibabel, which SimpleITK does not read).
+Readable: whatever SimpleITK reads (NIfTI, NRRD, MHA/MHD, ...), a DICOM series folder (with
+its true geometry: :mod:`.dicom`), and FreeSurfer's .mgz/.mgh (through nibabel, which
+SimpleITK does not read).
 """
 
 import gzip
@@ -18,6 +19,7 @@ import SimpleITK as sitk
 
 from BrainMeshLib.core.atomic import atomic_path
 from BrainMeshLib.core.errors import InputError
+from BrainMeshLib.io.dicom import read_dicom_series
 from BrainMeshLib.io.headgate import check_grid
 
 PathLike = Union[str, os.PathLike]
@@ -29,18 +31,6 @@ DEFAULT_MAX_VOXELS = 400_000_000
 def max_voxels_default() -> int:
     env = os.environ.get("BRAINMESH_MAX_VOXELS")
     return int(env) if env else DEFAULT_MAX_VOXELS
-
-
-def _read_dicom_series(folder: Path) -> sitk.Image:
-    reader = sitk.ImageSeriesReader()
-    series = reader.GetGDCMSeriesIDs(str(folder))
-    if not series:
-        raise InputError(f"{folder}: folder holds no DICOM series")
-    if len(series) > 1:
-        # the series with the most slices is the volume a user means
-        series = sorted(series, key=lambda s: -len(reader.GetGDCMSeriesFileNames(str(folder), s)))
-    reader.SetFileNames(reader.GetGDCMSeriesFileNames(str(folder), series[0]))
-    return reader.Execute()
 
 
 #: suffixes read through nibabel: FreeSurfer's volume format
@@ -183,7 +173,7 @@ def read_image(path: PathLike, what: str = "image", *, scalar: bool = True,
     sitk.ProcessObject.SetGlobalWarningDisplay(False)
     try:
         if p.is_dir():
-            image = _read_dicom_series(p)
+            image = read_dicom_series(p)
         elif p.name.lower().endswith(NIBABEL_SUFFIXES):
             image = read_nibabel(p, what)
         else:

@@ -7,8 +7,13 @@ each modality on its own grid and rigidly misaligned from the T1 by a known tran
 The truth written beside the images is what every stage of BrainMesh is measured against:
 labels on the T1 grid, the transforms, and the vessel centerlines with radii.
 
+A CT (Hounsfield units, :mod:`.ct`) is written beside them, on its own grid and misaligned
+the same way; its random draws come from generators of their own, so the MR images and the
+truth are the same with it as they were without it.
+
 Same seed and options give byte-identical files. Grids at ``spacing_mm`` s (default 1):
-T1 s isotropic; T2 s x s x 1.5 s; MRA slab 0.4 s x 0.4 s x 0.6 s; MRV 0.5 s x s x 0.5 s.
+T1 s isotropic; T2 s x s x 1.5 s; MRA slab 0.4 s x 0.4 s x 0.6 s; MRV 0.5 s x s x 0.5 s;
+CT 0.75 s x 0.75 s x s.
 """
 
 import json
@@ -24,6 +29,7 @@ from BrainMeshLib.core.atomic import write_text
 from BrainMeshLib.core.errors import InputError
 from BrainMeshLib.io.imageio import write_image
 from BrainMeshLib.phantom.anatomy import Grid, draw_anatomy, enforce_nesting, label_map
+from BrainMeshLib.phantom.ct import CT_HU, simulate_ct
 from BrainMeshLib.phantom.mri import SEQUENCES, TISSUE, simulate
 from BrainMeshLib.phantom.vessels import VEIN, build_vessels, centerlines_polydata
 from BrainMeshLib.core.progress import Progress, silent
@@ -32,7 +38,9 @@ from BrainMeshLib.io.vtkio import write_mesh
 MODALITIES = ("T1", "T2", "MRA", "MRV")
 #: voxel size of each modality at spacing_mm = 1 (x, y, z), mm
 BASE_SPACING_MM = {"T1": (1.0, 1.0, 1.0), "T2": (1.0, 1.0, 1.5),
-                   "MRA": (0.4, 0.4, 0.6), "MRV": (0.5, 1.0, 0.5)}
+                   "MRA": (0.4, 0.4, 0.6), "MRV": (0.5, 1.0, 0.5), "CT": (0.75, 0.75, 1.0)}
+#: the CT's field of view: the head box grown by this (mm)
+CT_MARGIN_MM = 10.0
 #: physical position (LPS, mm) of the head centre in the T1 scanner frame
 HEAD_CENTER_MM = (1.5, -14.0, 22.0)
 #: MRA slab in head coordinates (circle of Willis and the branches above it)
@@ -124,6 +132,8 @@ def make_phantom(seed: int = 0, spacing_mm: Optional[float] = None, noise: float
     for m in MODALITIES[1:]:
         transforms[m] = draw_transform(rng, c0)
     graph = build_vessels(an, rng)
+    # the CT's draws from generators of its own: the MR phantom stays as it was without it
+    transforms["CT"] = draw_transform(np.random.default_rng([seed, 2000]), c0)
     progress(0.05, "vessel trees")
 
     lo, hi = an.head_box()
@@ -160,6 +170,11 @@ def make_phantom(seed: int = 0, spacing_mm: Optional[float] = None, noise: float
         images[m] = simulate(m, fine_labels, fine, grids[m], np.array(transforms[m]["matrix"]),
                              tubes_t1, sss, mrng, noise, bias)
         progress(0.55 + 0.1 * i, f"{m} image")
+    mat = np.array(transforms["CT"]["matrix"])
+    grids["CT"] = _grid_around(mat[:3, :3] @ c0 + mat[:3, 3], lo - CT_MARGIN_MM, hi + CT_MARGIN_MM,
+                               np.array(BASE_SPACING_MM["CT"]) * s)
+    images["CT"] = simulate_ct(fine_labels, fine, grids["CT"], mat, np.random.default_rng([seed, 2001]), noise)
+    progress(0.95, "CT image")
     del fine_labels
     labels_img = t1.to_image(truth)
     centerlines = centerlines_polydata(graph, offset=c0)
@@ -176,6 +191,7 @@ def make_phantom(seed: int = 0, spacing_mm: Optional[float] = None, noise: float
         "sequences": {m: dict(zip(("kind", "TR_ms", "TE_ms", "flip_deg"), v)) for m, v in SEQUENCES.items()},
         "tissue_pd_t1_t2_t2star_ms": {L.BY_VALUE[v].name if v else "background": list(p)
                                       for v, p in TISSUE.items()},
+        "ct_hounsfield_units": {L.BY_VALUE[v].name if v else "background": hu for v, hu in CT_HU.items()},
         "volumes_ml": {L.BY_VALUE[v].name: round(float(counts[v]) * voxel_ml, 3) for v in range(1, 11)},
         "n_segments": len(graph.segments),
         "arterial_inlets": ["R_ICA", "L_ICA", "basilar"],
@@ -194,7 +210,7 @@ def write_phantom(out_dir, seed: int = 0, spacing_mm: Optional[float] = None, no
 
     Parameters
     ----------
-    out_dir : folder (created); receives T1/T2/MRA/MRV.nii.gz and truth/.
+    out_dir : folder (created); receives T1/T2/MRA/MRV/CT.nii.gz and truth/.
     seed : non-negative integer; same seed and options -> byte-identical files.
     spacing_mm : T1 voxel size in mm (default 1.0, allowed 0.75-4); every grid scales with it.
     noise : Rician noise sigma as a fraction of the reference signal (0-0.25, default 0.03).
@@ -203,7 +219,7 @@ def write_phantom(out_dir, seed: int = 0, spacing_mm: Optional[float] = None, no
 
     Returns
     -------
-    dict: "T1", "T2", "MRA", "MRV", "labels", "transforms", "centerlines", "info" -> Path.
+    dict: "T1", "T2", "MRA", "MRV", "CT", "labels", "transforms", "centerlines", "info" -> Path.
     """
     _check(seed, spacing_mm, noise, bias)
     out = Path(out_dir)
@@ -212,7 +228,7 @@ def write_phantom(out_dir, seed: int = 0, spacing_mm: Optional[float] = None, no
     progress = progress or silent()
     ph = make_phantom(seed, spacing_mm, noise, bias, progress=progress.sub("phantom", 0.0, 0.9))
     paths = {}
-    for m in MODALITIES:
+    for m in MODALITIES + ("CT",):
         paths[m] = write_image(ph.images[m], out / f"{m}.nii.gz")
     truth = out / "truth"
     paths["labels"] = write_image(ph.labels, truth / "labels.nii.gz")

@@ -47,6 +47,10 @@ OPTIMIZERS = ("auto", "gradient", "oneplusone")
 #: what "auto" resolves to: regular-step gradient descent reached the lower TRE in
 #: benchmarks/registration.py at a fraction of the time (numbers in the README section)
 AUTO_OPTIMIZER = "gradient"
+#: a CT is registered with its Hounsfield units clamped to this window: air, fat and bone
+#: saturate and the metric sees the brain, its CSF spaces and the soft tissue (the raw range
+#: lets the bins hold air, soft tissue and bone only; docs/validation.md, CT registration)
+CT_WINDOW_HU = (-100.0, 200.0)
 
 #: the pyramid: (least grid spacing in mm, Gaussian smoothing sigma in mm); a finer input
 #: is resampled to that spacing, a coarser one keeps its own
@@ -540,14 +544,14 @@ def register_rigid(fixed: sitk.Image, moving: sitk.Image, *, optimizer: str = "a
 
 
 def resample_to(reference: sitk.Image, moving: sitk.Image, transform: sitk.Transform,
-                is_label: bool = False) -> sitk.Image:
+                is_label: bool = False, outside: float = 0.0) -> sitk.Image:
     """*moving* resampled onto the grid of *reference* through *transform* (fixed->moving).
 
-    Linear interpolation for intensities, nearest neighbour for label maps; 0 outside the
-    moving field of view; the moving pixel type is kept.
+    Linear interpolation for intensities, nearest neighbour for label maps; *outside* (0)
+    outside the moving field of view; the moving pixel type is kept.
     """
     interp = sitk.sitkNearestNeighbor if is_label else sitk.sitkLinear
-    return sitk.Resample(moving, reference, transform, interp, 0.0, moving.GetPixelID())
+    return sitk.Resample(moving, reference, transform, interp, float(outside), moving.GetPixelID())
 
 
 def write_transform(transform: sitk.Transform, path, quality: Optional[dict] = None) -> Path:
@@ -570,7 +574,8 @@ def quality_path(transform_path) -> Path:
 
 
 def register_files(fixed, moving, out_transform, out_volume=None, optimizer: str = "auto",
-                   progress: Optional[Progress] = None) -> dict:
+                   progress: Optional[Progress] = None, window: Optional[Tuple[float, float]] = None,
+                   outside: float = 0.0) -> dict:
     """The ``brainmesh register`` command: read, register, write .tfm (+ .json, + volume).
 
     Parameters
@@ -579,6 +584,9 @@ def register_files(fixed, moving, out_transform, out_volume=None, optimizer: str
     out_transform : output .tfm path (fixed->moving, ITK convention).
     out_volume : optional output path of the moving image resampled onto the fixed grid.
     optimizer : see :func:`register_rigid`.
+    window : optional (low, high): the moving image clamped to it for the metric only (a CT:
+        :data:`CT_WINDOW_HU`); the volume written keeps its values.
+    outside : value of *out_volume* outside the moving field of view (a CT: -1024 HU).
 
     Returns
     -------
@@ -595,13 +603,15 @@ def register_files(fixed, moving, out_transform, out_volume=None, optimizer: str
     fixed_img = read_image(fixed, "--fixed")
     moving_raw = read_image(moving, "--moving", pixel_type=None)
     moving_img = validate_image(moving_raw, f"--moving: {moving}")
+    if window is not None:
+        moving_img = sitk.Clamp(moving_img, sitk.sitkFloat32, float(window[0]), float(window[1]))
     result = register_rigid(fixed_img, moving_img, optimizer=optimizer,
                             progress=progress.sub("register", 0.0, 0.95))
     quality = result.quality()
     quality.update({"fixed": str(fixed), "moving": str(moving)})
     outputs = {"result": result}
     if out_volume:
-        vol = resample_to(fixed_img, moving_raw, result.transform)
+        vol = resample_to(fixed_img, moving_raw, result.transform, outside=outside)
         outputs["volume"] = write_image(vol, out_volume)
     outputs["transform"] = write_transform(result.transform, out_transform, quality)
     outputs["quality"] = quality_path(out_transform)

@@ -31,13 +31,13 @@ from BrainMeshLib.segmentation.brain import close_mm, dilate_mm, erode_mm, extra
 from BrainMeshLib.segmentation.csf import csf_from_t2, resolve_ventricle_lining
 from BrainMeshLib.segmentation.ventricles import fit_atlas, name_ventricles
 from BrainMeshLib.core.errors import InputError
-from BrainMeshLib.io.headgate import check_grid, check_head
+from BrainMeshLib.io.headgate import check_grid, check_head, check_hounsfield
 from BrainMeshLib.io.imageio import validate_image
 from BrainMeshLib.core.masks import bounding_box
 from BrainMeshLib.core.parallel import Background
 from BrainMeshLib.core.progress import Progress, silent
 from BrainMeshLib.segmentation.sulcal_seam import sulcal_seam
-from BrainMeshLib.segmentation.skull_scalp import head_mask, outer_skull, skull_from_t1
+from BrainMeshLib.segmentation.skull_scalp import bone_on_grid, head_mask, outer_skull, skull_from_ct, skull_from_t1
 from BrainMeshLib.segmentation.tissues import CSF_CLASS, GM_CLASS, WM_CLASS, classify_tissues, refine_grey_white
 from BrainMeshLib.registration.rigid import register_rigid
 from BrainMeshLib.segmentation.learned_brain import learned_brain_available, learned_brain_mask, learned_brain_reason
@@ -56,7 +56,7 @@ _RANGES = {
     "learned_core_mm": (0.0, None), "brain_erosion_mm": (0.0, None), "max_brain_ml": (0.0, None),
     "skull_thickness_mm": (0.0, None), "min_skull_mm": (0.0, None), "min_scalp_mm": (0.0, None),
     "ventricle_lining": (0, None), "csf_histogram_margin_mm": (0.0, None), "seam_min_csf_posterior": (0.0, 1.0),
-    "t1_cavity_edge_min_cnr": (0.0, None),
+    "t1_cavity_edge_min_cnr": (0.0, None), "ct_bone_hu": (0.0, 3000.0), "ct_min_bone_ml": (0.0, None),
 }
 
 
@@ -95,6 +95,8 @@ class CompartmentOptions:
     t1_cavity_edge: bool = True         # with a T2: the cavity's edge redrawn at the CSF/bone midpoint of the T1
     t1_cavity_edge_min_cnr: float = 7.0  # ... where the T1's CSF/bone contrast is at least this many noise deviations
     atlas: str = "auto"                 # ventricles named from a registered template ("auto", "atlas") or by geometry alone ("none")
+    ct_bone_hu: float = 250.0           # with a CT: bone is at least this many Hounsfield units
+    ct_min_bone_ml: float = 50.0        # ... and a head CT holds at least this much of it on the T1's grid, mL
 
     def __post_init__(self):
         for f in fields(self):
@@ -421,6 +423,7 @@ def _classify(opt: CompartmentOptions, t1_tissue: sitk.Image, t2_tissue: Optiona
 
 def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
                          t2_to_t1: Optional[sitk.Transform] = None,
+                         ct: Optional[sitk.Image] = None, ct_to_t1: Optional[sitk.Transform] = None,
                          progress: Optional[Progress] = None,
                          options: Optional[CompartmentOptions] = None) -> CompartmentResult:
     """Segment a head MRI into the docs/DESIGN.md compartments on the T1 grid.
@@ -431,6 +434,9 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     t2 : optional T2-weighted volume, on the T1 grid or any other (then registered, or
         resampled through *t2_to_t1*). With it CSF follows the paper (four-level Otsu on T2).
     t2_to_t1 : optional rigid transform mapping T1 physical points to T2 points (mm, LPS).
+    ct : optional CT (Hounsfield units, any grid; *ct_to_t1* maps T1 points to CT points, as
+        for the T2, identity when omitted): the skull, the cavity's bony edge and the head's
+        outline come from it (:func:`BrainMeshLib.segmentation.skull_scalp.skull_from_ct`).
     progress : Progress reporter (cancellation raises Cancelled).
     options : :class:`CompartmentOptions` (default: its defaults).
 
@@ -450,6 +456,17 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     if t2 is not None:
         t2 = validate_image(t2, "T2")
         check_grid(t2, "T2")
+    ct_masks = None
+    if ct is not None:
+        ct = validate_image(ct, "CT")
+        check_grid(ct, "CT")
+        check_hounsfield(ct, "CT")
+        ct_masks = bone_on_grid(ct, t1, ct_to_t1, bone_hu=opt.ct_bone_hu)
+        if not ct_masks[2].any():
+            raise InputError("CT: its field of view does not reach the T1's (is the transform right?)")
+        if np.count_nonzero(ct_masks[0]) * float(np.prod(t1.GetSpacing())) / 1000.0 < opt.ct_min_bone_ml:
+            raise InputError(f"CT: less than {opt.ct_min_bone_ml:g} mL at {opt.ct_bone_hu:g} HU or more on the "
+                             "T1's grid: not a head CT in Hounsfield units")
     sp = t1.GetSpacing()
 
     progress(0.0, "bias correction")
@@ -532,6 +549,12 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
         icv = largest_component(icv)
     if not icv.any():
         raise InputError("T1: no brain found (is this a head MRI?)")
+    outer_ct = None
+    if ct_masks is not None and not extracted:
+        # the CT's bone draws the skull and the cavity's bony edge; the head's outline too
+        icv, outer_ct, head_arr = skull_from_ct(*ct_masks, icv, head_arr, sp, min_skull_mm=opt.min_skull_mm,
+                                                min_scalp_mm=opt.min_scalp_mm)
+        head = _image(head_arr, t1)
     icv_img = _image(icv, t1)
 
     progress(0.6, "grey and white matter")
@@ -591,7 +614,9 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     progress(0.85, "skull and scalp")
     masks: Dict[str, np.ndarray] = {}
     if not extracted:
-        if outer_t1 is not None:
+        if outer_ct is not None:
+            outer = outer_ct
+        elif outer_t1 is not None:
             # the skull is the shell between cavity and outer table (marrow included)
             outer = outer_t1
         else:
@@ -609,6 +634,8 @@ def segment_compartments(t1: sitk.Image, t2: Optional[sitk.Image] = None, *,
     labels = merge_disjoint(masks, t1)
     quality = {"head_gate": head_measures.as_dict(),
                "brain_extraction": extraction,
+               "skull_source": "none (brain-extracted input)" if extracted else (
+                   "CT" if ct_masks is not None else ("T1+T2" if t2c is not None else "T1")),
                "grey_white_cnr": round(cnr, 2), **naming}
     progress(1.0, "compartments done")
     return CompartmentResult(labels=labels, masks=masks, t1_corrected=t1c, t2_on_t1=t2c,

@@ -453,3 +453,113 @@ def skull_from_t1(t1: sitk.Image, head: sitk.Image, brain: np.ndarray, *,
     # stays skull: a pocket of soft tissue inside the skull would break the nesting
     # of the compartment surfaces (scalp over skull over CSF) that the meshes rely on
     return cavity, ndi.binary_fill_holes(outer) & h
+
+
+def bone_on_grid(ct: sitk.Image, reference: sitk.Image, ct_to_reference: Optional[sitk.Transform] = None, *,
+                 bone_hu: float = 250.0, air_hu: float = -1000.0,
+                 peak_radius_mm: float = 3.0) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bone, head and field of view of a CT on *reference*'s grid.
+
+    Bone is found where the CT reaches *bone_hu* (the 226 HU of InVesalius' bone preset and the
+    200-300 HU of common skull presets find the diploe and thin bone). Its outer voxels (those
+    with a neighbour below *bone_hu*) are bone where they reach the half-maximum between soft
+    tissue (the head's median in -200..200 HU) and the bone's local peak (the highest HU within
+    *peak_radius_mm*): a fixed threshold moves the edge by the partial volume, outward by a
+    fifth of a voxel on each side at 250 HU for a 1300 HU bone, while the half-maximum stays on
+    it (the full-width-at-half-maximum rule; Treece et al. 2010, doi:10.1016/j.media.2010.01.003,
+    on its bias for bone thinner than the blur). The HU above the edge level is resampled
+    (linear) and cut at zero, so that the edge stays where the CT's profile crosses it,
+    between the CT's voxels, not on the reference's.
+
+    Parameters
+    ----------
+    ct : CT in Hounsfield units, any grid.
+    reference : the grid of the result (the T1).
+    ct_to_reference : transform mapping *reference* physical points to CT points (ITK's
+        resampling convention, as ``brainmesh register`` writes it); identity when omitted.
+
+    Returns
+    -------
+    (bone, head, covered): boolean (z, y, x) masks on *reference*; *head* is above the
+    half-way level between *air_hu* and soft tissue, *covered* where the CT's field of view reaches.
+    """
+    tx = ct_to_reference if ct_to_reference is not None else sitk.Transform()
+    hu = sitk.Cast(ct, sitk.sitkFloat32)
+    a = sitk.GetArrayViewFromImage(hu)
+    soft_values = a[(a > -200.0) & (a < 200.0)]
+    soft = float(np.median(soft_values)) if soft_values.size else 40.0
+    core = hu >= bone_hu
+    floor = float(a.min())
+    peaks = sitk.GrayscaleDilate(sitk.Mask(hu, core, outsideValue=floor),
+                                 [max(1, int(round(peak_radius_mm / s))) for s in ct.GetSpacing()],
+                                 sitk.sitkBall)
+    # the distance above the edge level, resampled (linear) and cut at zero: the edge lies where
+    # the interpolated profile crosses it, between the CT's voxels. Voxels whose neighbours are
+    # all bone (the diploe, darker than the tables) stay bone: the rule is the edge's only
+    above_edge = hu - 0.5 * (peaks + soft)
+    deep = sitk.BinaryErode(core, [1, 1, 1], sitk.sitkBox)
+    above_edge = sitk.Mask(_at_least_where(above_edge, deep, 1.0), peaks >= bone_hu, outsideValue=-1000.0)
+
+    def positive(image: sitk.Image) -> np.ndarray:
+        r = sitk.Resample(image, reference, tx, sitk.sitkLinear, -1000.0, sitk.sitkFloat32)
+        return sitk.GetArrayFromImage(r) >= 0.0
+
+    # the skin's edge: half-way between air and soft tissue
+    return positive(above_edge), positive(hu - 0.5 * (air_hu + soft)), positive(sitk.Cast(_ones_like(ct), sitk.sitkFloat32) - 0.5)
+
+
+def _at_least_where(image: sitk.Image, where: sitk.Image, value: float) -> sitk.Image:
+    """*image*, raised to *value* where *where* is set."""
+    raised = sitk.Maximum(image, value)
+    return sitk.Mask(image, where, outsideValue=0.0, maskingValue=1) + sitk.Mask(raised, where, outsideValue=0.0)
+
+
+def _ones_like(image: sitk.Image) -> sitk.Image:
+    one = sitk.Image(image.GetSize(), sitk.sitkUInt8) + 1
+    one.CopyInformation(image)
+    return one
+
+
+def skull_from_ct(bone: np.ndarray, soft: np.ndarray, covered: np.ndarray, cavity: np.ndarray,
+                  head: np.ndarray, spacing_mm, *, min_skull_mm: float = 2.0, min_scalp_mm: float = 2.0,
+                  reach_mm: float = 3.0, min_bone_ml: float = 0.5) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cranial cavity, outer skull and head of a head with a CT: the bone from the CT.
+
+    The MRI's cavity (*cavity*) loses what the CT calls bone, and grows by up to *reach_mm*
+    into CT soft tissue that is not bone (on T1, CSF and bone are both dark and the MRI's
+    inner table may stop short of the CT's). The skull is the CT's bone (components of at
+    least *min_bone_ml*) with the holes its shell encloses (the diploe, air cells), and at
+    least *min_skull_mm* around the cavity, which closes the foramen magnum and any opening
+    the CT has (the surfaces nest: scalp over skull over cavity). Inside the CT's field of
+    view the head is the CT's (above air); outside it, *head*.
+
+    Parameters
+    ----------
+    bone, soft, covered : boolean (z, y, x) masks on the T1 grid (:func:`bone_on_grid`).
+    cavity, head : the MRI's cranial cavity and head masks.
+    spacing_mm : voxel size (x, y, z), mm.
+
+    Returns
+    -------
+    (cavity, outer, head): cavity ⊂ outer ⊂ head; the skull is ``outer & ~cavity``.
+    """
+    sp = spacing_mm
+    voxel_ml = float(np.prod(sp)) / 1000.0
+    head_out = np.where(covered, ndi.binary_fill_holes(soft | bone), head) | cavity
+    head_out = largest_component(head_out)
+    lab, n = ndi.label(bone & head_out)
+    if n:
+        sizes = np.bincount(lab.ravel())[1:] * voxel_ml
+        bone = np.isin(lab, 1 + np.nonzero(sizes >= min_bone_ml)[0])
+    else:
+        bone = np.zeros_like(bone)
+    # geodesic growth: through non-bone tissue only, never across a bone into the scalp
+    allowed = (soft & ~bone & covered) | cavity
+    steps = max(1, int(round(reach_mm / float(min(sp)))))
+    grown = ndi.binary_dilation(cavity, iterations=steps, mask=allowed)
+    cav = largest_component(grown & ~bone)
+    keep = dilate_mm(cav, min_skull_mm, sp)
+    outer = ndi.binary_fill_holes(bone | cav) | keep
+    outer &= erode_mm(head_out, min_scalp_mm, sp, open_border=True) | keep
+    outer &= head_out
+    return cav, ndi.binary_fill_holes(outer) & head_out, head_out

@@ -13,13 +13,13 @@ from BrainMeshLib.core.errors import InputError
 from BrainMeshLib.core.progress import Progress, silent
 from BrainMeshLib.core.run_paths import NAMES, RunPaths
 from BrainMeshLib.io.freesurfer import align_freesurfer_labels, read_freesurfer_labels, with_freesurfer_brain
-from BrainMeshLib.io.headgate import check_head
+from BrainMeshLib.io.headgate import check_head, check_hounsfield
 from BrainMeshLib.io.imageio import NIBABEL_SUFFIXES, read_image, validate_image, write_image
 from BrainMeshLib.io.segio import read_seg_nrrd, write_label_seg_nrrd
 from BrainMeshLib.io.tables import read_table_tsv
 from BrainMeshLib.io.vtkio import read_mesh, write_mesh
 from BrainMeshLib.phantom.writer import write_phantom
-from BrainMeshLib.registration.rigid import register_files
+from BrainMeshLib.registration.rigid import CT_WINDOW_HU, register_files, register_rigid
 from BrainMeshLib.segmentation.compartments import segment_compartments
 from BrainMeshLib.slicer.mrml import SceneBuilder
 from BrainMeshLib.slicer.scalars import FLOW_ARRAY
@@ -36,9 +36,13 @@ from BrainMeshLib.workflow.report import write_report
 from BrainMeshLib.workflow.vessel_stage import run_flow, run_hexmesh, run_vessels, run_vessels_from_labels
 
 
+#: the inputs registered to the T1, in the order the run registers them
+REGISTERED = ("T2", "MRA", "MRV", "CT")
+
+
 def run_compartments(t1, t2, out_dir: Path, progress: Optional[Progress] = None,
                      t2_transform=None, biometrics_name: str = NAMES.biometrics.name,
-                     aseg=None, ribbon=None) -> dict:
+                     aseg=None, ribbon=None, ct=None, ct_transform=None) -> dict:
     """T1 (and T2) -> out_dir/labels.nii.gz, compartments.seg.nrrd, biometrics.tsv, quality.json.
 
     *t2_transform* (optional): rigid transform or .tfm path mapping T1 points to T2 points
@@ -48,22 +52,33 @@ def run_compartments(t1, t2, out_dir: Path, progress: Optional[Progress] = None,
     *aseg* (optional): FreeSurfer aseg.mgz / aparc+aseg.mgz (and *ribbon*, ribbon.mgz) whose
     brain labels replace BrainMesh's inside the cranial cavity (:mod:`.freesurfer`); scalp,
     skull and the cavity stay BrainMesh's.
+    *ct* (optional): a CT in Hounsfield units (and *ct_transform*, T1 points to CT points, a
+    transform or .tfm path; without it a CT on another grid is registered here): the skull,
+    the cavity's bony edge and the head's outline come from it.
     """
 
     progress = progress or silent()
     # every input is read and validated before anything is written
     t1_img = read_image(t1, "T1")
     t2_img = read_image(t2, "T2") if t2 is not None else None
+    ct_img = read_image(ct, "CT") if ct is not None else None
+    if ct_img is not None:
+        check_hounsfield(ct_img, "CT")
     fs_labels = None
     if aseg is not None:
         fs_labels = read_freesurfer_labels(aseg, ribbon)
     elif ribbon is not None:
         raise InputError("--ribbon: needs --aseg (the ribbon refines an aseg's cortex)")
+    import SimpleITK as sitk
     if isinstance(t2_transform, (str, Path)):
-        import SimpleITK as sitk
         t2_transform = sitk.ReadTransform(str(t2_transform))
-    result = segment_compartments(t1_img, t2_img, t2_to_t1=t2_transform,
-                                  progress=progress.sub("compartments", 0.0, 0.9))
+    if isinstance(ct_transform, (str, Path)):
+        ct_transform = sitk.ReadTransform(str(ct_transform))
+    if ct_img is not None and ct_transform is None:
+        ct_transform = register_rigid(t1_img, sitk.Clamp(ct_img, sitk.sitkFloat32, *CT_WINDOW_HU),
+                                      progress=progress.sub("CT registration", 0.0, 0.1)).transform
+    result = segment_compartments(t1_img, t2_img, t2_to_t1=t2_transform, ct=ct_img, ct_to_t1=ct_transform,
+                                  progress=progress.sub("compartments", 0.1 if ct_img is not None else 0.0, 0.9))
     labels, quality = result.labels, dict(result.quality)
     if fs_labels is not None:
         progress(0.9, "FreeSurfer labels onto the T1")
@@ -155,10 +170,13 @@ def run_surfaces(labels, out_dir: Path, progress: Optional[Progress] = None) -> 
 
 def _register_modality(t1_path: Path, moving_path: Path, name: str, out_dir: Path,
                        progress: Progress) -> List[Path]:
-    """registration/<name>.tfm (+ .json quality record) and <name>_on_T1.nii.gz."""
+    """registration/<name>.tfm (+ .json quality record) and <name>_on_T1.nii.gz (a CT through
+    its soft-tissue window, air outside its field of view)."""
     layout = RunPaths(out_dir)
+    ct = name == "CT"
     written = register_files(t1_path, moving_path, layout.transform(name),
-                             out_volume=layout.on_t1(name), progress=progress)
+                             out_volume=layout.on_t1(name), progress=progress,
+                             window=CT_WINDOW_HU if ct else None, outside=-1024.0 if ct else 0.0)
     return [written["transform"], written["quality"], written["volume"]]
 
 
@@ -173,7 +191,7 @@ def _written(result) -> List[Path]:
 
 
 def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[Progress] = None,
-            aseg=None, ribbon=None) -> dict:
+            aseg=None, ribbon=None, ct=None) -> dict:
     """Every stage on one subject, into *out_dir*; stages whose inputs did not change are reused.
 
     Stages (each keyed by the content of its inputs, see :mod:`.cache`): registration of
@@ -189,6 +207,8 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
         only stages whose input files or options changed run again.
     t1 : path of the T1 (the reference grid and physical frame of every output);
     t2, mra, mrv : optional paths (any grid; registered to the T1).
+    ct : optional CT path (Hounsfield units, any grid; registered to the T1): the skull and
+        the head's outline from it (see :func:`run_compartments`).
     aseg, ribbon : optional FreeSurfer aseg.mgz (and ribbon.mgz): the brain labels inside the
         cranial cavity (see :func:`run_compartments`).
 
@@ -199,11 +219,13 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
 
     progress = progress or silent()
     out_dir = Path(out_dir)
-    given = {k: Path(v) for k, v in {"T1": t1, "T2": t2, "MRA": mra, "MRV": mrv}.items() if v is not None}
+    given = {k: Path(v) for k, v in {"T1": t1, "T2": t2, "MRA": mra, "MRV": mrv, "CT": ct}.items() if v is not None}
     for name, path in given.items():  # every input validated before anything is written
         image = read_image(path, name)
         if name == "T1":
             check_head(image, name)
+        elif name == "CT":
+            check_hounsfield(image, name)
     if aseg is not None:
         read_freesurfer_labels(aseg, ribbon)
     elif ribbon is not None:
@@ -217,7 +239,7 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
     layout = RunPaths(out_dir)
     weights = {"register": 1.0, "compartments": 3.0, "vessels": 4.0, "surfaces": 3.0,
                "hexmesh": 1.5, "flow": 0.3, "biometrics": 0.1, "report": 0.5, "scene": 0.5}
-    plan = [f"register {m}" for m in ("T2", "MRA", "MRV") if m in given] + ["compartments"]
+    plan = [f"register {m}" for m in REGISTERED if m in given] + ["compartments"]
     if "MRA" in given:
         plan += ["vessels"]
     plan += _downstream_plan("MRA" in given, True)
@@ -230,7 +252,7 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
     def sub(stage):
         return progress.sub(stage, *marks[stage])
 
-    for name in ("T2", "MRA", "MRV"):
+    for name in REGISTERED:
         if name in given:
             p = sub(f"register {name}")
             cache.run(f"register_{name}", [t1_path, given[name]], {},
@@ -238,11 +260,14 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
 
     p = sub("compartments")
     t2_tfm = layout.transform("T2") if "T2" in given else None
+    ct_tfm = layout.transform("CT") if "CT" in given else None
     fs_inputs = [Path(x) for x in (aseg, ribbon) if x is not None]
-    cache.run("compartments", [t1_path, given.get("T2"), t2_tfm] + fs_inputs, {},
+    # (a run without a CT keeps the key it had before CT input existed: its cache stays valid)
+    ct_inputs = [given["CT"], ct_tfm] if "CT" in given else []
+    cache.run("compartments", [t1_path, given.get("T2"), t2_tfm] + fs_inputs + ct_inputs, {},
               lambda: _written(run_compartments(t1_path, given.get("T2"), out_dir, progress=p,
                                                 t2_transform=t2_tfm, biometrics_name=NAMES.volume_biometrics.name,
-                                                aseg=aseg, ribbon=ribbon)))
+                                                aseg=aseg, ribbon=ribbon, ct=given.get("CT"), ct_transform=ct_tfm)))
 
     if "MRA" in given:
         p = sub("vessels")
@@ -359,7 +384,7 @@ def _read_run_inputs(out_dir: Path) -> dict:
         given = json.loads((out_dir / RUN_INPUTS).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return {}
-    order = ["T1", "T2", "MRA", "MRV"]   # run_all's order: the scene lists volumes (and its key hashes them) in it
+    order = ["T1"] + list(REGISTERED)   # run_all's order: the scene lists volumes (and its key hashes them) in it
     return {k: Path(given[k]) for k in sorted(given, key=lambda k: (order.index(k) if k in order else 9, k))
             if Path(given[k]).is_file()}
 
@@ -583,7 +608,7 @@ def write_run_scene(out_dir: Path, given: dict, progress: Progress) -> List[Path
     builder = SceneBuilder("BrainMesh")
     for name, path in given.items():
         builder.add_volume(name, path)
-    for name in ("T2", "MRA", "MRV"):
+    for name in REGISTERED:
         tfm = layout.transform(name)
         if name in given and tfm.is_file():
             builder.add_transform(f"{name} to T1", tfm, applies_to=[name])
