@@ -90,8 +90,8 @@ class BrainMeshModule(ScriptedLoadableModule):
 class BrainMeshModuleParameterNode:
     """The user's choices (saved with the scene).
 
-    t1Volume..mrvVolume - the input volumes (T1 required; each other one optional).
-    runRegistration - co-register T2, MRA, MRV to the T1 (rigid, Mattes MI).
+    t1Volume..ctVolume - the input volumes (T1 required; each other one optional; the CT in Hounsfield units).
+    runRegistration - co-register T2, MRA, MRV, CT to the T1 (rigid, Mattes MI).
     registrationOptimizer - "auto", "gradient" or "oneplusone" (BrainMeshLib.registration.rigid).
     registerAllLoaded - also register every other scalar volume of the scene to the T1.
     hardenTransforms - harden each registration transform into its moved volume.
@@ -105,6 +105,7 @@ class BrainMeshModuleParameterNode:
     t2Volume: Optional[vtkMRMLScalarVolumeNode]
     mraVolume: Optional[vtkMRMLScalarVolumeNode]
     mrvVolume: Optional[vtkMRMLScalarVolumeNode]
+    ctVolume: Optional[vtkMRMLScalarVolumeNode]
     runRegistration: bool = True
     registrationOptimizer: Annotated[str, Choice(["auto", "gradient", "oneplusone"])] = "auto"
     registerAllLoaded: bool = False
@@ -268,7 +269,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
               ("flow", "runFlow"))
 
     #: modalities co-registered to the T1, with their parameter-node field
-    MOVING = (("T2", "t2Volume"), ("MRA", "mraVolume"), ("MRV", "mrvVolume"))
+    MOVING = (("T2", "t2Volume"), ("MRA", "mraVolume"), ("MRV", "mrvVolume"), ("CT", "ctVolume"))
 
     def __init__(self) -> None:
         """Called when the logic class is instantiated. Can be used for initializing member variables."""
@@ -395,7 +396,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         started = time.perf_counter()
         result = pipeline.run_all(outDir, t1=inputs["T1"], t2=inputs.get("T2"), mra=inputs.get("MRA"),
                                   mrv=inputs.get("MRV"), progress=progress.sub("all", 0.0, 0.8 if others else 1.0),
-                                  aseg=self.asegPath(parameters))
+                                  aseg=self.asegPath(parameters), ct=inputs.get("CT"))
         self.stageLog = [("all", time.perf_counter() - started)]
         results = {"all": result}
         if others:   # registerAllLoaded: the other loaded volumes, which `run` does not know
@@ -426,7 +427,10 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         if stage == "compartments":
             t2 = outDir / "registration" / "T2_on_T1.nii.gz"
             t2 = t2 if (p.runRegistration and t2.exists()) else inputs.get("T2")
-            return pipeline.run_compartments(inputs["T1"], t2, outDir, progress=progress, aseg=self.asegPath(p))
+            ctTransform = RunPaths(outDir).transform("CT")
+            ctTransform = ctTransform if (p.runRegistration and "CT" in inputs and ctTransform.exists()) else None
+            return pipeline.run_compartments(inputs["T1"], t2, outDir, progress=progress, aseg=self.asegPath(p),
+                                             ct=inputs.get("CT"), ct_transform=ctTransform)
         if stage == "surfaces":
             return pipeline.run_surfaces(RunPaths(outDir).labels, outDir, progress=progress)
         from BrainMeshLib.workflow import vessel_stage as vessel_pipeline
@@ -471,8 +475,9 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
                 commands += [register(name) for name in named + others]
             elif stage == "compartments":
                 command = ["compartments", "--t1", str(inputs["T1"]), "--out", out]
-                if "T2" in inputs:
-                    command += ["--t2", str(inputs["T2"])]
+                for name in ("T2", "CT"):
+                    if name in inputs:
+                        command += [f"--{name.lower()}", str(inputs[name])]
                 command += aseg
                 commands.append(command)
             elif stage == "surfaces":

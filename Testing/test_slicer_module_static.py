@@ -267,13 +267,13 @@ def test_every_node_selector_receives_the_scene(module):
 
 
 def test_the_brainmesh_ui_has_the_sections_inputs_and_controls_of_the_design():
-    """The user finds T1, T2, MRA, MRV volume selectors, one section per stage, Apply / Run all / Update /
+    """The user finds T1, T2, MRA, MRV and CT volume selectors, one section per stage, Apply / Run all / Update /
     Cancel, a progress bar and a status line."""
     widgets = ui_widgets("BrainMeshModule")
     sections = [widget_property(w, "text") for w in widgets.values() if w.get("class") == "ctkCollapsibleButton"]
     assert sections == ["Inputs", "Registration", "Compartments", "Surfaces", "Vessels", "Hex mesh and flow",
                         "Outputs"], f"the sections are {sections}"
-    for name in ("t1Selector", "t2Selector", "mraSelector", "mrvSelector"):
+    for name in ("t1Selector", "t2Selector", "mraSelector", "mrvSelector", "ctSelector"):
         assert widgets[name].get("class") == "qMRMLNodeComboBox", f"{name} is not a volume selector"
         assert widget_property(widgets[name], "nodeTypes") == ["vtkMRMLScalarVolumeNode"], f"{name} offers no volumes"
     buttons = [widget_property(w, "text") for w in widgets.values() if w.get("class") == "QPushButton"]
@@ -832,13 +832,14 @@ def test_the_command_lines_the_buttons_run_are_ones_the_cli_accepts(module, stag
     import types
     from BrainMeshLib.cli import build_parser
     commands = _logic_method(module, "commands")
-    inputs = {name: tmp_path / f"{name}.nrrd" for name in ("T1", "T2", "MRA", "MRV", "reference")}
+    inputs = {name: tmp_path / f"{name}.nrrd" for name in ("T1", "T2", "MRA", "MRV", "CT", "reference")}
     lines = commands(types.SimpleNamespace(registrationOptimizer="oneplusone", freesurferAseg=tmp_path / "aseg.mgz"),
                      stages, inputs, tmp_path / "out")
     if module == "BrainMeshModule":
         with_aseg = [line for line in lines if line[0] in ("run", "compartments")]
         assert with_aseg and all("--aseg" in line for line in with_aseg), f"the FreeSurfer aseg is not passed: {lines}"
-    expected = {"all": 1, "registration": 3}
+        assert all("--ct" in line for line in with_aseg), f"the CT is not passed: {lines}"
+    expected = {"all": 1, "registration": 4}
     assert len(lines) == sum(expected.get(s, 1) for s in stages), f"{stages} gave the command lines {lines}"
     parser = build_parser()
     for line in lines:
@@ -847,5 +848,5 @@ def test_the_command_lines_the_buttons_run_are_ones_the_cli_accepts(module, stag
         except SystemExit:
             pytest.fail(f"the CLI refuses the command line `brainmesh {' '.join(line)}`")
     assert [line[0] for line in lines] == [s for s in (["run"] if stages == ["all"] else
-                                                       ["register"] * 3 + stages[1:] if stages[0] == "registration"
+                                                       ["register"] * 4 + stages[1:] if stages[0] == "registration"
                                                        else stages)], f"the commands run in this order: {lines}"

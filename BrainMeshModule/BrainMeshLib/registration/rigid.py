@@ -40,6 +40,7 @@ import SimpleITK as sitk
 from BrainMeshLib.core.atomic import atomic_path, write_text
 from BrainMeshLib.core.errors import InputError
 from BrainMeshLib.io.imageio import read_image, validate_image, write_image
+from BrainMeshLib.io.headgate import CT_AIR_BELOW_HU
 from BrainMeshLib.core.progress import Progress, silent
 
 #: optimizers offered; "auto" picks the one measured best (see README / benchmarks)
@@ -574,8 +575,7 @@ def quality_path(transform_path) -> Path:
 
 
 def register_files(fixed, moving, out_transform, out_volume=None, optimizer: str = "auto",
-                   progress: Optional[Progress] = None, window: Optional[Tuple[float, float]] = None,
-                   outside: float = 0.0) -> dict:
+                   progress: Optional[Progress] = None) -> dict:
     """The ``brainmesh register`` command: read, register, write .tfm (+ .json, + volume).
 
     Parameters
@@ -584,9 +584,10 @@ def register_files(fixed, moving, out_transform, out_volume=None, optimizer: str
     out_transform : output .tfm path (fixed->moving, ITK convention).
     out_volume : optional output path of the moving image resampled onto the fixed grid.
     optimizer : see :func:`register_rigid`.
-    window : optional (low, high): the moving image clamped to it for the metric only (a CT:
-        :data:`CT_WINDOW_HU`); the volume written keeps its values.
-    outside : value of *out_volume* outside the moving field of view (a CT: -1024 HU).
+
+    A moving CT (values below :data:`~BrainMeshLib.io.headgate.CT_AIR_BELOW_HU`: Hounsfield
+    units) is registered through :data:`CT_WINDOW_HU` (the volume written keeps its HU, with
+    -1024 outside the CT's field of view).
 
     Returns
     -------
@@ -603,15 +604,16 @@ def register_files(fixed, moving, out_transform, out_volume=None, optimizer: str
     fixed_img = read_image(fixed, "--fixed")
     moving_raw = read_image(moving, "--moving", pixel_type=None)
     moving_img = validate_image(moving_raw, f"--moving: {moving}")
-    if window is not None:
-        moving_img = sitk.Clamp(moving_img, sitk.sitkFloat32, float(window[0]), float(window[1]))
+    is_ct = float(np.min(sitk.GetArrayViewFromImage(moving_img))) <= CT_AIR_BELOW_HU
+    if is_ct:
+        moving_img = sitk.Clamp(moving_img, sitk.sitkFloat32, *CT_WINDOW_HU)
     result = register_rigid(fixed_img, moving_img, optimizer=optimizer,
                             progress=progress.sub("register", 0.0, 0.95))
     quality = result.quality()
     quality.update({"fixed": str(fixed), "moving": str(moving)})
     outputs = {"result": result}
     if out_volume:
-        vol = resample_to(fixed_img, moving_raw, result.transform, outside=outside)
+        vol = resample_to(fixed_img, moving_raw, result.transform, outside=-1024.0 if is_ct else 0.0)
         outputs["volume"] = write_image(vol, out_volume)
     outputs["transform"] = write_transform(result.transform, out_transform, quality)
     outputs["quality"] = quality_path(out_transform)

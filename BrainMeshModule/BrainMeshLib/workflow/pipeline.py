@@ -170,13 +170,10 @@ def run_surfaces(labels, out_dir: Path, progress: Optional[Progress] = None) -> 
 
 def _register_modality(t1_path: Path, moving_path: Path, name: str, out_dir: Path,
                        progress: Progress) -> List[Path]:
-    """registration/<name>.tfm (+ .json quality record) and <name>_on_T1.nii.gz (a CT through
-    its soft-tissue window, air outside its field of view)."""
+    """registration/<name>.tfm (+ .json quality record) and <name>_on_T1.nii.gz."""
     layout = RunPaths(out_dir)
-    ct = name == "CT"
     written = register_files(t1_path, moving_path, layout.transform(name),
-                             out_volume=layout.on_t1(name), progress=progress,
-                             window=CT_WINDOW_HU if ct else None, outside=-1024.0 if ct else 0.0)
+                             out_volume=layout.on_t1(name), progress=progress)
     return [written["transform"], written["quality"], written["volume"]]
 
 
