@@ -163,7 +163,7 @@ def main() -> None:
     ap.add_argument("--skip-peer", action="store_true")
     ap.add_argument("--cases", default=None, help="comma-separated case names (default: all available)")
     ap.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated variants")
-    ap.add_argument("--json", default=None, help="also write the report to this file (e.g. benchmarks/results/compartments.json)")
+    ap.add_argument("--json", default=None, help="also write the report to this file (e.g. benchmarks/records/compartments-DATE.json, a run kept as a record)")
     a = ap.parse_args()
     out = Path(a.out or tempfile.mkdtemp(prefix="bm-compartments-"))
     out.mkdir(parents=True, exist_ok=True)
