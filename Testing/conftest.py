@@ -79,7 +79,24 @@ E2E_MODULES = {
 }
 
 
+#: modules that share a costly per-process result (a session fixture or a cached run) go to one
+#: worker together (`--dist loadgroup`, scripts/test.sh); every other module is a group of its own,
+#: as with `--dist loadfile`, so that its module fixtures are computed once
+SHARED_WORKER = {
+    # harness.brainmesh_run / vessel_run: the Slicer Logic on the phantom, once per process
+    "test_slicer_logic": "slicer_phantom_runs", "test_slicer_review": "slicer_phantom_runs",
+    "test_vessel_review": "slicer_phantom_runs",
+    # test_surfaces.surfaces_run (cached per process) of the phantom truth
+    "test_surfaces": "phantom_truth_surfaces", "test_volume_mesh": "phantom_truth_surfaces",
+    # the session fixture segmented_phantom
+    "test_compartments": "segmented_phantom", "test_mesh_segmented": "segmented_phantom",
+    "test_ventricles_atlas": "segmented_phantom",
+}
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if item.module.__name__ in E2E_MODULES:
+        module = item.module.__name__
+        if module in E2E_MODULES:
             item.add_marker(pytest.mark.e2e)
+        item.add_marker(pytest.mark.xdist_group(SHARED_WORKER.get(module, module)))
