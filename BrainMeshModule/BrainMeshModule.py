@@ -44,6 +44,7 @@ from BrainMeshLib.slicer.background import BackgroundRun, raiseIfFailed
 from BrainMeshLib.slicer.controls import RunControls, fitViews
 from BrainMeshLib.slicer.scene import (
     addResultFilesToScene,
+    exportNodeTo,
     rereadChangedFiles,
     resultFiles,
     showResults,
@@ -349,12 +350,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         for name, node in chosen + extra:
             if node.GetImageData() is None:
                 raise InputError(f"{name} volume '{node.GetName()}': holds no image")
-            path = RunPaths(outDir).input_copy(name, ".nrrd")
-            path.parent.mkdir(parents=True, exist_ok=True)
-            # a fresh properties dict each call: exportNode stores the file format in it
-            if not slicer.util.exportNode(node, str(path), {}, world=True):
-                raise InputError(f"{name} volume '{node.GetName()}': could not be written to {path}")
-            paths[name] = path
+            paths[name] = exportNodeTo(node, RunPaths(outDir).input_copy(name, ".nrrd"), f"{name} volume")
         if extra:
             from BrainMeshLib.core.atomic import write_text
             write_text(RunPaths(outDir).volume_names,
@@ -520,11 +516,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         if segmentation is None or not self.hasResults(parameters):
             raise InputError("no compartments to update from: run the compartments first")
         outDir = self.resultsDirectory(parameters)
-        edited = RunPaths(outDir).review_compartments
-        edited.parent.mkdir(parents=True, exist_ok=True)
-        if not slicer.util.exportNode(segmentation, str(edited), {}, world=True):
-            raise InputError(f"segmentation '{segmentation.GetName()}': could not be written to {edited}")
-        return outDir, edited
+        return outDir, exportNodeTo(segmentation, RunPaths(outDir).review_compartments, "segmentation")
 
     def startUpdateInBackground(self, parameters) -> "BackgroundRun":
         """The review loop's Update as ``brainmesh update`` in a child process (see :meth:`update`)."""

@@ -37,7 +37,8 @@ from slicer.util import VTKObservationMixin
 from BrainMeshLib.core.run_paths import RunPaths
 from BrainMeshLib.slicer.background import BackgroundRun, raiseIfFailed
 from BrainMeshLib.slicer.controls import RunControls, fitViews
-from BrainMeshLib.slicer.scene import addResultFilesToScene, rereadChangedFiles, resultFiles, showResults
+from BrainMeshLib.slicer.scene import (addResultFilesToScene, exportNodeTo, rereadChangedFiles, resultFiles,
+                                      showResults)
 
 #: the same as in BrainMeshModule.py (the static tests check it)
 README_URL = "https://github.com/brainmesh/BrainMesh#readme"
@@ -266,12 +267,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
                 continue
             if node.GetImageData() is None:
                 raise InputError(f"{name} volume '{node.GetName()}': holds no image")
-            path = RunPaths(outDir).input_copy(name, ".nrrd")
-            path.parent.mkdir(parents=True, exist_ok=True)
-            # a fresh properties dict each call: exportNode stores the file format in it
-            if not slicer.util.exportNode(node, str(path), {}, world=True):
-                raise InputError(f"{name} volume '{node.GetName()}': could not be written to {path}")
-            paths[name] = path
+            paths[name] = exportNodeTo(node, RunPaths(outDir).input_copy(name, ".nrrd"), f"{name} volume")
         seeds = getattr(parameters, "seedMarkups", None)
         if seeds is not None and seeds.GetNumberOfControlPoints() > 0:
             paths["seeds"] = writeSeedPoints(seeds, RunPaths(outDir).inputs_dir / "seeds.mrk.json")
@@ -373,11 +369,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         if segmentation is None:
             raise InputError("no vessel segmentation to update from: run the vessels first")
         outDir = self._resultsDirectory(parameters)
-        edited = RunPaths(outDir).review_vessels
-        edited.parent.mkdir(parents=True, exist_ok=True)
-        if not slicer.util.exportNode(segmentation, str(edited), {}, world=True):
-            raise InputError(f"segmentation '{segmentation.GetName()}': could not be written to {edited}")
-        return outDir, edited
+        return outDir, exportNodeTo(segmentation, RunPaths(outDir).review_vessels, "segmentation")
 
     def _skipped(self, parameters) -> tuple:
         return tuple(stage for stage, on in (("hexmesh", parameters.runHexMesh), ("flow", parameters.runFlow))
