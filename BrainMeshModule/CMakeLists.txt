@@ -101,6 +101,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/workflow/pipeline.py
   BrainMeshLib/workflow/report.py
   BrainMeshLib/workflow/vessel_stage.py
+  BrainMeshLib/workflow/viewer.py
   )
 
 set(MODULE_PYTHON_RESOURCES

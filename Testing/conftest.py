@@ -88,6 +88,7 @@ SHARED_WORKER = {
     "test_vessel_review": "slicer_phantom_runs",
     # test_surfaces.surfaces_run (cached per process) of the phantom truth
     "test_surfaces": "phantom_truth_surfaces", "test_volume_mesh": "phantom_truth_surfaces",
+    "test_report": "phantom_truth_surfaces",
     # the session fixture segmented_phantom
     "test_compartments": "segmented_phantom", "test_mesh_segmented": "segmented_phantom",
     "test_ventricles_atlas": "segmented_phantom",

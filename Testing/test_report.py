@@ -98,3 +98,84 @@ def test_the_report_renders_in_headless_chromium_with_every_image_loaded(report,
     subprocess.run(cmd + ["--window-size=1200,1600", f"--screenshot={shot}", report.as_uri()],
                    capture_output=True, text=True, encoding="utf-8", errors="replace", timeout=120)
     assert shot.is_file() and shot.stat().st_size > 10_000, "Chromium took no screenshot of the report"
+
+
+def _playwright():
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        return None
+    return sync_playwright
+
+
+@pytest.mark.skipif(CHROMIUM is None or _playwright() is None,
+                    reason="headless Chromium or Playwright is not installed (apt-get install chromium; the [test] extra)")
+def test_the_interactive_viewer_works_offline_in_a_real_browser(report, output_dir):
+    """Teachers and reviewers open report.html on a laptop with no network: NiiVue must draw the
+    T1 with its labels and the surfaces in 3D from file:// alone. In headless Chromium with every
+    request outside file:// and data: cut off: no page error, no request leaves, the slice and
+    3D views are not blank, moving the slice slider changes the slice shown, hiding a surface
+    changes the 3D picture."""
+    from BrainMeshLib.workflow.viewer import BUNDLE
+    if not BUNDLE.is_file():
+        pytest.skip("the viewer bundle is not built (scripts/viewer_bundle.sh needs npm)")
+    import numpy as np
+    from io import BytesIO
+    from PIL import Image
+
+    def picture(page, selector):
+        return np.asarray(Image.open(BytesIO(page.locator(selector).screenshot())).convert("L"), dtype=float)
+
+    left, errors = [], []
+    with _playwright()() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--use-gl=angle", "--use-angle=swiftshader",
+                                                                     "--enable-unsafe-swiftshader"])
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+
+            def guard(route):
+                if route.request.url.startswith(("file:", "data:")):
+                    route.continue_()
+                else:
+                    left.append(route.request.url)
+                    route.abort()
+            page.route("**/*", guard)
+            page.goto(report.as_uri())
+            page.wait_for_function("document.body.dataset.viewer !== undefined", timeout=120_000)
+            assert page.evaluate("document.body.dataset.viewer") == "ready", page.evaluate("document.body.dataset.viewer")
+            page.wait_for_timeout(500)
+            slices, render = picture(page, "#slices"), picture(page, "#render")
+            page.locator("#viewer").screenshot(path=str(output_dir / "report_viewer.png"))
+            assert slices.std() > 10 and render.std() > 10, "a view of the viewer is blank"
+            page.locator("#slice").fill("250")
+            page.wait_for_timeout(300)
+            moved = picture(page, "#slices")
+            assert np.abs(moved - slices).mean() > 2.0, "moving the slice slider did not change the slice shown"
+            page.locator("input.mesh").first.uncheck()
+            page.wait_for_timeout(300)
+            hidden = picture(page, "#render")
+            assert np.abs(hidden - render).mean() > 1.0, "hiding a surface did not change the 3D view"
+        finally:
+            browser.close()
+    assert not errors, f"page errors: {errors[:3]}"
+    assert not left, f"requests left file://: {left[:3]}"
+
+
+def test_the_report_folder_stays_small_enough_for_a_laptop(report):
+    """The viewer's data (8-bit T1, labels, decimated surfaces) keep the report's folder under
+    50 MB; every surface in it has at most viewer.MAX_TRIANGLES triangles."""
+    import json
+    from BrainMeshLib.workflow.viewer import BUNDLE, MAX_TRIANGLES
+    if not BUNDLE.is_file():
+        pytest.skip("the viewer bundle is not built (scripts/viewer_bundle.sh needs npm)")
+    total = sum(p.stat().st_size for p in report.parent.rglob("*") if p.is_file())
+    assert total < 50e6, f"the report folder holds {total / 1e6:.1f} MB"
+    text = (report.parent / "report_files" / "viewer_data.js").read_text(encoding="utf-8")
+    data = json.loads(text[text.index("{"):text.rindex("}") + 1])
+    import base64
+    for mesh in data["meshes"]:
+        stl = base64.b64decode(mesh["url"].split(",", 1)[1])
+        triangles = int.from_bytes(stl[80:84], "little")
+        assert 0 < triangles <= MAX_TRIANGLES, f"{mesh['name']}: {triangles} triangles in the viewer"

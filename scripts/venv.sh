@@ -50,3 +50,5 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
     "$VENV/bin/python" -c "from BrainMeshLib.surfaces.extraction import compile_kernels; compile_kernels()" >&2
     echo "$WANT" > "$STAMP"
 fi
+# the report's interactive viewer (NiiVue from the npm registry, bundled once; without npm the report keeps its pictures)
+bash "$ROOT/scripts/viewer_bundle.sh" || echo "[setup] the report viewer could not be built; report.html keeps its static pictures" >&2

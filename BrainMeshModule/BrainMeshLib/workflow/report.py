@@ -19,6 +19,7 @@ import vtk
 from BrainMeshLib.core import labels as L
 from BrainMeshLib.core.atomic import atomic_path, write_text
 from BrainMeshLib.core.run_paths import RunPaths
+from BrainMeshLib.workflow.viewer import write_viewer
 
 PathLike = Union[str, os.PathLike]
 
@@ -169,7 +170,9 @@ def _table(rows: List[dict], columns: List[str], status_col: Optional[str] = Non
                 cells.append(f"<td class='{'ok' if ok else 'bad'}'>{html.escape(text)}</td>")
             else:
                 cells.append(f"<td>{html.escape(text)}</td>")
-        body.append("<tr>" + "".join(cells) + "</tr>")
+        # an out-of-range biometric shows as a highlighted row, where a reviewer looks first
+        flagged = status_col is not None and str(r.get(status_col)) == "out-of-range"
+        body.append(("<tr class='bad'>" if flagged else "<tr>") + "".join(cells) + "</tr>")
     return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
 
 
@@ -218,6 +221,9 @@ def write_report(out_dir: PathLike, t1: Optional[sitk.Image], labels: sitk.Image
     if t1 is None:
         t1 = sitk.Cast(labels, sitk.sitkFloat32) * 0.0
     slices = slice_overlays(t1, labels, pics)
+    viewer = write_viewer(pics, t1, labels, surfaces) or (
+        "<p class='note'>No interactive viewer: its NiiVue bundle was not built (scripts/viewer_bundle.sh "
+        "needs npm at set-up). The pictures below are the report.</p>")
     renders = surface_renderings(surfaces, pics) if surfaces else {}
     legend = "".join(f"<span class='sw' style='background:rgb{lbl.color}'></span>{lbl.name} "
                      for lbl in L.LABELS)
@@ -234,9 +240,14 @@ figure {{ display: inline-block; margin: 0.4em; }} img {{ max-width: 420px; bord
 table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }} td, th {{ border: 1px solid #bbb; padding: 2px 8px; }}
 th {{ background: #eee; }} .ok {{ color: #176317; }} .bad {{ color: #a01010; font-weight: bold; }}
 .sw {{ display: inline-block; width: 1em; height: 1em; border: 1px solid #888; margin: 0 4px 0 10px; vertical-align: middle; }}
+.views {{ display: flex; gap: 0.5em; }} .view {{ flex: 1; max-width: 640px; height: 460px; border: 1px solid #ccc; }}
+.controls label {{ margin-right: 1em; }} tr.bad td {{ background: #fde8e8; }}
+body.teaching > :not(#viewer):not(h1) {{ display: none; }}
+body.teaching .view {{ max-width: none; height: 80vh; }}
 </style></head><body>
 <h1>{html.escape(title)}</h1>
 {_quality_section(run_quality)}
+{viewer}
 <h2>Label map on the T1</h2>
 <p>Radiological orientation (the patient's right on the left). {legend}</p>
 {''.join(img(p, f'{k} slice') for k, p in slices.items())}

@@ -1,0 +1,160 @@
+"""The report's interactive viewer: NiiVue (WebGL2) with the T1, its labels and the surfaces, offline.
+
+NiiVue (Taylor et al., npm @niivue/niivue, BSD-2-Clause) is bundled at set-up into one classic
+script (scripts/viewer_bundle.sh; a browser runs no ES module from file://), copied beside the
+report. The data go into report_files/viewer_data.js as data: URLs, which a page opened from
+file:// may read (it may not fetch files next to it): the T1 as 8-bit, the labels, and each
+surface decimated to at most :data:`MAX_TRIANGLES` triangles as binary STL. Without the bundle
+the report keeps its static pictures and says why.
+"""
+
+import base64
+import json
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Dict, Optional
+
+import numpy as np
+import SimpleITK as sitk
+import vtk
+
+from BrainMeshLib import RESOURCES
+from BrainMeshLib.core import labels as L
+
+#: the bundle scripts/viewer_bundle.sh builds
+BUNDLE = RESOURCES / "viewer" / "niivue.iife.js"
+#: triangles kept per surface in the viewer (a laptop draws a few hundred thousand at ease)
+MAX_TRIANGLES = 40000
+#: the T1 is shown on a grid no finer than this (mm) when it holds more than VOLUME_MAX_VOXELS
+VOLUME_SPACING_MM, VOLUME_MAX_VOXELS = 1.5, 12_000_000
+#: outer layers drawn see-through, so that the brain shows inside them
+OPACITY = {"scalp": 0.25, "skull": 0.35, "csf": 0.3}
+
+
+def _data_url(path: Path) -> str:
+    return "data:application/octet-stream;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+
+
+def _t1_for_viewer(t1: sitk.Image) -> sitk.Image:
+    """The T1 as 8-bit (1st-99.5th percentile), on a coarser grid when it is large."""
+    image = sitk.Cast(t1, sitk.sitkFloat32)
+    if np.prod(image.GetSize()) > VOLUME_MAX_VOXELS:
+        factor = [max(1.0, VOLUME_SPACING_MM / s) for s in image.GetSpacing()]
+        size = [max(1, int(round(n / f))) for n, f in zip(image.GetSize(), factor)]
+        spacing = [s * n / m for s, n, m in zip(image.GetSpacing(), image.GetSize(), size)]
+        image = sitk.Resample(image, size, sitk.Transform(), sitk.sitkLinear, image.GetOrigin(), spacing,
+                              image.GetDirection(), 0.0, sitk.sitkFloat32)
+    a = sitk.GetArrayViewFromImage(image)
+    lo, hi = np.percentile(a[a > a.min()] if (a > a.min()).any() else a, [1, 99.5])
+    out = sitk.GetImageFromArray(np.clip((a - lo) / max(hi - lo, 1e-6) * 255.0, 0, 255).astype(np.uint8))
+    out.CopyInformation(image)
+    return out
+
+
+def _stl(surface: vtk.vtkPolyData, path: Path) -> Path:
+    """*surface* decimated to at most MAX_TRIANGLES triangles, as binary STL in RAS mm (NiiVue's world)."""
+    poly = surface
+    n = poly.GetNumberOfPolys()
+    if n > MAX_TRIANGLES:
+        dec = vtk.vtkQuadricDecimation()
+        dec.SetInputData(poly)
+        dec.SetTargetReduction(1.0 - MAX_TRIANGLES / n)
+        dec.Update()
+        poly = dec.GetOutput()
+    # LPS (ITK, BrainMesh) -> RAS (NIfTI world, which NiiVue draws in)
+    flip = vtk.vtkTransform()
+    flip.Scale(-1.0, -1.0, 1.0)
+    tf = vtk.vtkTransformPolyDataFilter()
+    tf.SetInputData(poly)
+    tf.SetTransform(flip)
+    tf.Update()
+    writer = vtk.vtkSTLWriter()
+    writer.SetFileTypeToBinary()
+    writer.SetInputData(tf.GetOutput())
+    writer.SetFileName(str(path))
+    writer.Write()
+    return path
+
+
+def _label_colormap() -> dict:
+    """NiiVue's label colour map of docs/DESIGN.md's labels (index 0 transparent)."""
+    top = max(lbl.value for lbl in L.LABELS)
+    r, g, b, a, names = [0] * (top + 1), [0] * (top + 1), [0] * (top + 1), [0] * (top + 1), [""] * (top + 1)
+    for lbl in L.LABELS:
+        r[lbl.value], g[lbl.value], b[lbl.value] = (int(c) for c in lbl.color)
+        a[lbl.value], names[lbl.value] = 255, lbl.name
+    return {"R": r, "G": g, "B": b, "A": a, "I": list(range(top + 1)), "labels": names}
+
+
+def write_viewer(files_dir: Path, t1: sitk.Image, labels: sitk.Image,
+                 surfaces: Dict[str, vtk.vtkPolyData]) -> Optional[str]:
+    """Write the viewer's script and data into *files_dir*; return its HTML section, or None
+    when the NiiVue bundle was not built."""
+    if not BUNDLE.is_file():
+        return None
+    files_dir = Path(files_dir)
+    files_dir.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(BUNDLE, files_dir / "niivue.iife.js")
+    names = [n for n in surfaces if surfaces[n].GetNumberOfPolys() > 0]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        sitk.WriteImage(_t1_for_viewer(t1), str(tmp / "t1.nii.gz"))
+        sitk.WriteImage(sitk.Cast(labels, sitk.sitkUInt8), str(tmp / "labels.nii.gz"))
+        data = {"t1": _data_url(tmp / "t1.nii.gz"), "labels": _data_url(tmp / "labels.nii.gz"),
+                "meshes": [{"name": n, "url": _data_url(_stl(surfaces[n], tmp / f"{n}.stl")),
+                            "rgba255": list(L.BY_NAME[n].color) + [255] if n in L.BY_NAME else [200, 200, 200, 255],
+                            "opacity": OPACITY.get(n, 1.0)} for n in names],
+                "colormap": _label_colormap()}
+    (files_dir / "viewer_data.js").write_text("window.BRAINMESH_VIEWER = " + json.dumps(data) + ";\n", encoding="utf-8")
+    boxes = "".join(f"<label><input type='checkbox' class='mesh' data-index='{i}' checked> {n}</label> "
+                    for i, n in enumerate(names))
+    return f"""<section id="viewer">
+<h2>Interactive viewer</h2>
+<p class="controls"><button id="teaching" type="button">Teaching view</button>
+<label><input type="checkbox" id="overlay" checked> labels over the T1</label>
+<label>slice <input type="range" id="slice" min="0" max="1000" value="500"></label>
+<select id="plane"><option value="0">axial</option><option value="1">coronal</option><option value="2">sagittal</option></select></p>
+<div class="views"><div class="view"><canvas id="slices"></canvas></div><div class="view"><canvas id="render"></canvas></div></div>
+<p class="controls">Surfaces: {boxes}</p>
+<script src="report_files/niivue.iife.js"></script>
+<script src="report_files/viewer_data.js"></script>
+<script>{_SCRIPT}</script>
+</section>"""
+
+
+_SCRIPT = """
+(async () => {
+  const D = window.BRAINMESH_VIEWER;
+  const slices = new niivue.Niivue({backColor: [0, 0, 0, 1], show3Dcrosshair: false, isColorbar: false});
+  const render = new niivue.Niivue({backColor: [1, 1, 1, 1], show3Dcrosshair: false});
+  await slices.attachTo("slices");
+  await render.attachTo("render");
+  await slices.loadVolumes([{url: D.t1, name: "t1.nii.gz"}, {url: D.labels, name: "labels.nii.gz", opacity: 0.5}]);
+  slices.volumes[1].setColormapLabel(D.colormap);
+  slices.updateGLVolume();
+  slices.setSliceType(slices.sliceTypeAxial);
+  await render.loadMeshes(D.meshes.map(m => ({url: m.url, name: m.name + ".stl", rgba255: m.rgba255, opacity: m.opacity})));
+  render.setSliceType(render.sliceTypeRender);
+  const axis = () => Number(document.getElementById("plane").value);
+  const sliceTypes = [slices.sliceTypeAxial, slices.sliceTypeCoronal, slices.sliceTypeSagittal];
+  const place = () => {
+    const pos = slices.scene.crosshairPos.slice();
+    pos[2 - axis()] = Number(document.getElementById("slice").value) / 1000;
+    slices.scene.crosshairPos = pos;
+    slices.drawScene();
+  };
+  document.getElementById("slice").addEventListener("input", place);
+  document.getElementById("plane").addEventListener("change", () => { slices.setSliceType(sliceTypes[axis()]); place(); });
+  document.getElementById("overlay").addEventListener("change", e => {
+    slices.setOpacity(1, e.target.checked ? 0.5 : 0.0);
+  });
+  document.querySelectorAll("input.mesh").forEach(box => box.addEventListener("change", e => {
+    const m = render.meshes[Number(e.target.dataset.index)];
+    render.setMeshProperty(m.id, "visible", e.target.checked);
+    render.drawScene();
+  }));
+  document.getElementById("teaching").addEventListener("click", () => document.body.classList.toggle("teaching"));
+  document.body.dataset.viewer = "ready";
+})().catch(e => { document.body.dataset.viewer = "error: " + e; throw e; });
+"""
