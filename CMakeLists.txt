@@ -45,6 +45,11 @@ install(FILES ${BRAINMESH_SHARED_RESOURCES}
   DESTINATION ${Slicer_INSTALL_QTSCRIPTEDMODULES_LIB_DIR}/../Resources
   COMPONENT RuntimeLibraries
   )
+# the report's viewer bundle, a build product of scripts/viewer_bundle.sh (npm): shipped when it was built
+install(DIRECTORY Resources/viewer OPTIONAL
+  DESTINATION ${Slicer_INSTALL_QTSCRIPTEDMODULES_LIB_DIR}/../Resources
+  COMPONENT RuntimeLibraries
+  )
 
 #-----------------------------------------------------------------------------
 include(${Slicer_EXTENSION_GENERATE_CONFIG})

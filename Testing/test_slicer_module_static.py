@@ -463,8 +463,10 @@ def test_the_shared_resources_the_cores_read_are_installed_where_they_look():
     <BrainMeshLib>/../../Resources: inside Slicer that folder exists only if the extension installs them."""
     text = (ROOT / "CMakeLists.txt").read_text(encoding="utf-8")
     listed = cmake_list(text, "BRAINMESH_SHARED_RESOURCES", "the extension")
+    # (viewer/: the report viewer's bundle, built at set-up and installed as a folder when present)
     shared = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "Resources").rglob("*") if p.is_file()
-                    and p.relative_to(ROOT / "Resources").parts[0] not in ("Icons", "Screenshots"))
+                    and p.relative_to(ROOT / "Resources").parts[0] not in ("Icons", "Screenshots", "viewer"))
+    assert "install(DIRECTORY Resources/viewer OPTIONAL" in text, "the viewer bundle is not installed with the extension"
     assert sorted(listed) == shared, (f"CMakeLists.txt installs {sorted(listed)}, Resources/ holds {shared}: "
                                       "update BRAINMESH_SHARED_RESOURCES")
     assert "DESTINATION ${Slicer_INSTALL_QTSCRIPTEDMODULES_LIB_DIR}/../Resources" in text, \
