@@ -133,3 +133,86 @@ def test_stations_that_do_not_overlap_are_refused():
         stitch_stations([a, b])
     with pytest.raises(InputError, match="two stations"):
         stitch_stations([a])
+
+
+#: receive gains of the four stations (the range of body-coil/array differences, 0.8-1.3)
+GAINS = (1.12, 0.83, 1.27, 0.91)
+
+
+def _cut_stations(src, starts, length, rng, header_error_mm, noise_fraction):
+    """*src* cut along its third axis into stations with their own noise and header error."""
+    arr = sitk.GetArrayViewFromImage(src)
+    sigma = noise_fraction * float(np.median(arr[arr > 0]))
+    errors = [rng.uniform(-header_error_mm, header_error_mm, 3) for _ in starts]
+    stations = []
+    for start, err in zip(starts, errors):
+        part = src[:, :, start:start + length]
+        noisy = sitk.GetArrayFromImage(part) + rng.normal(0, sigma, part.GetSize()[::-1]).astype(np.float32)
+        station = sitk.GetImageFromArray(noisy)
+        station.CopyInformation(part)
+        station.SetOrigin((np.array(part.GetOrigin()) + err).tolist())
+        stations.append(station)
+    return stations, errors
+
+
+@pytest.fixture(scope="module", params=["stroke_mit/T2.nii.gz", "spm12_mni/avg152T2.nii"])
+def with_gains(request):
+    """A real T2 cut into 4 overlapping stations, header origins off by up to 3 mm per axis and
+    each station multiplied by its receive gain (GAINS); stitched with :func:`stitch`."""
+    from BrainMeshLib.registration.stitching import stitch
+    src = sitk.ReadImage(str(real_data(*request.param.split("/"))), sitk.sitkFloat32)
+    n = src.GetSize()[2]
+    length = int(round(0.4 * n))
+    starts = [int(round(k * (n - length) / 3)) for k in range(4)]
+    stations, errors = _cut_stations(src, starts, length, np.random.default_rng(11), HEADER_ERROR_MM,
+                                     NOISE_FRACTION)
+    stations = [sitk.Cast(s * g, sitk.sitkFloat32) for s, g in zip(stations, GAINS)]
+    return request.param, src, errors, stitch(stations)
+
+
+@pytest.mark.realdata
+def test_offsets_and_gains_of_every_station_are_recovered(with_gains):
+    """Stations with header positions off by a few mm and receive gains of 0.8-1.3: each is
+    put back within 0.5 mm of where it was acquired and its gain matched within 5 %."""
+    name, src, errors, result = with_gains
+    for k, (found, err, gain) in enumerate(zip(result.offsets_mm, errors, result.gains)):
+        miss = float(np.linalg.norm(np.asarray(found) - (errors[0] - err)))
+        assert miss <= 0.5, f"{name} station {k + 1}: placed {miss:.3f} mm from where it was acquired"
+        # the stitched scale is the first station's: gain * true gain must equal the first's
+        rel = gain * GAINS[k] / GAINS[0]
+        assert abs(rel - 1.0) <= 0.05, f"{name} station {k + 1}: gain {gain:.3f} leaves it {rel:.3f} x station 1"
+    assert result.overlap_ncc[0] is None and all(c > 0.9 for c in result.overlap_ncc[1:]), result.overlap_ncc
+
+
+def _blob(origin_z=0.0, spacing=(3.0, 3.0, 3.0), direction=None, invert=False):
+    """A small textured volume (a few thousand voxels) to exercise the refusals quickly."""
+    rng = np.random.default_rng(3)
+    from scipy import ndimage
+    arr = ndimage.gaussian_filter(rng.random((40, 30, 30)), 2.0).astype(np.float32) * 1000 + 200
+    if invert:
+        arr = arr.max() + 200 - arr
+    img = sitk.GetImageFromArray(arr)
+    img.SetSpacing(spacing)
+    img.SetOrigin((0.0, 0.0, origin_z))
+    if direction is not None:
+        img.SetDirection(direction)
+    return img
+
+
+def test_stations_of_another_voxel_size_or_orientation_are_refused():
+    """Stations of one series share voxel size and orientation: a station that differs is
+    another sequence (or another exam) and is refused before any registration."""
+    a = _blob()
+    with pytest.raises(InputError, match="voxel size"):
+        stitch_stations([a, _blob(60.0, spacing=(3.0, 3.0, 4.0))])
+    rot = (0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+    with pytest.raises(InputError, match="oriented differently"):
+        stitch_stations([a, _blob(60.0, direction=rot)])
+
+
+def test_a_station_that_does_not_look_alike_in_the_overlap_is_refused():
+    """A station whose overlap is anticorrelated with its neighbour's (another contrast) must
+    not be blended in: the normalized correlation after alignment is below the threshold."""
+    a = _blob()
+    with pytest.raises(InputError, match="not the same sequence"):
+        stitch_stations([a, _blob(60.0, invert=True)])

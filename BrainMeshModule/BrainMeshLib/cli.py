@@ -79,6 +79,11 @@ def cmd_phantom(args, progress: Progress) -> None:
                   bias=args.bias, progress=progress)
 
 
+def cmd_stitch(args, progress: Progress) -> None:
+    from BrainMeshLib.registration.stitching import stitch_files
+    stitch_files(args.stations, args.out, rigid=args.rigid, progress=progress)
+
+
 def cmd_register(args, progress: Progress) -> None:
     from BrainMeshLib.registration.rigid import register_files
     register_files(args.fixed, args.moving, args.out_transform, out_volume=args.out_volume,
@@ -204,6 +209,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--optimizer", choices=["auto", "gradient", "oneplusone"], default="auto",
                    help="optimizer (default auto: the one measured best, see README)")
     p.set_defaults(func=cmd_register)
+
+    p = sub.add_parser("stitch", parents=[common], help="overlapping stations of one sequence into one volume",
+                       description="Place each station on its neighbour (translation, or rigid with --rigid, "
+                                   "maximising the normalized correlation in their overlap), match its gain "
+                                   "there and blend them (linear ramps across the overlaps) on a grid with the "
+                                   "first station's orientation and voxel size. OUT's sidecar .json holds each "
+                                   "station's correction (mm, LPS), gain and overlap correlation. Stations that "
+                                   "do not overlap, differ in voxel size or orientation, or do not look alike "
+                                   "in their overlap are refused.")
+    p.add_argument("--stations", nargs="+", required=True, metavar="IMG",
+                   help="two or more stations in acquisition order (each overlaps the next)")
+    p.add_argument("--out", required=True, help="stitched volume (e.g. stitched_T2.nii.gz); its .json beside it")
+    p.add_argument("--rigid", action="store_true", help="also estimate a rotation per station (patient motion)")
+    p.set_defaults(func=cmd_stitch)
 
     p = sub.add_parser("compartments", parents=[common], help="scalp, skull, CSF, grey and white matter labels",
                        description="Segment the head into the labels of docs/DESIGN.md on the T1 grid (bias "

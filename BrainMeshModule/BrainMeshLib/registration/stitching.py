@@ -18,13 +18,17 @@ Szeliski, R. (2006). Image alignment and stitching: a tutorial. Foundations and 
 Computer Graphics and Vision 2(1), 1-104 (section 6.3, feathering). https://doi.org/10.1561/0600000009
 """
 
+import json
+from dataclasses import dataclass
+from pathlib import Path
 from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 import SimpleITK as sitk
 
+from BrainMeshLib.core.atomic import write_text
 from BrainMeshLib.core.errors import InputError
-from BrainMeshLib.io.imageio import validate_image
+from BrainMeshLib.io.imageio import read_image, validate_image, write_image
 from BrainMeshLib.core.progress import Progress, silent
 from BrainMeshLib.registration.rigid import fields_of_view_overlap
 
@@ -32,6 +36,10 @@ from BrainMeshLib.registration.rigid import fields_of_view_overlap
 SAMPLING, SAMPLING_SEED = 0.25, 20150515
 #: fewer overlapping voxels than this cannot place a station
 MIN_OVERLAP_VOXELS = 2000
+#: below this normalized correlation in the overlap two stations are not one sequence
+MIN_OVERLAP_NCC = 0.5
+#: a gain ratio between neighbours beyond this is not a coil gain but another sequence
+MAX_GAIN_RATIO = 3.0
 
 
 def _centre(image: sitk.Image) -> np.ndarray:
@@ -155,9 +163,46 @@ def _output_grid(stations: Sequence[sitk.Image], to_station: Sequence[sitk.Trans
     return grid
 
 
-def stitch_stations(stations: List[sitk.Image], *, rigid: bool = False, match_intensity: bool = True,
-                    progress: Optional[Progress] = None) -> Tuple[sitk.Image, List[np.ndarray]]:
-    """Align overlapping stations to their neighbours and blend them into one volume.
+@dataclass
+class Stitched:
+    """The stitched volume and, per station, how it was put in place.
+
+    image : float32, on a grid with the first station's direction and spacing (mm) covering
+        every station (0 where none reaches), intensities on the first station's scale.
+    offsets_mm : per station the correction (mm, LPS) added to its header position
+        (zero for the first; for ``rigid`` the displacement of the station centre).
+    gains : per station the factor its intensities were multiplied by (1 for the first).
+    overlap_ncc : per station the normalized correlation with its placed neighbour inside
+        their overlap after alignment (None for the first).
+    """
+    image: sitk.Image
+    offsets_mm: List[np.ndarray]
+    gains: List[float]
+    overlap_ncc: List[Optional[float]]
+
+
+def check_one_sequence(stations: Sequence[sitk.Image]) -> None:
+    """Refuse stations that cannot be of one multi-station series (InputError, one line).
+
+    The rule: every station has the first one's voxel size (within 1 %) and orientation
+    (direction cosines within 1e-3); overlap and intensities are checked while stitching
+    (:data:`MIN_OVERLAP_NCC`, :data:`MAX_GAIN_RATIO`).
+    """
+    ref = stations[0]
+    sp0, d0 = np.array(ref.GetSpacing()), np.array(ref.GetDirection())
+    for k, s in enumerate(stations[1:], start=2):
+        sp = np.array(s.GetSpacing())
+        if np.any(np.abs(sp - sp0) > 0.01 * sp0):
+            raise InputError(f"station {k} has voxels of {tuple(np.round(sp, 3))} mm, station 1 of "
+                             f"{tuple(np.round(sp0, 3))} mm: stations of one sequence share their voxel size")
+        if np.max(np.abs(np.array(s.GetDirection()) - d0)) > 1e-3:
+            raise InputError(f"station {k} is oriented differently from station 1: stations of one "
+                             "sequence share their orientation")
+
+
+def stitch(stations: List[sitk.Image], *, rigid: bool = False, match_intensity: bool = True,
+           progress: Optional[Progress] = None) -> Stitched:
+    """Align overlapping stations to their neighbours, match their gains and blend them.
 
     Parameters
     ----------
@@ -169,21 +214,20 @@ def stitch_stations(stations: List[sitk.Image], *, rigid: bool = False, match_in
 
     Returns
     -------
-    (stitched, offsets) : the volume on a grid with the first station's direction and
-        spacing_mm that covers all stations (0 where none reaches), float32; and per
-        station the correction (mm, LPS) added to its header position to put it in place:
-        ``offsets[0]`` is zero (the first station is the reference); for ``rigid`` it is the
-        displacement of the station centre.
+    :class:`Stitched`.
 
     Raises
     ------
-    InputError : fewer than two stations, a 2D or constant station, or a station that does
-        not overlap its neighbour.
+    InputError : fewer than two stations, a 2D or constant station, stations of different
+        voxel size or orientation, a station that does not overlap its neighbour, or whose
+        overlap does not look like the same sequence (normalized correlation below
+        :data:`MIN_OVERLAP_NCC`, or a gain ratio beyond :data:`MAX_GAIN_RATIO`).
     """
     progress = progress or silent()
     if len(stations) < 2:
         raise InputError(f"stitching needs at least two stations, got {len(stations)}")
     stations = [validate_image(s, f"station {k + 1}") for k, s in enumerate(stations)]
+    check_one_sequence(stations)
     for k in range(1, len(stations)):
         if not fields_of_view_overlap(stations[k - 1], stations[k]):
             raise InputError(f"station {k + 1} does not overlap station {k}: give them in acquisition order")
@@ -192,20 +236,29 @@ def stitch_stations(stations: List[sitk.Image], *, rigid: bool = False, match_in
     # (the first station's frame) to station k's header points
     to_station: List[sitk.Transform] = [sitk.TranslationTransform(3)]
     gains = [1.0]
+    nccs: List[Optional[float]] = [None]
     placed = [stations[0]]
     for k in range(1, len(stations)):
         # placed[k - 1] lives in the stitched frame, so this maps stitched -> station k
-        pair = align_neighbour(placed[k - 1], stations[k], rigid=rigid, progress=progress)
+        try:
+            pair = align_neighbour(placed[k - 1], stations[k], rigid=rigid, progress=progress)
+        except InputError as exc:
+            raise InputError(f"station {k + 1}: {exc}") from None
         to_station.append(pair)
-        if match_intensity:
-            on_prev = sitk.Resample(stations[k], placed[k - 1], pair, sitk.sitkLinear, 0.0, sitk.sitkFloat32)
-            m = sitk.GetArrayFromImage(_overlap_mask(placed[k - 1], stations[k], pair)) > 0
-            a = sitk.GetArrayViewFromImage(placed[k - 1])[m]
-            b = sitk.GetArrayViewFromImage(on_prev)[m]
-            ratio = float(a.mean()) / float(b.mean()) if b.size and b.mean() > 0 and a.mean() > 0 else 1.0
-            gains.append(gains[k - 1] * ratio)
-        else:
-            gains.append(1.0)
+        on_prev = sitk.Resample(stations[k], placed[k - 1], pair, sitk.sitkLinear, 0.0, sitk.sitkFloat32)
+        m = sitk.GetArrayFromImage(_overlap_mask(placed[k - 1], stations[k], pair)) > 0
+        a = sitk.GetArrayViewFromImage(placed[k - 1])[m].astype(np.float64)
+        b = sitk.GetArrayViewFromImage(on_prev)[m].astype(np.float64)
+        ncc = float(np.corrcoef(a, b)[0, 1]) if a.size > 2 and a.std() > 0 and b.std() > 0 else 0.0
+        if not ncc >= MIN_OVERLAP_NCC:
+            raise InputError(f"station {k + 1} does not match station {k} in their overlap (normalized "
+                             f"correlation {ncc:.2f}, {MIN_OVERLAP_NCC} needed): not the same sequence?")
+        ratio = float(a.mean()) / float(b.mean()) if b.size and b.mean() > 0 and a.mean() > 0 else 1.0
+        if not 1.0 / MAX_GAIN_RATIO <= ratio <= MAX_GAIN_RATIO:
+            raise InputError(f"station {k + 1} is {1 / ratio:.2f} times as bright as station {k} in their "
+                             f"overlap (at most {MAX_GAIN_RATIO} for one sequence)")
+        gains.append(gains[k - 1] * ratio if match_intensity else 1.0)
+        nccs.append(ncc)
         placed.append(_placed(stations[k], pair))
         progress(0.7 * k / (len(stations) - 1), f"station {k + 1} placed")
 
@@ -228,7 +281,59 @@ def stitch_stations(stations: List[sitk.Image], *, rigid: bool = False, match_in
     offsets = []
     for c, t in zip(centres, to_station):
         offsets.append(np.array(t.GetInverse().TransformPoint(c.tolist())) - c)
-    return stitched, offsets
+    return Stitched(stitched, offsets, gains, nccs)
+
+
+def stitch_stations(stations: List[sitk.Image], *, rigid: bool = False, match_intensity: bool = True,
+                    progress: Optional[Progress] = None) -> Tuple[sitk.Image, List[np.ndarray]]:
+    """(stitched image, per-station offsets mm): :func:`stitch` without gains and metrics."""
+    r = stitch(stations, rigid=rigid, match_intensity=match_intensity, progress=progress)
+    return r.image, r.offsets_mm
+
+
+def sidecar_path(out) -> Path:
+    """OUT's sidecar: OUT with .json in place of its image extension (.nii.gz, .nii, .nrrd, ...)."""
+    out = Path(out)
+    name = out.name
+    for ext in (".nii.gz", ".nii", ".nrrd", ".nhdr", ".mha", ".mhd"):
+        if name.lower().endswith(ext):
+            return out.with_name(name[:-len(ext)] + ".json")
+    return out.with_name(out.stem + ".json")
+
+
+def sidecar(result: Stitched, names: Sequence[str], rigid: bool) -> dict:
+    """The content of OUT's sidecar .json (corrections in mm, LPS; gains; overlap metric)."""
+    return {
+        "coordinates": "LPS millimetres; correction = where the station was put minus its header position",
+        "reference": "station 1 (its header position and intensity scale)",
+        "rigid": bool(rigid),
+        "overlap_metric": "normalized correlation with the placed neighbour inside their overlap",
+        "stations": [{"station": k + 1, "file": str(n),
+                      "correction_mm": [round(float(v), 4) for v in off],
+                      "correction_norm_mm": round(float(np.linalg.norm(off)), 4),
+                      "gain": round(float(g), 6),
+                      "overlap_ncc": None if c is None else round(float(c), 4)}
+                     for k, (n, off, g, c) in enumerate(zip(names, result.offsets_mm, result.gains,
+                                                            result.overlap_ncc))],
+    }
+
+
+def stitch_files(paths: Sequence, out, *, rigid: bool = False, progress: Optional[Progress] = None) -> Stitched:
+    """Read station files, stitch them, write OUT and its sidecar .json (both atomically).
+
+    Nothing is written when the stations are refused (InputError).
+    """
+    out = Path(out)
+    resolved = {Path(p).resolve() for p in paths}
+    if out.resolve() in resolved or sidecar_path(out).resolve() in resolved:
+        raise InputError(f"--out {out}: is one of the stations; choose another output")
+    if out.exists() and out.is_dir():
+        raise InputError(f"--out {out}: is a folder; give an image file name (e.g. stitched.nii.gz)")
+    stations = [read_image(p, what=f"station {k + 1}") for k, p in enumerate(paths)]
+    result = stitch(stations, rigid=rigid, progress=progress)
+    write_image(result.image, out)
+    write_text(sidecar_path(out), json.dumps(sidecar(result, [str(p) for p in paths], rigid), indent=2) + "\n")
+    return result
 
 
 def _placed(station: sitk.Image, to_station: sitk.Transform) -> sitk.Image:
