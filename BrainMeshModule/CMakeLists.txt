@@ -37,6 +37,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/phantom/__init__.py
   BrainMeshLib/phantom/anatomy.py
   BrainMeshLib/phantom/mri.py
+  BrainMeshLib/phantom/spine.py
   BrainMeshLib/phantom/vessels.py
   BrainMeshLib/phantom/writer.py
   BrainMeshLib/registration/__init__.py

@@ -76,7 +76,7 @@ def cmd_phantom(args, progress: Progress) -> None:
     out = Path(args.out)
     _check_outputs_apart(out, [])
     write_phantom(out, seed=args.seed, spacing_mm=args.spacing, noise=args.noise,
-                  bias=args.bias, progress=progress)
+                  bias=args.bias, progress=progress, spine=args.spine)
 
 
 def cmd_stitch(args, progress: Progress) -> None:
@@ -197,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="T1 voxel size in mm, 0.75 to 4 (default 1.0); every other grid scales with it (larger: smaller, faster phantom)")
     p.add_argument("--noise", type=_fraction, default=0.03, help="Rician noise sigma as a fraction of the reference signal (default 0.03; 0 to 0.25)")
     p.add_argument("--bias", type=_fraction, default=0.20, help="amplitude of the smooth multiplicative bias field (default 0.20; 0 to 0.6)")
+    p.add_argument("--spine", action="store_true",
+                   help="also OUT/spine/: four overlapping T2 stations (brain to sacrum) with table offsets and "
+                        "gains, and their truth (spinal cord 11, spinal CSF 12 on the stitched grid)")
     p.set_defaults(func=cmd_phantom)
 
     p = sub.add_parser("register", parents=[common], help="rigid co-registration of a moving volume to a fixed one",

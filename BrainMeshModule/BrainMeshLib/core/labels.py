@@ -46,12 +46,21 @@ LABELS: List[Label] = [
     Label(10, "veins", (20, 40, 150), _TISSUE, "SCT^29092000^Vein"),
 ]
 
+#: the spine outputs' labels (docs/DESIGN.md "Additions (2026-12-24)"): not in the head's
+#: label maps, so kept apart from LABELS
+SPINE_LABELS: List[Label] = [
+    Label(11, "spinal_cord", (255, 244, 209), _STRUCT, "SCT^2748008^Spinal cord"),
+    Label(12, "spinal_csf", (150, 190, 255), _STRUCT, "SCT^35951006^Subarachnoid space"),
+]
+SPINE_BY_VALUE: Dict[int, Label] = {lab.value: lab for lab in SPINE_LABELS}
+
 BY_VALUE: Dict[int, Label] = {lab.value: lab for lab in LABELS}
 BY_NAME: Dict[str, Label] = {lab.name: lab for lab in LABELS}
 
 SCALP, SKULL, CSF, GREY_MATTER, WHITE_MATTER = 1, 2, 3, 4, 5
 LATERAL_VENTRICLES, THIRD_VENTRICLE, FOURTH_VENTRICLE = 6, 7, 8
 ARTERIES, VEINS = 9, 10
+SPINAL_CORD, SPINAL_CSF = 11, 12
 
 #: labels 3..8: everything inside the inner skull (intracranial volume, vessels aside)
 INTRACRANIAL = (CSF, GREY_MATTER, WHITE_MATTER, LATERAL_VENTRICLES, THIRD_VENTRICLE, FOURTH_VENTRICLE)

@@ -25,6 +25,7 @@ from BrainMeshLib.core.errors import InputError
 from BrainMeshLib.io.imageio import write_image
 from BrainMeshLib.phantom.anatomy import Grid, draw_anatomy, enforce_nesting, label_map
 from BrainMeshLib.phantom.mri import SEQUENCES, TISSUE, simulate
+from BrainMeshLib.phantom.spine import write_spine
 from BrainMeshLib.phantom.vessels import VEIN, build_vessels, centerlines_polydata
 from BrainMeshLib.core.progress import Progress, silent
 from BrainMeshLib.io.vtkio import write_mesh
@@ -189,7 +190,7 @@ def make_phantom(seed: int = 0, spacing_mm: Optional[float] = None, noise: float
 
 
 def write_phantom(out_dir, seed: int = 0, spacing_mm: Optional[float] = None, noise: float = 0.03,
-                  bias: float = 0.20, progress: Optional[Progress] = None) -> Dict[str, Path]:
+                  bias: float = 0.20, progress: Optional[Progress] = None, spine: bool = False) -> Dict[str, Path]:
     """Write the phantom and its truth to *out_dir*; return the written paths by key.
 
     Parameters
@@ -200,10 +201,12 @@ def write_phantom(out_dir, seed: int = 0, spacing_mm: Optional[float] = None, no
     noise : Rician noise sigma as a fraction of the reference signal (0-0.25, default 0.03).
     bias : bias-field amplitude, fraction (0-0.6, default 0.20).
     progress : :class:`~BrainMeshLib.core.progress.Progress` (default silent).
+    spine : also write spine/ (four T2 stations and their truth, :mod:`.spine`).
 
     Returns
     -------
-    dict: "T1", "T2", "MRA", "MRV", "labels", "transforms", "centerlines", "info" -> Path.
+    dict: "T1", "T2", "MRA", "MRV", "labels", "transforms", "centerlines", "info" -> Path
+    (with *spine* also the keys of :func:`~BrainMeshLib.phantom.spine.write_spine`).
     """
     _check(seed, spacing_mm, noise, bias)
     out = Path(out_dir)
@@ -220,5 +223,9 @@ def write_phantom(out_dir, seed: int = 0, spacing_mm: Optional[float] = None, no
                                      json.dumps(ph.transforms, indent=2, sort_keys=True) + "\n")
     paths["centerlines"] = write_mesh(ph.centerlines, truth / "centerlines.vtp")
     paths["info"] = write_text(truth / "phantom.json", json.dumps(ph.info, indent=2, sort_keys=True) + "\n")
+    if spine:   # the spine's draws use their own generators: the files above do not change
+        paths.update(write_spine(out / "spine", ph.labels, seed=seed, spacing_mm=ph.info["spacing_mm"],
+                                 noise=noise, head_center_mm=HEAD_CENTER_MM,
+                                 progress=progress.sub("spine", 0.9, 1.0)))
     progress(1.0, f"phantom written to {out}")
     return paths
