@@ -51,6 +51,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/segmentation/csf.py
   BrainMeshLib/segmentation/learned_brain.py
   BrainMeshLib/segmentation/skull_scalp.py
+  BrainMeshLib/segmentation/spine.py
   BrainMeshLib/segmentation/sulcal_seam.py
   BrainMeshLib/segmentation/tissues.py
   BrainMeshLib/segmentation/ventricles.py
@@ -99,6 +100,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/workflow/cache.py
   BrainMeshLib/workflow/pipeline.py
   BrainMeshLib/workflow/report.py
+  BrainMeshLib/workflow/spine.py
   BrainMeshLib/workflow/vessel_stage.py
   )
 

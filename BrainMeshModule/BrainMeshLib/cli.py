@@ -84,6 +84,13 @@ def cmd_stitch(args, progress: Progress) -> None:
     stitch_files(args.stations, args.out, rigid=args.rigid, progress=progress)
 
 
+def cmd_spine(args, progress: Progress) -> None:
+    from BrainMeshLib.workflow.spine import run_spine
+    out = Path(args.out)
+    _check_outputs_apart(out, args.stations)
+    run_spine(args.stations, out, rigid=args.rigid, progress=progress)
+
+
 def cmd_register(args, progress: Progress) -> None:
     from BrainMeshLib.registration.rigid import register_files
     register_files(args.fixed, args.moving, args.out_transform, out_volume=args.out_volume,
@@ -226,6 +233,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="stitched volume (e.g. stitched_T2.nii.gz); its .json beside it")
     p.add_argument("--rigid", action="store_true", help="also estimate a rotation per station (patient motion)")
     p.set_defaults(func=cmd_stitch)
+
+    p = sub.add_parser("spine", parents=[common], help="spinal cord and CSF from overlapping T2 stations",
+                       description="Stitch the stations (as brainmesh stitch), then segment the spinal cord (11) and "
+                                   "the spinal subarachnoid CSF (12) along the canal (multilevel Otsu, connectivity, "
+                                   "the canal tracked slice by slice); writes DIR/stitched_T2.nii.gz (+ .json), "
+                                   "DIR/spine_labels.nii.gz, DIR/surfaces/spinal_cord.vtp and spinal_csf.vtp, "
+                                   "DIR/biometrics.tsv and DIR/spine_profile.tsv. With the brain station the spinal "
+                                   "CSF ends at the foramen magnum, where it joins the cranial CSF.")
+    p.add_argument("--stations", nargs="+", required=True, metavar="IMG",
+                   help="T2 stations in acquisition order (e.g. brain, cervical-thoracic, thoracic-lumbar, lumbar-sacral)")
+    p.add_argument("--out", required=True, help=_OUT_HELP)
+    p.add_argument("--rigid", action="store_true", help="also estimate a rotation per station when stitching")
+    p.set_defaults(func=cmd_spine)
 
     p = sub.add_parser("compartments", parents=[common], help="scalp, skull, CSF, grey and white matter labels",
                        description="Segment the head into the labels of docs/DESIGN.md on the T1 grid (bias "
