@@ -25,7 +25,7 @@ cross-section area corrected for the canal's tilt to the slices.
 """
 
 from dataclasses import dataclass, field
-from typing import List, Optional
+from typing import List, Optional, Tuple
 
 import numpy as np
 import SimpleITK as sitk
@@ -49,6 +49,8 @@ LEVEL_WINDOW_MM = 21.0
 HULL_FILL = 0.9
 #: the wall level is read this far outside the canal's bright core (voxels, in-plane)
 WALL_RING_VOX = (1.0, 2.0)
+#: bright components examined as the canal (the largest canal-sized ones)
+CANDIDATES = 5
 #: the canal needs this many canal-sized slices (mm) to be one
 MIN_CANAL_MM = 60.0
 
@@ -101,7 +103,32 @@ def _smooth_levels(values: np.ndarray, window: int) -> np.ndarray:
     return out
 
 
-def _canal_component(bright: np.ndarray, area_px: float) -> np.ndarray:
+def _longest_tube(mask: np.ndarray, lo: float, hi: float, reach_px: float) -> Tuple[int, int]:
+    """(length in slices, middle slice) of the longest run of consecutive slices where *mask*
+    is one or two pieces of canal size whose centre moves less than *reach_px* per slice."""
+    best, best_mid, run, start, prev = 0, 0, 0, 0, None
+    for z in range(mask.shape[0]):
+        area = int(mask[z].sum())
+        ok = lo <= area <= hi
+        if ok:
+            ok = ndimage.label(mask[z])[1] <= 2
+        c = np.array(ndimage.center_of_mass(mask[z])) if ok else None
+        if ok and prev is not None and run and np.linalg.norm(c - prev) > reach_px:
+            run = 0
+        if ok:
+            if run == 0:
+                start = z
+            run += 1
+            prev = c
+            if run > best:
+                best, best_mid = run, start + run // 2
+        else:
+            run, prev = 0, None
+    return best, best_mid
+
+
+def _canal_component(bright: np.ndarray, area_px: float, reach_px: float):
+    """The bright 3D component that is the longest canal-like tube: (mask, slices, middle slice)."""
     lab, n = ndimage.label(bright)
     if n == 0:
         raise InputError("spine: no bright (CSF) voxels in the stitched T2")
@@ -112,10 +139,18 @@ def _canal_component(bright: np.ndarray, area_px: float) -> np.ndarray:
     lo, hi = CANAL_AREA_MM2[0] * area_px, CANAL_AREA_MM2[1] * area_px
     score = ((per >= lo) & (per <= hi)).sum(1)
     score[0] = 0
-    best = int(np.argmax(score))
-    return lab == best, score[best]
-
-
+    best = (None, 0, 0)
+    for cand in np.argsort(score)[::-1][:CANDIDATES]:
+        if score[cand] <= best[1]:
+            break
+        sl = ndimage.find_objects((lab == cand).astype(np.int8))[0]
+        mask = lab[sl] == cand
+        length, mid = _longest_tube(mask, lo, hi, reach_px)
+        if length > best[1]:
+            full = np.zeros(bright.shape, bool)
+            full[sl] = mask
+            best = (full, length, mid + sl[0].start)
+    return best
 def _track(bright: np.ndarray, seed_mask: np.ndarray, start: int, step: int, reach: np.ndarray,
            max_area: float, max_gap: int):
     """Cross-sections from *start* in direction *step*; returns (dict z -> mask, stop reason)."""
@@ -172,14 +207,11 @@ def segment_spine(t2: sitk.Image, progress: Optional[Progress] = None) -> SpineR
     thresholds = [float(t) for t in threshold_multiotsu(sample, classes=4)]
     bright = arr > thresholds[-1]
     progress(0.2, "multilevel Otsu")
-    canal, canal_slices = _canal_component(bright, 1.0 / px_mm2)
-    if canal_slices * dz < MIN_CANAL_MM:
+    reach = TRACK_REACH_MM / inplane
+    canal, canal_slices, start = _canal_component(bright, 1.0 / px_mm2, float(reach.max()))
+    if canal is None or canal_slices * dz < MIN_CANAL_MM:
         raise InputError(f"spine: no spinal canal found (the longest bright tube spans {canal_slices * dz:.0f} mm, "
                          f"{MIN_CANAL_MM:.0f} mm needed): is this a T2 of the spine?")
-    per_slice = canal.sum((1, 2))
-    ok = np.nonzero((per_slice >= CANAL_AREA_MM2[0] / px_mm2) & (per_slice <= CANAL_AREA_MM2[1] / px_mm2))[0]
-    start = int(ok[len(ok) // 2])
-    reach = TRACK_REACH_MM / inplane
     max_area = CANAL_AREA_MM2[1] / px_mm2
     gap = max(1, int(round(MAX_GAP_MM / dz)))
     seed = canal[start]
