@@ -519,6 +519,7 @@ def test_the_catalog_entry_validates_against_slicers_schema():
     ("Resources/Screenshots/BrainMesh_seg3d_head_cutaway.png", None),
     ("Resources/Screenshots/BrainMesh_slicer_3d_view.png", None),
     ("Resources/Screenshots/BrainMesh_phantom.png", None),
+    ("Resources/Screenshots/BrainMesh_spine.png", None),
 ])
 def test_the_icons_and_screenshot_are_real_pictures(path, size):
     """The Extensions Manager shows a 128x128 icon and the screenshot: a missing, blank or one-colour file is

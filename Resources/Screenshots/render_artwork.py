@@ -10,6 +10,8 @@ Every picture is a rendering of real geometry:
   names a ``truth/centerlines.vtp`` (point data "Radius" in mm, cell data "Type");
 - with ``--phantom DIR`` a second screenshot shows the digital phantom's truth (scalp and
   skull cut away, grey matter, arteries and veins as tubes of their true radius);
+- with ``--spine RESULTS`` (a folder of ``brainmesh spine``) only the picture of the stitched
+  spine is made: its T2's mid-sagittal slice and, beside it, the spinal CSF and cord surfaces;
 - with ``--slicer-scene RESULTS`` (a folder of ``brainmesh run``) only the picture of the
   results as Slicer's 3D view shows them is made (docs/slicer.md): Slicer's background
   gradient, the surface models in the label table's colors (scalp and skull at the lowered
@@ -351,6 +353,53 @@ def render_slicer_view(results: Path, path: Path, size=(640, 480)) -> Path:
     return path
 
 
+def spine_actors(results: Path):
+    """A results folder of brainmesh spine: the stitched T2's mid-sagittal slice through the
+    canal and, beside it (moved 40 mm past its posterior edge), the spinal CSF (translucent)
+    and cord surfaces."""
+    t2 = sitk.DICOMOrient(sitk.ReadImage(str(results / "stitched_T2.nii.gz"), sitk.sitkFloat32), "LPS")
+    labels = sitk.DICOMOrient(sitk.ReadImage(str(results / "spine_labels.nii.gz")), "LPS")
+    ix = int(np.median(np.argwhere(sitk.GetArrayViewFromImage(labels) > 0)[:, 2]))
+    arr = sitk.GetArrayFromImage(t2)[:, :, ix:ix + 1]
+    image = vtk.vtkImageData()
+    image.SetDimensions(1, arr.shape[1], arr.shape[0])
+    image.SetSpacing(t2.GetSpacing())
+    image.SetOrigin(t2.TransformIndexToPhysicalPoint([ix, 0, 0]))
+    image.GetPointData().SetScalars(numpy_support.numpy_to_vtk(arr.ravel(), deep=True))
+    high = float(np.percentile(arr[arr > 0], 99.5))
+    colors = vtk.vtkImageMapToWindowLevelColors()
+    colors.SetInputData(image)
+    colors.SetWindow(high)
+    colors.SetLevel(high / 2)
+    colors.Update()
+    slice_actor = vtk.vtkImageActor()
+    slice_actor.GetMapper().SetInputConnection(colors.GetOutputPort())
+    slice_actor.SetDisplayExtent(0, 0, 0, arr.shape[1] - 1, 0, arr.shape[0] - 1)
+    width = t2.GetSize()[1] * t2.GetSpacing()[1]
+    move = vtk.vtkTransform()
+    move.Translate(-0.5 * t2.GetSpacing()[0], width + 40.0, 0.0)
+    actors = [slice_actor]
+    for name, color, opacity in (("spinal_csf", (150 / 255, 190 / 255, 1.0), 0.3),
+                                 ("spinal_cord", (1.0, 244 / 255, 209 / 255), 1.0)):
+        reader = vtk.vtkXMLPolyDataReader()
+        reader.SetFileName(str(results / "surfaces" / f"{name}.vtp"))
+        reader.Update()
+        shifted = vtk.vtkTransformPolyDataFilter()
+        shifted.SetInputData(reader.GetOutput())
+        shifted.SetTransform(move)
+        shifted.Update()
+        actors.append(_actor(shifted.GetOutput(), color, opacity=opacity, specular=0.3))
+    return actors
+
+
+def _from_left(camera):
+    """A lateral view: from the subject's left (LPS +x), head up, anterior to the left."""
+    focal = np.array(camera.GetFocalPoint())
+    camera.SetPosition(*(focal + np.array([camera.GetDistance(), 0.0, 0.0])))
+    camera.SetViewUp(0, 0, 1)
+    camera.Zoom(1.45)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--centerlines", default=None,
@@ -359,7 +408,14 @@ def main(argv=None):
                         help="a phantom folder (brainmesh phantom --spacing 1.5) for the second screenshot")
     parser.add_argument("--slicer-scene", default=None,
                         help="a results folder of brainmesh run: make only the picture of Slicer's 3D view")
+    parser.add_argument("--spine", default=None,
+                        help="a results folder of brainmesh spine: make only the picture of the stitched spine")
     args = parser.parse_args(argv)
+    if args.spine:
+        path = render(spine_actors(Path(args.spine)), ROOT / "Resources" / "Screenshots" / "BrainMesh_spine.png",
+                      (560, 820), _from_left, background=(0.0, 0.0, 0.0))
+        print(path.relative_to(ROOT))
+        return
     if args.slicer_scene:
         path = render_slicer_view(Path(args.slicer_scene),
                                   ROOT / "Resources" / "Screenshots" / "BrainMesh_slicer_3d_view.png")

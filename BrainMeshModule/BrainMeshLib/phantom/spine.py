@@ -26,7 +26,8 @@ the medulla, so cranial and spinal CSF are one connected space.
 
 Stations: brain (head and upper cervical canal), cervical-thoracic, thoracic-lumbar,
 lumbar-sacral, overlapping by :data:`OVERLAP_MM`; each is imaged as the head's T2 (spin
-echo, :mod:`.mri`) from labels rasterized twice finer (partial volume), with Rician noise,
+echo, :mod:`.mri`) from labels rasterized twice finer (partial volume), around the canal as
+the exact average over each voxel of 5 x 5 x 3 points, with Rician noise,
 then multiplied by its receive gain and written with its header origin off by its table
 offset (station 1 is the reference: no offset). Random draws use their own generators
 (seed, 2500...), so the head phantom's files do not change.
@@ -82,6 +83,9 @@ BODY_KNOTS = ((0.0, 9.0, 7.5), (126.0, 12.0, 9.5), (402.0, 19.0, 14.0), (587.0, 
 OUTLINE_KNOTS = ((0.0, -20.0, 55.0, 52.0), (110.0, -20.0, 60.0, 55.0), (150.0, -60.0, 165.0, 115.0),
                  (697.0, -70.0, 170.0, 120.0))
 OVERLAP_MM = 50.0
+#: signal points per voxel (x, y, z) of the exact partial volume around the canal, the half
+#: widths (x, y; mm) of that box around the canal's centre and its slab height (slices)
+CANAL_SUPERSAMPLING, CANAL_BOX_MM, CANAL_SLAB = (5, 5, 3), (24.0, 28.0), 8
 OFFSET_RANGE_MM, GAIN_RANGE = 3.0, (0.8, 1.3)
 #: brain station below the foramen magnum (mm) and margins (mm) of the spine stations
 BRAIN_BELOW_FM_MM, SPINE_HALF_WIDTH_MM = 95.0, 70.0
@@ -252,12 +256,46 @@ def _simulate(geo, head, target: Grid, k: int, rng, noise: float, gain: float, w
     del lab
     sigma = np.sqrt(np.array(target.spacing) ** 2 / 12.0) / np.array(fine.spacing)
     img = ndimage.gaussian_filter(img, sigma=tuple(sigma[::-1]), truncate=3.0, mode="nearest")[::k, ::k, ::k]
+    _canal_partial_volume(geo, head, target, img, waves)
     if noise > 0:
         sd = noise * 1000.0
         n1 = rng.standard_normal(img.shape, dtype=np.float32)
         n2 = rng.standard_normal(img.shape, dtype=np.float32)
         img = np.sqrt((img + sd * n1) ** 2 + (sd * n2) ** 2)
     return target.to_image(np.clip(np.rint(img * gain), 0, 32767).astype(np.int16))
+
+
+def _canal_partial_volume(geo, head, target: Grid, img: np.ndarray, waves) -> None:
+    """Replace *img* around the canal by the exact box average of the signal over each voxel
+    (:data:`CANAL_SUPERSAMPLING` points per voxel): the cord and its CSF sheath are only a few
+    voxels across, so two samples per axis would make their partial volume too easy to undo."""
+    lut = _lut()
+    ss = np.array(CANAL_SUPERSAMPLING)
+    sp = np.array(target.spacing)
+    x = target.axis(0) - geo.c0[0]
+    y = target.axis(1) - geo.c0[1]
+    zc = target.axis(2) - geo.c0[2]
+    ix = np.nonzero(np.abs(x) <= CANAL_BOX_MM[0])[0]
+    if ix.size == 0:
+        return
+    for z0 in range(0, len(zc), CANAL_SLAB):
+        ks = [i for i in range(z0, min(z0 + CANAL_SLAB, len(zc))) if geo.at_z(float(zc[i])) is not None]
+        if not ks:
+            continue
+        ys = [geo.at_z(float(zc[i]))[1] for i in ks]
+        iy = np.nonzero((y >= min(ys) - CANAL_BOX_MM[1]) & (y <= max(ys) + CANAL_BOX_MM[1]))[0]
+        if iy.size == 0:
+            continue
+        k0, k1, j0, j1, i0, i1 = ks[0], ks[-1] + 1, iy[0], iy[-1] + 1, ix[0], ix[-1] + 1
+        corner = np.array([target.axis(0)[i0], target.axis(1)[j0], target.axis(2)[k0]])
+        fine = Grid(tuple(corner - sp / 2 + sp / ss / 2), tuple(sp / ss),
+                    (int(ss[0] * (i1 - i0)), int(ss[1] * (j1 - j0)), int(ss[2] * (k1 - k0))))
+        lab = body_labels(geo, fine, head)
+        sig = lut[lab]
+        z, yy, xx = fine.coords((slice(None), slice(None), slice(None)))
+        sig = np.where(lab == MUSCLE, sig * (1.0 + 0.12 * smooth_field(xx, yy, z, waves)), sig)
+        box = sig.reshape(k1 - k0, ss[2], j1 - j0, ss[1], i1 - i0, ss[0]).mean(axis=(1, 3, 5))
+        img[k0:k1, j0:j1, i0:i1] = box
 
 
 def _box_grid(lo, hi, spacing: float) -> Grid:

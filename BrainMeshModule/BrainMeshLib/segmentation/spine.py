@@ -47,8 +47,8 @@ MAX_GAP_MM = 6.0
 LEVEL_WINDOW_MM = 21.0
 #: a sac whose filled area is below this fraction of its convex hull's is a broken ring: take the hull
 HULL_FILL = 0.9
-#: the wall level is read this far outside the canal's bright core (voxels, in-plane)
-WALL_RING_VOX = (1.0, 2.0)
+#: the wall level is read in this ring (voxels, in-plane) just outside the canal's bright core
+WALL_RING_VOX = (0.5, 1.5)
 #: bright components examined as the canal (the largest canal-sized ones)
 CANDIDATES = 5
 #: the canal needs this many canal-sized slices (mm) to be one
