@@ -245,18 +245,19 @@ def segment_spine(t2: sitk.Image, progress: Optional[Progress] = None) -> SpineR
         core = track[z]
         region = ndimage.binary_dilation(ndimage.binary_fill_holes(core), grow)
         t_out = 0.5 * (csf_l[i] + wall_l[i])
-        lab, _n = ndimage.label(region & (arr[z] >= t_out))
+        img = arr[z]
+        lab, _n = ndimage.label(region & (img >= t_out))
         ids = np.unique(lab[core & (lab > 0)])
         if ids.size == 0:
             continue
         sac = ndimage.binary_fill_holes(np.isin(lab, ids))
-        hull = convex_hull_image(sac, offset_coordinates=False)
+        hull = convex_hull_image(sac, offset_coordinates=False) if sac.sum() >= 3 else sac
         if sac.sum() < HULL_FILL * hull.sum():      # a ring broken where the cord touches the wall
             sac = hull
         cord = np.zeros_like(sac)
         if np.isfinite(cord_s[i]):
             t_in = 0.5 * (csf_l[i] + cord_s[i])
-            inner = ndimage.binary_erosion(sac) & (arr[z] < t_in)
+            inner = ndimage.binary_erosion(sac) & (img < t_in)
             cl, cn = ndimage.label(inner)
             if cn:
                 sizes = ndimage.sum(inner, cl, range(1, cn + 1))
