@@ -34,15 +34,18 @@ def _write(tmp_path, images):
     return paths
 
 
-def test_stitch_writes_the_volume_and_each_stations_correction_and_gain(tmp_path, texture):
+@pytest.mark.parametrize("rigid", [False, True])
+def test_stitch_writes_the_volume_and_each_stations_correction_and_gain(tmp_path, texture, rigid):
     """Two stations of one texture, the second 2 mm off in its header and 1.2x brighter: the
-    sidecar must give station 2's correction (-2 mm in z, within 0.5) and gain (1/1.2, 5 %)."""
+    sidecar must give station 2's correction (-2 mm in z, within 0.5) and gain (1/1.2, 5 %),
+    with and without --rigid."""
     a = _station(texture[:40], 0.0)
     b = _station(texture[25:] * 1.2, 25 * 3.0 + 2.0)
     paths = _write(tmp_path, [a, b])
     out = tmp_path / "out" / "stitched.nii.gz"
-    assert main(["stitch", "--quiet", "--stations", *paths, "--out", str(out)]) == 0
+    assert main(["stitch", "--quiet", "--stations", *paths, "--out", str(out)] + (["--rigid"] if rigid else [])) == 0
     side = json.loads((tmp_path / "out" / "stitched.json").read_text(encoding="utf-8"))
+    assert side["rigid"] is rigid
     st = side["stations"]
     assert [s["station"] for s in st] == [1, 2] and st[0]["gain"] == 1.0
     assert np.linalg.norm(np.array(st[1]["correction_mm"]) - (0.0, 0.0, -2.0)) <= 0.5, st[1]
