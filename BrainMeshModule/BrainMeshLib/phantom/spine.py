@@ -25,7 +25,8 @@ opened: the dural sac continues the cranial CSF through a cisterna magna, the co
 the medulla, so cranial and spinal CSF are one connected space.
 
 Stations: brain (head and upper cervical canal), cervical-thoracic, thoracic-lumbar,
-lumbar-sacral, overlapping by :data:`OVERLAP_MM`; each is imaged as the head's T2 (spin
+lumbar-sacral, overlapping by :data:`OVERLAP_MM` (or :data:`OVERLAP_SLICES` slices when
+that is more); each is imaged as the head's T2 (spin
 echo, :mod:`.mri`) from labels rasterized twice finer (partial volume), around the canal as
 the exact average over each voxel of 5 x 5 x 3 points, with Rician noise,
 then multiplied by its receive gain and written with its header origin off by its table
@@ -83,6 +84,8 @@ BODY_KNOTS = ((0.0, 9.0, 7.5), (126.0, 12.0, 9.5), (402.0, 19.0, 14.0), (587.0, 
 OUTLINE_KNOTS = ((0.0, -20.0, 55.0, 52.0), (110.0, -20.0, 60.0, 55.0), (150.0, -60.0, 165.0, 115.0),
                  (697.0, -70.0, 170.0, 120.0))
 OVERLAP_MM = 50.0
+#: at coarse spacings the overlap keeps at least this many slices (enough to align stations)
+OVERLAP_SLICES = 16
 #: signal points per voxel (x, y, z) of the exact partial volume around the canal, the half
 #: widths (x, y; mm) of that box around the canal's centre and its slab height (slices)
 CANAL_SUPERSAMPLING, CANAL_BOX_MM, CANAL_SLAB = (5, 5, 3), (24.0, 28.0), 8
@@ -312,12 +315,13 @@ def station_grids(geo: SpineGeometry, spacing: float) -> List[Grid]:
     top = geo.head_top + 2.0
     brain_lo = geo.z_fm - BRAIN_BELOW_FM_MM
     bottom = float(geo.z[-1]) - 25.0
-    length = (brain_lo + OVERLAP_MM - bottom + 2 * OVERLAP_MM) / 3.0
+    overlap = max(OVERLAP_MM, OVERLAP_SLICES * spacing)
+    length = (brain_lo + overlap - bottom + 2 * overlap) / 3.0
     brain = _box_grid(c0 + np.array([-85.0, -105.0, brain_lo]), c0 + np.array([85.0, 105.0, top]), spacing)
     grids = [brain]
     o = np.array(brain.origin)
     for k in range(3):
-        zhi = brain_lo + OVERLAP_MM - k * (length - OVERLAP_MM)
+        zhi = brain_lo + overlap - k * (length - overlap)
         lo = c0 + np.array([-SPINE_HALF_WIDTH_MM, ylo, zhi - length])
         lo = o + np.round((lo - o) / spacing) * spacing     # on the brain station's lattice
         hi = lo + np.array([2 * SPINE_HALF_WIDTH_MM, yhi - ylo, length])

@@ -223,13 +223,13 @@ def segment_spine(t2: sitk.Image, progress: Optional[Progress] = None) -> SpineR
     progress(0.45, f"canal tracked over {len(zs)} slices")
 
     # --- partial-volume levels along the track
-    r2, r4 = _disk(WALL_RING_VOX[0] * np.ones(2)), _disk(WALL_RING_VOX[1] * np.ones(2))
+    ring_in, ring_out = _disk(WALL_RING_VOX[0] * np.ones(2)), _disk(WALL_RING_VOX[1] * np.ones(2))
     csf_l, wall_l, cord_l = (np.full(len(zs), np.nan) for _ in range(3))
     for i, z in enumerate(zs):
         core = track[z]
         filled = ndimage.binary_fill_holes(core)
         csf_l[i] = np.median(arr[z][core])
-        ring = ndimage.binary_dilation(filled, r4) & ~ndimage.binary_dilation(filled, r2)
+        ring = ndimage.binary_dilation(filled, ring_out) & ~ndimage.binary_dilation(filled, ring_in)
         if ring.any():
             wall_l[i] = np.median(arr[z][ring])
         hole = filled & ~ndimage.binary_dilation(core)

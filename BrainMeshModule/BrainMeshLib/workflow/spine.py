@@ -114,6 +114,8 @@ def run_spine(stations: Sequence, out_dir, *, rigid: bool = False, progress: Opt
     labels = result.labels
     if not (sitk.GetArrayViewFromImage(labels) == L.SPINAL_CSF).any():
         raise InputError("spine: no spinal CSF found in the stitched T2")
+    if not (sitk.GetArrayViewFromImage(labels) == L.SPINAL_CORD).any():
+        progress(0.55, "warning: no spinal cord found (voxels too coarse for it?); spinal CSF only")
     surfaces, checks = spine_surfaces(labels, progress=progress.sub("surfaces", 0.55, 0.95))
     rows = _rows(result, labels)
     files = {
