@@ -9,17 +9,18 @@ error (%), and the wall time. No peer tool stitches stations with a gain match o
 command line (the usual alternative is the scanner's own composing), so there is no
 side-by-side run.
 
-    .venv/bin/python benchmarks/stitching.py [--seed 11] [--rigid]
+    .venv/bin/python benchmarks/stitching.py [--seed 11] [--rigid] [--json FILE]
 """
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _measure import ROOT, report, timed  # noqa: E402
+from _measure import ROOT, peak_rss_mb, report, timed  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "Testing"))
 DATA = ROOT.parent / "shared" / "data"
@@ -66,12 +67,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--rigid", action="store_true", help="estimate a rotation per station as well")
+    ap.add_argument("--json", default=None, help="also write the JSON document to this file")
     args = ap.parse_args()
     results = [one(DATA / v, args.seed, args.rigid) for v in VOLUMES if (DATA / v).is_file()]
-    report("stitching", results, rigid=args.rigid, seed=args.seed,
-           targets={"residual_mm": 0.5, "gain_error_percent": 5.0},
-           all_within_targets=all(r["worst_residual_mm"] <= 0.5 and r["worst_gain_error_percent"] <= 5.0
-                                  for r in results))
+    extra = dict(rigid=args.rigid, seed=args.seed, targets={"residual_mm": 0.5, "gain_error_percent": 5.0},
+                 all_within_targets=all(r["worst_residual_mm"] <= 0.5 and r["worst_gain_error_percent"] <= 5.0
+                                        for r in results))
+    report("stitching", results, **extra)
+    if args.json:
+        from BrainMeshLib.core.atomic import write_text
+        doc = {"benchmark": "stitching", "results": results, **extra, "peak_rss_mb": peak_rss_mb()}
+        write_text(args.json, json.dumps(doc, indent=1, default=float) + "\n")
 
 
 if __name__ == "__main__":
