@@ -39,6 +39,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/phantom/anatomy.py
   BrainMeshLib/phantom/ct.py
   BrainMeshLib/phantom/mri.py
+  BrainMeshLib/phantom/spine.py
   BrainMeshLib/phantom/vessels.py
   BrainMeshLib/phantom/writer.py
   BrainMeshLib/registration/__init__.py
@@ -52,6 +53,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/segmentation/csf.py
   BrainMeshLib/segmentation/learned_brain.py
   BrainMeshLib/segmentation/skull_scalp.py
+  BrainMeshLib/segmentation/spine.py
   BrainMeshLib/segmentation/sulcal_seam.py
   BrainMeshLib/segmentation/tissues.py
   BrainMeshLib/segmentation/ventricles.py
@@ -100,6 +102,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/workflow/cache.py
   BrainMeshLib/workflow/pipeline.py
   BrainMeshLib/workflow/report.py
+  BrainMeshLib/workflow/spine.py
   BrainMeshLib/workflow/vessel_stage.py
   BrainMeshLib/workflow/viewer.py
   )

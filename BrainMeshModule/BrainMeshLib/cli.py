@@ -76,7 +76,19 @@ def cmd_phantom(args, progress: Progress) -> None:
     out = Path(args.out)
     _check_outputs_apart(out, [])
     write_phantom(out, seed=args.seed, spacing_mm=args.spacing, noise=args.noise,
-                  bias=args.bias, progress=progress)
+                  bias=args.bias, progress=progress, spine=args.spine)
+
+
+def cmd_stitch(args, progress: Progress) -> None:
+    from BrainMeshLib.registration.stitching import stitch_files
+    stitch_files(args.stations, args.out, rigid=args.rigid, progress=progress)
+
+
+def cmd_spine(args, progress: Progress) -> None:
+    from BrainMeshLib.workflow.spine import run_spine
+    out = Path(args.out)
+    _check_outputs_apart(out, args.stations)
+    run_spine(args.stations, out, rigid=args.rigid, progress=progress)
 
 
 def cmd_register(args, progress: Progress) -> None:
@@ -194,6 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="T1 voxel size in mm, 0.75 to 4 (default 1.0); every other grid scales with it (larger: smaller, faster phantom)")
     p.add_argument("--noise", type=_fraction, default=0.03, help="Rician noise sigma as a fraction of the reference signal (default 0.03; 0 to 0.25)")
     p.add_argument("--bias", type=_fraction, default=0.20, help="amplitude of the smooth multiplicative bias field (default 0.20; 0 to 0.6)")
+    p.add_argument("--spine", action="store_true",
+                   help="also OUT/spine/: four overlapping T2 stations (brain to sacrum) with table offsets and "
+                        "gains, and their truth (spinal cord 11, spinal CSF 12 on the stitched grid)")
     p.set_defaults(func=cmd_phantom)
 
     p = sub.add_parser("register", parents=[common], help="rigid co-registration of a moving volume to a fixed one",
@@ -206,6 +221,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--optimizer", choices=["auto", "gradient", "oneplusone"], default="auto",
                    help="optimizer (default auto: the one measured best, see README)")
     p.set_defaults(func=cmd_register)
+
+    p = sub.add_parser("stitch", parents=[common], help="overlapping stations of one sequence into one volume",
+                       description="Place each station on its neighbour (translation, or rigid with --rigid, "
+                                   "maximising the normalized correlation in their overlap), match its gain "
+                                   "there and blend them (linear ramps across the overlaps) on a grid with the "
+                                   "first station's orientation and voxel size. OUT's sidecar .json holds each "
+                                   "station's correction (mm, LPS), gain and overlap correlation. Stations that "
+                                   "do not overlap, differ in voxel size or orientation, or do not look alike "
+                                   "in their overlap are refused.")
+    p.add_argument("--stations", nargs="+", required=True, metavar="IMG",
+                   help="two or more stations in acquisition order (each overlaps the next)")
+    p.add_argument("--out", required=True, help="stitched volume (e.g. stitched_T2.nii.gz); its .json beside it")
+    p.add_argument("--rigid", action="store_true", help="also estimate a rotation per station (patient motion)")
+    p.set_defaults(func=cmd_stitch)
+
+    p = sub.add_parser("spine", parents=[common], help="spinal cord and CSF from overlapping T2 stations",
+                       description="Stitch the stations (as brainmesh stitch), then segment the spinal cord (11) and "
+                                   "the spinal subarachnoid CSF (12) along the canal (multilevel Otsu, connectivity, "
+                                   "the canal tracked slice by slice); writes DIR/stitched_T2.nii.gz (+ .json), "
+                                   "DIR/spine_labels.nii.gz, DIR/surfaces/spinal_cord.vtp and spinal_csf.vtp, "
+                                   "DIR/biometrics.tsv and DIR/spine_profile.tsv. With the brain station the spinal "
+                                   "CSF ends at the foramen magnum, where it joins the cranial CSF.")
+    p.add_argument("--stations", nargs="+", required=True, metavar="IMG",
+                   help="T2 stations in acquisition order (e.g. brain, cervical-thoracic, thoracic-lumbar, lumbar-sacral)")
+    p.add_argument("--out", required=True, help=_OUT_HELP)
+    p.add_argument("--rigid", action="store_true", help="also estimate a rotation per station when stitching")
+    p.set_defaults(func=cmd_spine)
 
     p = sub.add_parser("compartments", parents=[common], help="scalp, skull, CSF, grey and white matter labels",
                        description="Segment the head into the labels of docs/DESIGN.md on the T1 grid (bias "
