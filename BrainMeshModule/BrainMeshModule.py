@@ -350,7 +350,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         for name, node in chosen + extra:
             if node.GetImageData() is None:
                 raise InputError(f"{name} volume '{node.GetName()}': holds no image")
-            paths[name] = exportNodeTo(node, RunPaths(outDir).input_copy(name, ".nrrd"), f"{name} volume")
+            paths[name] = exportNodeTo(slicer.util.exportNode, node, RunPaths(outDir).input_copy(name, ".nrrd"), f"{name} volume")
         if extra:
             from BrainMeshLib.core.atomic import write_text
             write_text(RunPaths(outDir).volume_names,
@@ -516,7 +516,7 @@ class BrainMeshModuleLogic(ScriptedLoadableModuleLogic):
         if segmentation is None or not self.hasResults(parameters):
             raise InputError("no compartments to update from: run the compartments first")
         outDir = self.resultsDirectory(parameters)
-        return outDir, exportNodeTo(segmentation, RunPaths(outDir).review_compartments, "segmentation")
+        return outDir, exportNodeTo(slicer.util.exportNode, segmentation, RunPaths(outDir).review_compartments, "segmentation")
 
     def startUpdateInBackground(self, parameters) -> "BackgroundRun":
         """The review loop's Update as ``brainmesh update`` in a child process (see :meth:`update`)."""

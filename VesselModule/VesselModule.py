@@ -267,7 +267,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
                 continue
             if node.GetImageData() is None:
                 raise InputError(f"{name} volume '{node.GetName()}': holds no image")
-            paths[name] = exportNodeTo(node, RunPaths(outDir).input_copy(name, ".nrrd"), f"{name} volume")
+            paths[name] = exportNodeTo(slicer.util.exportNode, node, RunPaths(outDir).input_copy(name, ".nrrd"), f"{name} volume")
         seeds = getattr(parameters, "seedMarkups", None)
         if seeds is not None and seeds.GetNumberOfControlPoints() > 0:
             paths["seeds"] = writeSeedPoints(seeds, RunPaths(outDir).inputs_dir / "seeds.mrk.json")
@@ -369,7 +369,7 @@ class VesselModuleLogic(ScriptedLoadableModuleLogic):
         if segmentation is None:
             raise InputError("no vessel segmentation to update from: run the vessels first")
         outDir = self._resultsDirectory(parameters)
-        return outDir, exportNodeTo(segmentation, RunPaths(outDir).review_vessels, "segmentation")
+        return outDir, exportNodeTo(slicer.util.exportNode, segmentation, RunPaths(outDir).review_vessels, "segmentation")
 
     def _skipped(self, parameters) -> tuple:
         return tuple(stage for stage, on in (("hexmesh", parameters.runHexMesh), ("flow", parameters.runFlow))

@@ -15,15 +15,15 @@ import vtk
 
 from BrainMeshLib.core.run_paths import NAMES, RunPaths
 
-def exportNodeTo(node, path: pathlib.Path, what: str) -> pathlib.Path:
+def exportNodeTo(exportNode, node, path: pathlib.Path, what: str) -> pathlib.Path:
     """Write *node* (a volume or segmentation) to *path* in world coordinates with Slicer's own
-    writer, its folder made first; InputError naming *what* when Slicer cannot write it."""
-    import slicer
+    writer *exportNode* (the module's ``slicer.util.exportNode``), its folder made first;
+    InputError naming *what* when Slicer cannot write it."""
     from BrainMeshLib.core.errors import InputError
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     # a fresh properties dict each call: exportNode stores the file format in it
-    if not slicer.util.exportNode(node, str(path), {}, world=True):
+    if not exportNode(node, str(path), {}, world=True):
         raise InputError(f"{what} '{node.GetName()}': could not be written to {path}")
     return path
 
