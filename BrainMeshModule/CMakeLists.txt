@@ -78,6 +78,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/surfaces/settling.py
   BrainMeshLib/surfaces/tree.py
   BrainMeshLib/vessels/__init__.py
+  BrainMeshLib/vessels/anatomy.py
   BrainMeshLib/vessels/branches.py
   BrainMeshLib/vessels/centerline_recovery.py
   BrainMeshLib/vessels/centerlines.py

@@ -17,6 +17,7 @@ import vtk
 slicer = pytest.importorskip("slicer")
 
 import slicer_harness as harness  # noqa: E402 (after the skip: the harness needs slicer-core)
+from BrainMeshLib.io import markups  # noqa: E402
 
 #: share of sampled surface points that must lie within one voxel (4 mm) of their label's boundary
 ON_BOUNDARY = 0.95
@@ -321,7 +322,7 @@ def test_the_centerlines_are_curves_with_radius_on_the_true_vessels_in_their_fol
     folder = f"Vessels {vessels['out'].name}"
     points = []
     for curve in curves:
-        system = {"artery": "arteries", "vein": "veins"}[curve.GetName().rpartition("_")[0]]
+        system = {"artery": "arteries", "vein": "veins"}[markups.parse_curve_name(curve.GetName())[0]]
         path = harness.folder_path(vessels["scene"], curve)
         assert path == [folder, "centerlines", system], \
             f"curve '{curve.GetName()}' is in {'/'.join(path)}, not {folder}/centerlines/{system}"

@@ -14,7 +14,16 @@ Defaults: blood viscosity 3.5 mPa s (Newtonian); optionally the Fahraeus-Lindqvi
 apparent viscosity of Pries et al. 1992 (in vitro fit, plasma viscosity 1.2 mPa s times the
 relative viscosity at the local diameter and a discharge hematocrit of 0.45). Total cerebral
 blood flow 717 mL/min, 72 % through the internal carotids (split equally) and 28 % through
-the vertebrobasilar inlets (Zarrinkoob et al. 2015). Arterial outlets at 0 mmHg (gauge).
+the vertebrobasilar inlets (Zarrinkoob et al. 2015). The inlets are the named ones when the
+centerlines carry names (L_ICA, R_ICA, L_VA, R_VA; the basilar when no vertebral is in the
+field of view: :meth:`VesselGraph.named_inlets`), else found by position and size
+(:meth:`VesselGraph.inlets`), which a note says. Arterial outlets at 0 mmHg (gauge), either
+directly or (``outlet_rule="murray"``, the stage's default) behind a terminal resistance
+standing for the vascular bed downstream: R_k = dP_bed sum_j r_j^3 / (Q r_k^3), which
+hands each outlet the share r_k^3 / sum r_j^3 of the inflow Q that Murray's law gives when
+the bed dominates (Murray 1926), with dP_bed = 50 mmHg, the drop from the pial arteries to
+the veins (pial arterial pressure about half the systemic one: Faraci and Heistad 1990).
+Collateral flow through the circle of Willis (Acomm, Pcomm) follows from the network.
 Veins get their own solve: the same total flow enters at the cortical venous terminals in
 proportion to r^3 (Murray's law) and leaves at the sigmoid/jugular ends at 0 mmHg; the
 arterial and venous trees are not joined (no capillary bed in the model).
@@ -26,6 +35,10 @@ hematocrit. Am J Physiol 1992, 263(6):H1770-H1778. doi:10.1152/ajpheart.1992.263
 Zarrinkoob L, Ambarki K, Wahlin A, Birgander R, Eklund A, Malm J. Blood flow distribution in
 cerebral arteries. J Cereb Blood Flow Metab 2015, 35(4):648-654. doi:10.1038/jcbfm.2015.9
 Hsu C-Y et al. Technologies 2015, 3(2):126-141. doi:10.3390/technologies3020126
+Murray CD. The physiological principle of minimum work. Proc Natl Acad Sci USA 1926,
+12(3):207-214. doi:10.1073/pnas.12.3.207
+Faraci FM, Heistad DD. Regulation of large cerebral arteries and cerebral microvascular
+pressure. Circ Res 1990, 66(1):8-17. doi:10.1161/01.RES.66.1.8
 """
 
 from dataclasses import dataclass, field
@@ -49,6 +62,8 @@ PLASMA_VISCOSITY_PA_S = 1.2e-3
 TOTAL_CBF_ML_MIN = 717.0
 #: share of the internal carotids (the rest enters through the vertebrobasilar inlets)
 ANTERIOR_FRACTION = 0.72
+#: pressure drop over the vascular bed behind each arterial outlet (mmHg), outlet_rule "murray"
+BED_PRESSURE_DROP_MMHG = 50.0
 MMHG_PA = 133.322387415
 ML_MIN_M3_S = 1e-6 / 60.0
 
@@ -171,7 +186,11 @@ class FlowResult:
     boundary_inflow_ml_min : dict node -> float
         Prescribed inflow at the inlets (both systems).
     outlet_pressure_mmhg : dict node -> float
-        Prescribed pressure at the outlets.
+        Prescribed pressure at the outlets (behind the terminal resistance when there is one).
+    outlet_resistance_pa_s_m3 : dict node -> float
+        Terminal resistance at the outlets that have one (outlet_rule "murray").
+    inlet_names : dict node -> str
+        Name of each arterial inlet (its artery when named, else "anterior"/"posterior").
     notes : list of str
         What could not be solved and why.
     """
@@ -188,6 +207,8 @@ class FlowResult:
     cumulative_resistance: List[np.ndarray] = field(default_factory=list)
     cumulative_volume_mm3: List[np.ndarray] = field(default_factory=list)
     notes: List[str] = field(default_factory=list)
+    outlet_resistance_pa_s_m3: Dict[int, float] = field(default_factory=dict)
+    inlet_names: Dict[int, str] = field(default_factory=dict)
 
     def node_net_outflow_ml_min(self) -> np.ndarray:
         """Sum of segment flows leaving each node (positive: more leaves than arrives)."""
@@ -225,7 +246,7 @@ class FlowResult:
 
 
 def solve_network(graph: VesselGraph, conductance: np.ndarray, pressure_bc: Mapping[int, float],
-                  inflow_bc: Mapping[int, float]):
+                  inflow_bc: Mapping[int, float], terminal_bc: Optional[Mapping[int, tuple]] = None):
     """Solve sum_j G_ij (p_i - p_j) = q_i for the node pressures (generic units).
 
     Parameters
@@ -237,6 +258,9 @@ def solve_network(graph: VesselGraph, conductance: np.ndarray, pressure_bc: Mapp
         Dirichlet nodes.
     inflow_bc : mapping node -> flow into the network
         Neumann nodes (all other nodes have zero net flow).
+    terminal_bc : mapping node -> (conductance, pressure), optional
+        Nodes draining through a terminal conductance to a fixed pressure (Robin): the flow
+        leaving there is conductance * (p_node - pressure).
 
     Returns
     -------
@@ -252,13 +276,19 @@ def solve_network(graph: VesselGraph, conductance: np.ndarray, pressure_bc: Mapp
     q = np.zeros(n)
     for i, v in inflow_bc.items():
         q[i] += v
+    terminal_bc = dict(terminal_bc or {})
+    if terminal_bc:
+        t_idx = np.array(sorted(terminal_bc), dtype=int)
+        t_g = np.array([terminal_bc[i][0] for i in t_idx], float)
+        lap = lap + coo_matrix((t_g, (t_idx, t_idx)), shape=(n, n)).tocsr()
+        q[t_idx] += t_g * np.array([terminal_bc[i][1] for i in t_idx], float)
     fixed = dict(pressure_bc)
     notes = []
     _, comp = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)), directed=False)
     bad = np.zeros(n, bool)
     for c in np.unique(comp):
         members = np.flatnonzero(comp == c)
-        if not any(int(m) in fixed for m in members):
+        if not any(int(m) in fixed or int(m) in terminal_bc for m in members):
             fixed[int(members[0])] = 0.0           # pin the level; no inflow -> no flow
             if np.any(q[members] != 0):
                 bad[members] = True
@@ -283,7 +313,8 @@ def solve_flow(graph: VesselGraph, total_flow_ml_min: float = TOTAL_CBF_ML_MIN,
                outlet_pressure_mmhg: Union[float, Mapping[int, float]] = 0.0,
                viscosity_pa_s: float = BLOOD_VISCOSITY_PA_S, fahraeus_lindqvist: bool = False,
                hematocrit: float = 0.45, veins: bool = True,
-               venous_outlet_pressure_mmhg: float = 0.0) -> FlowResult:
+               venous_outlet_pressure_mmhg: float = 0.0, outlet_rule: str = "pressure",
+               bed_pressure_drop_mmhg: float = BED_PRESSURE_DROP_MMHG) -> FlowResult:
     """Poiseuille flow in the arterial (and venous) network of *graph*.
 
     Parameters
@@ -293,11 +324,17 @@ def solve_flow(graph: VesselGraph, total_flow_ml_min: float = TOTAL_CBF_ML_MIN,
         Total arterial inflow (default 717 mL/min, Zarrinkoob et al. 2015).
     anterior_fraction : float
         Share of the internal-carotid inlets (split equally); the rest is split equally over
-        the vertebrobasilar inlets. With inlets of one kind only, they take all.
+        the vertebrobasilar inlets (the vertebrals, or the basilar when no vertebral is
+        named). With inlets of one kind only, they take all.
     inflow_ml_min : mapping node -> mL/min, optional
         Explicit inflow per inlet node; replaces the automatic inlets and split (arteries).
     outlet_pressure_mmhg : float or mapping node -> mmHg
-        Pressure at the arterial outlets (gauge; default 0).
+        Pressure at the arterial outlets (gauge; default 0), behind the terminal resistance
+        with outlet_rule "murray".
+    outlet_rule : str
+        ``"pressure"``: the outlets are held at that pressure; ``"murray"``: each drains
+        through a terminal resistance giving it the r^3 share of the inflow across
+        *bed_pressure_drop_mmhg* (module docstring).
     viscosity_pa_s : float
         Blood viscosity (default 3.5e-3 Pa s).
     fahraeus_lindqvist : bool
@@ -319,6 +356,8 @@ def solve_flow(graph: VesselGraph, total_flow_ml_min: float = TOTAL_CBF_ML_MIN,
     """
     if not total_flow_ml_min > 0 or not viscosity_pa_s > 0 or not 0 <= anterior_fraction <= 1:
         raise InputError("flow: total flow and viscosity must be positive, the anterior fraction in 0..1")
+    if outlet_rule not in ("pressure", "murray") or not bed_pressure_drop_mmhg > 0:
+        raise InputError("flow: outlet_rule must be 'pressure' or 'murray', the bed pressure drop positive")
     nodes, segs = graph.nodes, graph.segments
     cum, cumvol, vol = _all_segments(graph, viscosity_pa_s, fahraeus_lindqvist, hematocrit)
     res = np.array([c[-1] for c in cum])
@@ -328,17 +367,30 @@ def solve_flow(graph: VesselGraph, total_flow_ml_min: float = TOTAL_CBF_ML_MIN,
 
     inflow: Dict[int, float] = {}
     outp: Dict[int, float] = {}
+    outres: Dict[int, float] = {}
+    inlet_names: Dict[int, str] = {}
     notes: List[str] = []
     has_art = any(s.system == "artery" for s in segs)
     if has_art:
         if inflow_ml_min:
             inflow.update({int(k): float(v) for k, v in inflow_ml_min.items()})
         else:
-            inl = graph.inlets("artery")
-            if not inl:
-                raise InputError("flow: no arterial inlet found (a terminal at the inferior end of the tree)")
-            ant = [n for n in inl if graph.inlet_role(n) == "anterior"]
-            post = [n for n in inl if n not in ant]
+            named = graph.named_inlets("artery")
+            if named:
+                ant = [n for nm, n in sorted(named.items()) if graph.inlet_role(n) == "anterior"]
+                post = [n for nm, n in sorted(named.items()) if n not in ant]
+                inlet_names.update({n: nm for nm, n in named.items()})
+                notes.append("inflow at the named inlets " + ", ".join(sorted(named)))
+            else:
+                inl = graph.inlets("artery")
+                if not inl:
+                    raise InputError("flow: no arterial inlet found (a terminal at the inferior end of the tree)")
+                ant = [n for n in inl if graph.inlet_role(n) == "anterior"]
+                post = [n for n in inl if n not in ant]
+                inlet_names.update({n: "anterior" for n in ant})
+                inlet_names.update({n: "posterior" for n in post})
+                if any(s.name for s in segs):
+                    notes.append("no named inlet (ICA, VA, basilar): inflow at the inferior terminals by size")
             fa = anterior_fraction if (ant and post) else (1.0 if ant else 0.0)
             for n in ant:
                 inflow[n] = total_flow_ml_min * fa / len(ant)
@@ -350,6 +402,12 @@ def solve_flow(graph: VesselGraph, total_flow_ml_min: float = TOTAL_CBF_ML_MIN,
         for n in outs:
             outp[n] = float(outlet_pressure_mmhg[n]) if isinstance(outlet_pressure_mmhg, Mapping) \
                 else float(outlet_pressure_mmhg)
+        if outlet_rule == "murray":
+            q_art = sum(v for n, v in inflow.items() if nodes[n].system == "artery")
+            r3 = {n: _end_radius(graph, n) ** 3 for n in outs}
+            total_r3 = sum(r3.values())
+            for n in outs:
+                outres[n] = bed_pressure_drop_mmhg * MMHG_PA * total_r3 / (q_art * ML_MIN_M3_S * r3[n])
     if veins and any(s.system == "vein" for s in segs):
         v_out = graph.outlets("vein")
         v_in = [n for n in graph.terminals("vein") if n not in set(v_out)]
@@ -365,8 +423,9 @@ def solve_flow(graph: VesselGraph, total_flow_ml_min: float = TOTAL_CBF_ML_MIN,
 
     # solve in SI: G in m^3/(Pa s); q in m^3/s; p in Pa
     p_pa, q_si, more = solve_network(graph, 1.0 / res,
-                                     {n: v * MMHG_PA for n, v in outp.items()},
-                                     {n: v * ML_MIN_M3_S for n, v in inflow.items()})
+                                     {n: v * MMHG_PA for n, v in outp.items() if n not in outres},
+                                     {n: v * ML_MIN_M3_S for n, v in inflow.items()},
+                                     {n: (1.0 / outres[n], outp[n] * MMHG_PA) for n in outres})
     notes.extend(more)
     flow = q_si / ML_MIN_M3_S
     # segments of a system that was not solved carry no flow
@@ -376,22 +435,31 @@ def solve_flow(graph: VesselGraph, total_flow_ml_min: float = TOTAL_CBF_ML_MIN,
     return FlowResult(graph=graph, pressure_mmhg=p_pa / MMHG_PA, flow_ml_min=flow, resistance_pa_s_m3=res,
                       radius_mm=r_eq, volume_mm3=vol, velocity_mm_s=velocity,
                       boundary_inflow_ml_min=inflow, outlet_pressure_mmhg=outp,
-                      cumulative_resistance=cum, cumulative_volume_mm3=cumvol, notes=notes)
+                      cumulative_resistance=cum, cumulative_volume_mm3=cumvol, notes=notes,
+                      outlet_resistance_pa_s_m3=outres, inlet_names=inlet_names)
+
+
+def _end_radius(graph: VesselGraph, node: int) -> float:
+    """Radius of the vessel ending at a terminal *node*: median over its last few points (mm)."""
+    k = graph.incident_segments(node)[0]
+    s = graph.segments[k]
+    r = s.radii[-5:] if s.end_node == node else s.radii[:5]
+    return float(np.median(r))
 
 
 FLOW_COLUMNS = ["branch_id", "start_node", "end_node", "length_mm", "radius_mm", "flow_ml_min",
-                "pressure_start_mmhg", "pressure_end_mmhg", "system", "velocity_mm_s", "volume_mm3"]
+                "pressure_start_mmhg", "pressure_end_mmhg", "system", "velocity_mm_s", "volume_mm3", "name"]
 
 
 def flow_table(result: FlowResult) -> str:
-    """flow.tsv text (docs/DESIGN.md columns first, then system, velocity, volume)."""
+    """flow.tsv text (docs/DESIGN.md columns first, then system, velocity, volume, name)."""
     rows = ["\t".join(FLOW_COLUMNS)]
     p = result.pressure_mmhg
     for k, s in enumerate(result.graph.segments):
         rows.append("\t".join([str(s.id), str(s.start_node), str(s.end_node), f"{s.length_mm:.6g}",
                                f"{result.radius_mm[k]:.6g}", f"{result.flow_ml_min[k]:.9g}",
                                f"{p[s.start_node]:.9g}", f"{p[s.end_node]:.9g}", s.system,
-                               f"{result.velocity_mm_s[k]:.6g}", f"{result.volume_mm3[k]:.6g}"]))
+                               f"{result.velocity_mm_s[k]:.6g}", f"{result.volume_mm3[k]:.6g}", s.name]))
     return "\n".join(rows) + "\n"
 
 

@@ -21,6 +21,7 @@ hemodynamics", Med Biol Eng Comput 2008, 46(11):1097, doi:10.1007/s11517-008-042
 
 import json
 import os
+import re
 from pathlib import Path
 from typing import List, Optional, Union
 
@@ -69,9 +70,22 @@ def subsample_by_arc_length(points_mm: np.ndarray, spacing_mm: float) -> np.ndar
     return np.unique(idx)
 
 
-def curve_name(system: int, branch_id: int) -> str:
-    """Markups node name of a branch: ``artery_007`` / ``vein_012``."""
-    return f"{SYSTEMS.get(int(system), 'vessel')}_{int(branch_id):03d}"
+def curve_name(system: int, branch_id: int, name: str = "") -> str:
+    """Markups node name of a branch: ``artery_007`` / ``vein_012``, with its anatomical
+    name when it has one (``artery_003_L_ICA``)."""
+    base = f"{SYSTEMS.get(int(system), 'vessel')}_{int(branch_id):03d}"
+    return f"{base}_{name}" if name else base
+
+
+_CURVE_NAME = re.compile(r"^(artery|vein|vessel)_(\d+)(?:_(.+))?$")
+
+
+def parse_curve_name(name: str):
+    """(system, branch_id, anatomical name) of a :func:`curve_name`; (None, None, "") otherwise."""
+    m = _CURVE_NAME.match(str(name))
+    if not m:
+        return None, None, ""
+    return m.group(1), int(m.group(2)), m.group(3) or ""
 
 
 def centerline_markups(centerlines, control_point_spacing_mm: float = 2.0) -> dict:
@@ -94,6 +108,7 @@ def centerline_markups(centerlines, control_point_spacing_mm: float = 2.0) -> di
     n_cells = centerlines.GetNumberOfCells()
     types = _cell_array(centerlines, "Type", 0, n_cells)
     branch_ids = _cell_array(centerlines, "BranchId", -1, n_cells)
+    names_arr = centerlines.GetCellData().GetAbstractArray("Name")
     markups = []
     ids = vtk.vtkIdList()
     for cell in range(n_cells):
@@ -104,11 +119,12 @@ def centerline_markups(centerlines, control_point_spacing_mm: float = 2.0) -> di
         branch_id = int(branch_ids[cell]) if branch_ids[cell] >= 0 else cell
         system = int(types[cell])
         keep = point_ids[subsample_by_arc_length(points[point_ids], control_point_spacing_mm)]
+        anatomical = str(names_arr.GetValue(cell)) if names_arr is not None and cell < names_arr.GetNumberOfValues() else ""
         color = list(label_table.BY_VALUE[_SYSTEM_LABEL.get(system, label_table.ARTERIES)].color_float)
         markups.append({
             "type": "Curve",
-            "name": curve_name(system, branch_id),
-            "description": f"branch {branch_id}, {SYSTEMS.get(system, 'vessel')}",
+            "name": curve_name(system, branch_id, anatomical),
+            "description": f"branch {branch_id}, {SYSTEMS.get(system, 'vessel')}" + (f", {anatomical}" if anatomical else ""),
             "coordinateSystem": "LPS",
             "coordinateUnits": "mm",
             "locked": True,
@@ -194,6 +210,8 @@ def read_centerlines_mrk_json(path: PathLike, what: str = "centerlines"):
     types.SetName("Type")
     branch_ids = vtk.vtkIntArray()
     branch_ids.SetName("BranchId")
+    names = vtk.vtkStringArray()
+    names.SetName("Name")
     by_name = {v: k for k, v in SYSTEMS.items()}
     for index, markup in enumerate(document["markups"]):
         if markup.get("type") not in ("Curve", "ClosedCurve"):
@@ -213,9 +231,10 @@ def read_centerlines_mrk_json(path: PathLike, what: str = "centerlines"):
         for cp, r in zip(control_points, values):
             lines.InsertCellPoint(points.InsertNextPoint(*(np.array(cp["position"], float) * flip)))
             radius.InsertNextValue(r)
-        system, _, number = str(markup.get("name", "")).rpartition("_")
+        system, number, anatomical = parse_curve_name(markup.get("name", ""))
         types.InsertNextValue(by_name.get(system, 0))
-        branch_ids.InsertNextValue(int(number) if number.isdigit() else index)
+        branch_ids.InsertNextValue(number if number is not None else index)
+        names.InsertNextValue(anatomical)
     if lines.GetNumberOfCells() == 0:
         raise InputError(f"{what}: {path}: holds no curve with two or more control points")
     polydata = vtk.vtkPolyData()
@@ -224,4 +243,6 @@ def read_centerlines_mrk_json(path: PathLike, what: str = "centerlines"):
     polydata.GetPointData().AddArray(radius)
     polydata.GetCellData().AddArray(types)
     polydata.GetCellData().AddArray(branch_ids)
+    if any(names.GetValue(i) for i in range(names.GetNumberOfValues())):
+        polydata.GetCellData().AddArray(names)
     return polydata

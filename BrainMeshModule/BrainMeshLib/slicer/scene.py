@@ -223,10 +223,11 @@ def addResultFilesToScene(scene, files, resultsDir: pathlib.Path, folderName: st
 def _groupCurvesBySystem(sh, curves) -> None:
     """Put each centerline curve (``artery_007``, ``vein_012``) into an "arteries" / "veins" folder inside its
     curves folder, so the user can show or hide one vessel system at once."""
-    folders = {"artery": "arteries", "vein": "veins"}   # name prefix of BrainMeshLib.io.markups.curve_name -> folder
+    from BrainMeshLib.io.markups import parse_curve_name   # lazily: this package loads before the optional ones
+    folders = {"artery": "arteries", "vein": "veins"}   # system of BrainMeshLib.io.markups.curve_name -> folder
     made = {}
     for curve in curves:
-        system = folders.get(curve.GetName().rpartition("_")[0])
+        system = folders.get(parse_curve_name(curve.GetName())[0])
         if system is None:
             continue
         item = sh.GetItemByDataNode(curve)

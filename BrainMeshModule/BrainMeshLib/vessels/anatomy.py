@@ -362,22 +362,40 @@ def name_arteries(graph: VesselGraph, frame: Optional[HeadFrame] = None) -> Nami
         k0 = graph.incident_segments(n)[0]
         c0 = net.cluster[n]
 
+        def reaches_midline(e, cur):
+            def near(c2, k_in, exits, length):
+                return True if abs(net.cq[c2][0] - mid) < 8.0 else None
+            if abs(net.cq[net.far(e, cur)][0] - mid) < 8.0:
+                return True
+            return net.walk(e, cur, near, max_mm=30.0)[2] is not None
+
+        def reaches_out(e, cur, sgn):
+            path, _, _ = net.walk(e, cur, lambda *a: None, max_mm=25.0)
+            lat = np.concatenate([net.q[k][:, 0] for k in path])
+            return np.max(sgn * (lat - mid)) >= sgn * (net.cq[cur][0] - mid) + 8.0
+
         def stop(cur, k_in, exits, length, sgn=sgn):
             m1 = [e for e, _ in exits if sgn * net.direction(e, cur)[0] > 0.35 and net.r[e] >= 0.3 * r_ica]
             a1 = [e for e, _ in exits if sgn * net.direction(e, cur)[0] < -0.1
                   and net.direction(e, cur)[1] < 0.4 and net.r[e] >= 0.25 * r_ica]
-            for x in m1:
-                for y in a1:
-                    if x != y:
-                        return (x, y)
-            if len(exits) >= 1 and length > 8.0:
+            m1 = [e for e in m1 if reaches_out(e, cur, sgn)]
+            a1 = [e for e in a1 if e not in m1 and reaches_midline(e, cur)]
+            if m1 and a1:
+                return (max(m1, key=lambda e: net.r[e]), max(a1, key=lambda e: net.r[e]))
+            return None
+
+        def stop_no_a1(cur, k_in, exits, length, sgn=sgn):
+            # no A1: the terminus is where the trunk turns outwards into the M1
+            if length > 8.0:
                 e, _ = net.dominant(cur, k_in, exits)
                 d = net.direction(e, cur)
-                if sgn * d[0] > 0.7 and d[2] < 0.5:
+                if sgn * d[0] > 0.7 and d[2] < 0.5 and reaches_out(e, cur, sgn):
                     return (e, None)
             return None
 
         path, term, hit = net.walk(k0, c0, stop, max_mm=90.0)
+        if hit is None:
+            path, term, hit = net.walk(k0, c0, stop_no_a1, max_mm=90.0)
         give(path, f"{tag}_ICA")
         for cc in (term,):
             give(net.internal.get(cc, []), f"{tag}_ICA")
@@ -548,7 +566,7 @@ def name_arteries(graph: VesselGraph, frame: Optional[HeadFrame] = None) -> Nami
         if tag in p1_start:
             k = p1_start[tag]
 
-            def stop_p1(cur, k_in, exits, length):
+            def stop_p1(cur, k_in, exits, length, targets=targets):
                 if not targets:
                     return None
                 for e, f in exits:

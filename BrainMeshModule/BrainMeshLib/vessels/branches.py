@@ -31,7 +31,7 @@ from BrainMeshLib.vessels.graph import VesselGraph
 
 #: branches.tsv columns of docs/DESIGN.md, in order
 COLUMNS = ("branch_id", "system", "start_node", "end_node", "kind", "length_mm",
-           "mean_radius_mm", "min_radius_mm", "tortuosity")
+           "mean_radius_mm", "min_radius_mm", "tortuosity", "name")
 
 
 def branch_rows(centerlines) -> List[Dict[str, object]]:
@@ -45,7 +45,8 @@ def branch_rows(centerlines) -> List[Dict[str, object]]:
 
     Returns
     -------
-    list of dict with the keys of :data:`COLUMNS` (lengths and radii in mm).
+    list of dict with the keys of :data:`COLUMNS` (lengths and radii in mm; name: the
+    anatomical name of cell data "Name", "" where unnamed).
     """
     graph = VesselGraph.from_polydata(centerlines)
     rows = []
@@ -56,6 +57,7 @@ def branch_rows(centerlines) -> List[Dict[str, object]]:
             "kind": seg.kind, "length_mm": float(seg.length_mm),
             "mean_radius_mm": float(seg.mean_radius_mm), "min_radius_mm": float(seg.min_radius_mm),
             "tortuosity": float(seg.tortuosity) if np.isfinite(seg.tortuosity) else float("nan"),
+            "name": seg.name,
         })
     return rows
 
@@ -71,4 +73,4 @@ def system_volumes_ml(labels: sitk.Image) -> Dict[str, float]:
 def write_branches_tsv(rows: List[Dict[str, object]], path: Path) -> Path:
     """Write branches.tsv (docs/DESIGN.md columns, units in the Slicer schema) atomically."""
     table = [{k: r[k] for k in COLUMNS} for r in rows] if rows else {k: [] for k in COLUMNS}
-    return write_table_tsv(table, path)
+    return write_table_tsv(table, path, descriptions={"name": "anatomical name (docs/DESIGN.md); empty where unnamed"})

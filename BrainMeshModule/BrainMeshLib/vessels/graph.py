@@ -26,9 +26,10 @@ as a bifurcation. ``g.segments[k]`` is the k-th segment (positional index, used 
 
 Inlets: for arteries, the terminals where blood enters the cerebral circulation: the lower
 (inferior, smallest S coordinate in LPS) ends of the internal carotids and of the
-vertebral/basilar arteries. When the model has a ``Name`` array, a terminal of a segment
-named ``*ICA*``/``*carotid*`` (anterior) or ``*vertebral*``/``*VA``/``*basilar*``
-(posterior) is an inlet; otherwise the inlets are the terminals of the largest radius in the
+vertebral/basilar arteries. When the model has a ``Name`` array, the most inferior terminal
+of the segments of each name ``*ICA*``/``*carotid*`` (anterior) or
+``*vertebral*``/``*VA``/``*basilar*`` (posterior; the basilar only when no vertebral is
+named) is an inlet; otherwise the inlets are the terminals of the largest radius in the
 inferior fifth of each component (at most four per component, the two largest taken as the
 carotids). For veins, the outlets are found the same way (``*sigmoid*``, ``*jugular*``;
 or the largest inferior terminals) and every other venous terminal is an inlet.
@@ -59,6 +60,8 @@ SYSTEM_CODES = {"artery": 0, "vein": 1}
 
 _ANTERIOR_INLET = re.compile(r"(^|[_\s])ica($|[_\s])|carotid", re.IGNORECASE)
 _POSTERIOR_INLET = re.compile(r"vertebral|(^|[_\s])va($|[_\s])|basilar|(^|[_\s])ba($|[_\s])", re.IGNORECASE)
+_VERTEBRAL = re.compile(r"vertebral|(^|[_\s])va($|[_\s])", re.IGNORECASE)
+_BASILAR = re.compile(r"basilar|(^|[_\s])ba($|[_\s])", re.IGNORECASE)
 _VENOUS_OUTLET = re.compile(r"sigmoid|jugular|ijv", re.IGNORECASE)
 
 
@@ -383,13 +386,26 @@ class VesselGraph:
         if system == "vein":
             out = set(self.outlets("vein"))
             return [n for n in self.terminals("vein") if n not in out]
-        terms = self.terminals(system)
-        if any(self.segments[k].name for n in terms for k in self._incident[n]):
-            named = [n for n in terms if _ANTERIOR_INLET.search(self._terminal_names(n))
-                     or _POSTERIOR_INLET.search(self._terminal_names(n))]
-            if named:
-                return sorted(named)
+        named = self.named_inlets(system)
+        if named:
+            return sorted(named.values())
         return self._inferior_large_terminals(system)
+
+    def named_inlets(self, system: str = "artery") -> Dict[str, int]:
+        """Inlet terminals by the name of their segment: for each inlet name (``*ICA*``,
+        ``*carotid*``, ``*VA``/``*vertebral*``, ``*basilar*``) its most inferior terminal; a
+        basilar terminal only when no vertebral is named (the vertebrals feed the basilar)."""
+        by_name: Dict[str, int] = {}
+        for n in self.terminals(system):
+            for k in self._incident[n]:
+                nm = self.segments[k].name
+                if not nm or not (_ANTERIOR_INLET.search(nm) or _POSTERIOR_INLET.search(nm)):
+                    continue
+                if nm not in by_name or self.nodes[n].position[2] < self.nodes[by_name[nm]].position[2]:
+                    by_name[nm] = n
+        if any(_VERTEBRAL.search(nm) for nm in by_name):
+            by_name = {nm: n for nm, n in by_name.items() if not _BASILAR.search(nm)}
+        return by_name
 
     def outlets(self, system: str = "artery") -> List[int]:
         """Node ids where blood leaves the *system*: venous sinus ends, or arterial terminals that are not inlets."""

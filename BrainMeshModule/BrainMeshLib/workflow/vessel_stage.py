@@ -20,6 +20,7 @@ from BrainMeshLib.io.markups import write_centerlines_mrk_json
 from BrainMeshLib.io.segio import write_label_seg_nrrd
 from BrainMeshLib.io.vtkio import write_mesh
 from BrainMeshLib.registration.rigid import register_rigid
+from BrainMeshLib.vessels.anatomy import head_frame_from_image, HeadFrame, name_arteries, set_names
 from BrainMeshLib.vessels.branches import branch_rows, system_volumes_ml, write_branches_tsv
 from BrainMeshLib.vessels.centerlines import ARTERY, branches_to_polydata, CenterlineReport, extract_centerlines, VEIN
 from BrainMeshLib.vessels.graph import read_graph, VesselGraph
@@ -121,7 +122,9 @@ def run_vessels(mra, mrv, out_dir: Path, reference=None, progress: Optional[Prog
                ("veins", both.veins, both.vein_segmentation, vein_grid_to)]
     extra = {"notes": both.notes, "dropped_artery_pieces": [d.__dict__ for d in both.arteries.dropped[:50]],
              "user_seeds_lps_mm": [list(s) for s in seeds]}
-    result = _vessel_outputs(labels, systems, out_dir, progress.sub("surfaces and centerlines", 0.6, 1.0), extra)
+    frame = head_frame_from_image(ref_img if ref_img is not None else mra_img)
+    result = _vessel_outputs(labels, systems, out_dir, progress.sub("surfaces and centerlines", 0.6, 1.0), extra,
+                             frame=frame)
     result.update(segmentation=both, to_mra=to_mra, to_mrv=to_mrv)
     return result
 
@@ -196,10 +199,13 @@ def run_vessels_from_labels(labels, out_dir: Path, reference=None, progress: Opt
                                    sitk.sitkNearestNeighbor, 0, sitk.sitkUInt8)
     systems = [("arteries", system_mask(L.ARTERIES), None, None), ("veins", system_mask(L.VEINS), None, None)]
     extra = {"notes": notes + ["recomputed from an edited vessel label map"]}
-    return _vessel_outputs(out_labels, systems, out_dir, progress.sub("surfaces and centerlines", 0.05, 1.0), extra)
+    frame = head_frame_from_image(ref_img) if reference is not None else HeadFrame()
+    return _vessel_outputs(out_labels, systems, out_dir, progress.sub("surfaces and centerlines", 0.05, 1.0), extra,
+                           frame=frame)
 
 
-def _vessel_outputs(labels, systems, out_dir: Path, progress: Progress, summary_extra: dict) -> dict:
+def _vessel_outputs(labels, systems, out_dir: Path, progress: Progress, summary_extra: dict,
+                    frame: Optional[HeadFrame] = None) -> dict:
     """The common tail of :func:`run_vessels` and :func:`run_vessels_from_labels`.
 
     Surfaces and centerlines per system on the grid it was segmented on, mapped into the
@@ -217,6 +223,8 @@ def _vessel_outputs(labels, systems, out_dir: Path, progress: Progress, summary_
         segmentation grid's points (None: identity).
     summary_extra : dict
         Added to vessels.json.
+    frame : HeadFrame, optional
+        The head's axes for the anatomical names (BrainMeshLib.vessels.anatomy).
     """
     import json
 
@@ -252,6 +260,10 @@ def _vessel_outputs(labels, systems, out_dir: Path, progress: Progress, summary_
     centerlines = branches_to_polydata(out_systems)
     if centerlines.GetNumberOfCells() == 0:
         raise InputError("no vessels found: no centerline could be extracted from the vessel segmentation")
+    progress(0.93, "naming the arteries")
+    graph = VesselGraph.from_polydata(centerlines)
+    naming = name_arteries(graph, frame)
+    set_names(centerlines, naming.names, graph)
     rows = branch_rows(centerlines)
 
     progress(0.95, "writing")
@@ -266,7 +278,12 @@ def _vessel_outputs(labels, systems, out_dir: Path, progress: Progress, summary_
     volumes = system_volumes_ml(labels)
     summary = {"volumes_ml": volumes, "n_branches": len(rows), **summary_extra,
                "centerline_pieces_done": report.pieces_done, "centerline_failures": report.failures,
-               "centerline_recovered": report.recovered}
+               "centerline_recovered": report.recovered,
+               "anatomy": {"frame": (frame or HeadFrame()).source, "notes": naming.notes,
+                           "inlets": {k: [round(float(v), 3) for v in graph.nodes[n].position]
+                                      for k, n in sorted(naming.inlets.items())},
+                           "named_branches": {nm: [int(graph.segments[k].id) for k, v in enumerate(naming.names) if v == nm]
+                                              for nm in sorted(set(naming.names) - {""})}}}
     paths["report"] = write_text(layout.vessels_json, json.dumps(summary, indent=2, default=str) + "\n")
     progress(1.0, f"arteries {volumes['artery']:.1f} mL, veins {volumes['vein']:.1f} mL, {len(rows)} branches")
     return {"paths": paths, "labels": labels, "centerlines": centerlines, "surfaces": surfaces,
@@ -320,8 +337,9 @@ def run_hexmesh(centerlines, out_dir: Path, progress: Optional[Progress] = None)
 def run_flow(centerlines, out_dir: Path, progress: Optional[Progress] = None) -> dict:
     """centerlines.vtp -> out_dir/flow.tsv, dye.tsv, centerlines_flow.vtp, dye.vtp.
 
-    Poiseuille network flow with the defaults of BrainMeshLib.flow.network (717 mL/min, 72/28 split,
-    0 mmHg outlets, veins solved separately) and a 1 s dye bolus over 10 s in 0.1 s steps
+    Poiseuille network flow with the defaults of BrainMeshLib.flow.network (717 mL/min, 72/28 split
+    over the named inlets L_ICA, R_ICA, L_VA, R_VA or basilar when the centerlines carry names,
+    Murray's-law terminal resistances to 0 mmHg at the outlets, veins solved separately) and a 1 s dye bolus over 10 s in 0.1 s steps
     (BrainMeshLib.flow.dye). centerlines: a path or a vtkPolyData. centerlines_flow.vtp carries
     point data Pressure_mmHg and cell data Flow_mL_min, Velocity_mm_s; dye.vtp carries one
     point array Concentration_tNNN per time step (field data TimeValues) for animation.
@@ -332,7 +350,7 @@ def run_flow(centerlines, out_dir: Path, progress: Optional[Progress] = None) ->
     progress(0.0, "reading the centerlines")
     graph = VesselGraph.from_polydata(centerlines) if hasattr(centerlines, "GetLines") else read_graph(centerlines)
     progress(0.2, f"Poiseuille flow on {len(graph.segments)} segments")
-    flow = solve_flow(graph)
+    flow = solve_flow(graph, outlet_rule="murray")
     progress(0.4, "dye transport, 10 s")
     dye = run_dye(flow)
     progress(0.7, "writing")
