@@ -606,6 +606,10 @@ def name_arteries(graph: VesselGraph, frame: Optional[HeadFrame] = None) -> Nami
                             break
                 if found:
                     break
+            if not found and tag not in p1_start:
+                found = _fetal_pcomm(net, targets, taken, give, tag)
+                if found:
+                    out.notes.append(f"{tag}_Pcomm: feeds the PCA without a P1 (fetal PCA)")
             if not found:
                 out.notes.append(f"{tag}_Pcomm: not found (missing, or not traced)")
 
@@ -617,6 +621,26 @@ def name_arteries(graph: VesselGraph, frame: Optional[HeadFrame] = None) -> Nami
     out.notes.insert(0, f"named {sum(1 for v in names if v)} of {len(net.art)} arterial segments: "
                         + (", ".join(found) if found else "none"))
     return out
+
+
+def _fetal_pcomm(net: _Net, clusters: Sequence[int], taken: Dict[int, str], give, tag: str) -> bool:
+    """A Pcomm with no P1 behind it: a branch of the upper ICA running back at least 20 mm (the
+    PCA's course) with a radius of 0.6 mm or more; named Pcomm to its first junction, P2 after."""
+    for c in list(clusters)[::-1]:
+        for e, f in net.exits(c):
+            if e in taken or net.direction(e, c)[1] < 0.5 or net.r[e] < 0.6:
+                continue
+            path, _, _ = net.walk(e, c, lambda *a: None, max_mm=60.0, taken=taken)
+            back = np.concatenate([net.q[k][:, 1] for k in path])
+            if np.max(back) - net.cq[c][1] < 20.0:
+                continue
+            give([e], f"{tag}_Pcomm")
+            nxt = [(k, g) for k, g in net.exits(f) if k not in taken]
+            if nxt:
+                k, _ = max(nxt, key=lambda x: net.r[x[0]] + 0.5 * net.direction(x[0], f)[1])
+                give(net.trunk(k, f, max_mm=40.0, taken=taken)[0], f"{tag}_PCA_P2")
+            return True
+    return False
 
 
 def set_names(centerlines, names: Sequence[str], graph: VesselGraph) -> None:
