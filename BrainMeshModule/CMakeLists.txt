@@ -82,6 +82,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/vessels/branches.py
   BrainMeshLib/vessels/centerline_recovery.py
   BrainMeshLib/vessels/centerlines.py
+  BrainMeshLib/vessels/connectivity.py
   BrainMeshLib/vessels/graph.py
   BrainMeshLib/vessels/seeds.py
   BrainMeshLib/vessels/segmentation.py

@@ -263,6 +263,28 @@ def test_the_real_tree_has_at_least_twenty_branches(chris_vessels):
     assert len(rows) >= 20, f"only {len(rows)} arterial branch segments on the real TOF"
 
 
+def test_the_real_tree_names_both_carotids_the_basilar_and_both_m1_in_their_places(chris_vessels):
+    """Issue 26: L_ICA, R_ICA, basilar, L_MCA_M1 and R_MCA_M1 on the real TOF, in the right order
+    in space (LPS: the patient's left is +x): the left ICA left of the basilar and of the right
+    ICA, each M1 running out laterally from the top of its ICA."""
+    from BrainMeshLib.vessels.graph import read_graph
+    g = read_graph(chris_vessels["paths"]["centerlines"])
+    pts = {}
+    for s in g.segments:
+        if s.name:
+            pts.setdefault(s.name, []).append(s.points)
+    pts = {k: np.vstack(v) for k, v in pts.items()}
+    need = ["L_ICA", "R_ICA", "basilar", "L_MCA_M1", "R_MCA_M1"]
+    assert all(n in pts for n in need), f"named on the real TOF: {sorted(pts)}; missing {[n for n in need if n not in pts]}"
+    x = {k: float(np.mean(v[:, 0])) for k, v in pts.items()}
+    assert x["L_ICA"] > x["basilar"] > x["R_ICA"], f"mean x (LPS mm): {x}"
+    top = {t: pts[f"{t}_ICA"][np.argmax(pts[f"{t}_ICA"][:, 2])] for t in ("L", "R")}
+    assert x["L_MCA_M1"] > top["L"][0] + 5.0, f"the left M1 (mean x {x['L_MCA_M1']:.1f}) is not lateral to its ICA's top {top['L']}"
+    assert x["R_MCA_M1"] < top["R"][0] - 5.0, f"the right M1 (mean x {x['R_MCA_M1']:.1f}) is not lateral to its ICA's top {top['R']}"
+    inlets = json.loads(chris_vessels["paths"]["report"].read_text(encoding="utf-8"))["anatomy"]["inlets"]
+    assert {"L_ICA", "R_ICA"} <= set(inlets), inlets
+
+
 def test_no_scalp_or_sinus_piece_is_inside_the_real_arterial_label(chris_vessels):
     """Bright scalp fat and the sinuses are bright in a TOF but are not arteries."""
     seg = chris_vessels["segmentation"]

@@ -410,6 +410,7 @@ def name_arteries(graph: VesselGraph, frame: Optional[HeadFrame] = None) -> Nami
 
     # ---- M1 and A1
     a1_end: Dict[str, int] = {}
+    a1_node: Dict[str, int] = {}
     for tag, (term, m1, a1) in termini.items():
         sgn = side(tag)
         m1_path, c = net.trunk(m1, term, max_mm=35.0, taken=taken)
@@ -433,14 +434,15 @@ def name_arteries(graph: VesselGraph, frame: Optional[HeadFrame] = None) -> Nami
         give(path, f"{tag}_ACA_A1")
         if hit is not None:
             a1_end[tag] = end
+            last = graph.segments[path[-1]]
+            a1_node[tag] = last.end_node if net.cluster[last.end_node] == end else last.start_node
 
     # ---- Acomm and A2
     if "L" in a1_end and "R" in a1_end:
         cl, cr = a1_end["L"], a1_end["R"]
         if cl == cr:
-            give([k for k in net.internal.get(cl, [])
-                  if np.ptp(net.q[k][:, 0] - mid) > 0 and np.min(net.q[k][:, 0] - mid) * np.max(net.q[k][:, 0] - mid) <= 0],
-                 "Acomm")
+            # a short Acomm inside the junction: the internal segments from one A1 to the other
+            give(_internal_path(net, cl, a1_node["L"], a1_node["R"]), "Acomm")
         else:
             p = net.shortest([cl], [cr], max_mm=15.0, banned=list(taken))
             if p:
@@ -621,6 +623,29 @@ def name_arteries(graph: VesselGraph, frame: Optional[HeadFrame] = None) -> Nami
     out.notes.insert(0, f"named {sum(1 for v in names if v)} of {len(net.art)} arterial segments: "
                         + (", ".join(found) if found else "none"))
     return out
+
+
+def _internal_path(net: _Net, c: int, a: int, b: int) -> List[int]:
+    """Segments inside cluster c joining node a to node b (breadth first; [] when a == b)."""
+    inside = net.internal.get(c, [])
+    back: Dict[int, Tuple[int, int]] = {}
+    todo, seen = [a], {a}
+    while todo:
+        n = todo.pop(0)
+        if n == b:
+            path = []
+            while n in back:
+                k, n = back[n]
+                path.append(k)
+            return path[::-1]
+        for k in inside:
+            s = net.g.segments[k]
+            for x, y in ((s.start_node, s.end_node), (s.end_node, s.start_node)):
+                if x == n and y not in seen:
+                    seen.add(y)
+                    back[y] = (k, n)
+                    todo.append(y)
+    return []
 
 
 def _fetal_pcomm(net: _Net, clusters: Sequence[int], taken: Dict[int, str], give, tag: str) -> bool:

@@ -23,6 +23,7 @@ from BrainMeshLib.registration.rigid import register_rigid
 from BrainMeshLib.vessels.anatomy import head_frame_from_image, HeadFrame, name_arteries, set_names
 from BrainMeshLib.vessels.branches import branch_rows, system_volumes_ml, write_branches_tsv
 from BrainMeshLib.vessels.centerlines import ARTERY, branches_to_polydata, CenterlineReport, extract_centerlines, VEIN
+from BrainMeshLib.vessels.connectivity import join_pieces
 from BrainMeshLib.vessels.graph import read_graph, VesselGraph
 from BrainMeshLib.vessels.seeds import normalise_seeds, seeds_on_grid
 from BrainMeshLib.vessels.segmentation import segment_arteries_and_veins
@@ -238,7 +239,7 @@ def _vessel_outputs(labels, systems, out_dir: Path, progress: Progress, summary_
     report = CenterlineReport()
     vtypes = {"arteries": ARTERY, "veins": VEIN}
     spans = {"arteries": (0.05, 0.7), "veins": (0.7, 0.93)}
-    out_systems, surfaces = [], {}
+    out_systems, surfaces, joins = [], {}, {}
     for name, mask, seg, to_grid in systems:
         if mask is None or not np.any(sitk.GetArrayViewFromImage(mask)):
             continue
@@ -248,6 +249,7 @@ def _vessel_outputs(labels, systems, out_dir: Path, progress: Progress, summary_
             surf = mask_surface(mask)
         lo, hi = spans[name]
         pieces = extract_centerlines(surf, mask, progress=progress.sub(f"{name} centerlines", lo, hi), report=report)
+        pieces, joins[name] = join_pieces(pieces, mask)
         inverse = to_grid.GetInverse() if to_grid is not None else None
         if inverse is not None:
             surf = transform_polydata(surf, inverse)
@@ -279,6 +281,9 @@ def _vessel_outputs(labels, systems, out_dir: Path, progress: Progress, summary_
     summary = {"volumes_ml": volumes, "n_branches": len(rows), **summary_extra,
                "centerline_pieces_done": report.pieces_done, "centerline_failures": report.failures,
                "centerline_recovered": report.recovered,
+               "centerline_pieces": {vt: len([c for c in graph.components() if graph.segments[c[0]].system == vt])
+                                     for vt in ("artery", "vein")},
+               "centerline_joins": joins,
                "anatomy": {"frame": (frame or HeadFrame()).source, "notes": naming.notes,
                            "inlets": {k: [round(float(v), 3) for v in graph.nodes[n].position]
                                       for k, n in sorted(naming.inlets.items())},
