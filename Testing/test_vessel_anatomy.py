@@ -12,7 +12,7 @@ import pytest
 from BrainMeshLib.flow.network import flow_table, solve_flow
 from BrainMeshLib.io.markups import centerline_markups, parse_curve_name
 from BrainMeshLib.phantom.anatomy import draw_anatomy
-from BrainMeshLib.phantom.vessels import build_vessels, centerlines_polydata
+from BrainMeshLib.phantom.vessels import build_vessels
 from BrainMeshLib.vessels.anatomy import CIRCLE_OF_WILLIS, HeadFrame, name_arteries, set_names
 from BrainMeshLib.vessels.branches import branch_rows
 from BrainMeshLib.vessels.graph import polydata_from_segments, VesselGraph
