@@ -170,3 +170,20 @@ def test_names_reach_branches_tsv_and_the_curves():
     assert all(p[0] in ("artery", "vein") for p in parsed)
     ica = [m["name"] for m in doc["markups"] if m["name"].endswith("_L_ICA")]
     assert ica and all(parse_curve_name(n)[0] == "artery" for n in ica)
+
+
+def test_the_report_lists_the_named_arteries_with_their_flow():
+    from BrainMeshLib.workflow.report import named_artery_rows
+    g, _ = renamed(truth_segments(0))
+    pd = g.to_polydata()
+    gg = VesselGraph.from_polydata(pd)
+    set_names(pd, name_arteries(gg).names, gg)
+    rows = branch_rows(pd)
+    res = solve_flow(VesselGraph.from_polydata(pd), outlet_rule="murray")
+    table = [r.split("\t") for r in flow_table(res).splitlines()]
+    flow_rows = [dict(zip(table[0], r)) for r in table[1:]]
+    arteries = {r["artery"]: r for r in named_artery_rows(rows, flow_rows)}
+    assert set(CIRCLE_OF_WILLIS) <= set(arteries), sorted(arteries)
+    ica = arteries["L_ICA"]
+    assert ica["flow_ml_min"] == pytest.approx(0.36 * 717.0, rel=1e-6), ica
+    assert ica["length_mm"] > 10 and 1.5 < ica["mean_radius_mm"] < 3.0, ica

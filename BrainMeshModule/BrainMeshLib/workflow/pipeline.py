@@ -32,7 +32,7 @@ from BrainMeshLib.volume_mesh.quality import mesh_quality, surface_quality, writ
 from BrainMeshLib.volume_mesh.tetrahedra import mesh_notes, tetrahedralize
 from BrainMeshLib.workflow.biometrics import volume_biometrics, write_biometrics_tsv
 from BrainMeshLib.workflow.cache import file_digest, StageCache
-from BrainMeshLib.workflow.report import write_report
+from BrainMeshLib.workflow.report import named_artery_rows, write_report
 from BrainMeshLib.workflow.vessel_stage import run_flow, run_hexmesh, run_vessels, run_vessels_from_labels
 
 
@@ -530,7 +530,8 @@ def _merge_biometrics(out_dir: Path, progress: Progress) -> Path:
 
 def _report_inputs(out_dir: Path) -> List[Path]:
     layout = RunPaths(out_dir)
-    files = [p for p in (layout.labels, layout.biometrics, layout.mesh_quality, layout.quality) if p.is_file()]
+    files = [p for p in (layout.labels, layout.biometrics, layout.mesh_quality, layout.quality,
+                         layout.branches, layout.flow) if p.is_file()]
     return files + sorted(layout.surfaces_dir.glob("*.vtp"))
 
 
@@ -552,7 +553,8 @@ def _write_run_report(out_dir: Path, t1_path: Path, progress: Progress) -> List[
     quality = layout.quality
     html = write_report(out_dir, sitk.ReadImage(str(t1_path), sitk.sitkFloat32), labels, surfaces,
                         rows(layout.biometrics), rows(layout.mesh_quality),
-                        run_quality=json.loads(quality.read_text(encoding="utf-8")) if quality.is_file() else None)
+                        run_quality=json.loads(quality.read_text(encoding="utf-8")) if quality.is_file() else None,
+                        vessel_rows=named_artery_rows(rows(layout.branches), rows(layout.flow)))
     progress(1.0, f"wrote {html}")
     return [html] + sorted(layout.report_files.glob("*"))
 

@@ -173,6 +173,13 @@ def _table(rows: List[dict], columns: List[str], status_col: Optional[str] = Non
     return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
 
 
+def _vessel_section(rows: Optional[List[dict]]) -> str:
+    if not rows:
+        return ""
+    return ("<h2>Vessels</h2>\n<p>Named arteries of the centerline graph (branches.tsv, flow.tsv).</p>\n"
+            + _table(rows, ["artery", "branches", "length_mm", "mean_radius_mm", "flow_ml_min"]))
+
+
 def _quality_section(quality: Optional[dict]) -> str:
     """The quality record as a short list: what ran, how well the atlas registered, the flags."""
     if not quality:
@@ -190,10 +197,32 @@ def _quality_section(quality: Optional[dict]) -> str:
     return f"<h2>Quality record</h2>\n{flag_html}\n<ul>{''.join(items)}</ul>"
 
 
+def named_artery_rows(branch_rows: List[dict], flow_rows: Optional[List[dict]] = None) -> List[dict]:
+    """One row per named artery from branches.tsv (and flow.tsv) rows: its branches, length
+    (mm), length-weighted mean radius (mm) and the flow of its longest piece (mL/min)."""
+    flow_of = {str(r.get("branch_id")): r.get("flow_ml_min") for r in (flow_rows or [])}
+    by_name: Dict[str, List[dict]] = {}
+    for r in branch_rows:
+        name = r.get("name")
+        if isinstance(name, str) and name:
+            by_name.setdefault(name, []).append(r)
+    out = []
+    for name in sorted(by_name):
+        rows = by_name[name]
+        length = sum(float(r["length_mm"]) for r in rows)
+        radius = sum(float(r["length_mm"]) * float(r["mean_radius_mm"]) for r in rows) / max(length, 1e-9)
+        longest = max(rows, key=lambda r: float(r["length_mm"]))
+        q = flow_of.get(str(longest["branch_id"]))
+        out.append({"artery": name, "branches": " ".join(str(r["branch_id"]) for r in rows),
+                    "length_mm": length, "mean_radius_mm": radius,
+                    "flow_ml_min": abs(float(q)) if q not in (None, "") else None})
+    return out
+
+
 def write_report(out_dir: PathLike, t1: Optional[sitk.Image], labels: sitk.Image,
                  surfaces: Dict[str, vtk.vtkPolyData], biometrics_rows: List[dict],
                  quality_rows: List[dict], title: str = "BrainMesh report",
-                 run_quality: Optional[dict] = None) -> Path:
+                 run_quality: Optional[dict] = None, vessel_rows: Optional[List[dict]] = None) -> Path:
     """Write out_dir/report.html with its pictures (report_files/*.png) next to it.
 
     Parameters
@@ -207,6 +236,8 @@ def write_report(out_dir: PathLike, t1: Optional[sitk.Image], labels: sitk.Image
     quality_rows : rows of mesh_quality.tsv (mesh measure min mean max fraction_ok).
     run_quality : optional quality record of the compartments (quality.json): shown first,
         with its flags, so that a reviewer knows where to look.
+    vessel_rows : optional rows of :func:`named_artery_rows` (the named arteries: branches,
+        length, radius, flow); a "Vessels" section when given.
 
     Returns
     -------
@@ -246,6 +277,7 @@ th {{ background: #eee; }} .ok {{ color: #176317; }} .bad {{ color: #a01010; fon
 {_table(biometrics_rows, ['structure', 'quantity', 'value', 'unit', 'reference_low', 'reference_high', 'status'], 'status')}
 <h2>Mesh quality</h2>
 {_table(quality_rows, ['mesh', 'measure', 'min', 'mean', 'max', 'fraction_ok'])}
+{_vessel_section(vessel_rows)}
 </body></html>
 """
     return write_text(RunPaths(out_dir).report, page)
