@@ -285,6 +285,21 @@ def test_the_real_tree_names_both_carotids_the_basilar_and_both_m1_in_their_plac
     assert {"L_ICA", "R_ICA"} <= set(inlets), inlets
 
 
+def test_the_real_centerlines_fall_into_few_pieces_and_each_piece_apart_says_why(chris_vessels):
+    """Issue 26: pieces <= max(4, 5 % of the branches); a piece left apart is listed with its reason."""
+    from BrainMeshLib.vessels.graph import read_graph
+    g = read_graph(chris_vessels["paths"]["centerlines"])
+    comps = g.components()
+    limit = max(4, 0.05 * len(g.segments))
+    assert len(comps) <= limit, f"{len(comps)} centerline pieces for {len(g.segments)} branches (limit {limit:.1f})"
+    summary = json.loads(chris_vessels["paths"]["report"].read_text(encoding="utf-8"))
+    for system, key in (("artery", "arteries"), ("vein", "veins")):
+        n = sum(1 for c in comps if g.segments[c[0]].system == system)
+        apart = [j for j in summary["centerline_joins"].get(key, []) if j["action"] == "apart"]
+        assert len(apart) == max(n - 1, 0), f"{system}: {n} pieces but {len(apart)} listed apart: {apart}"
+        assert all(j["reason"] for j in apart)
+
+
 def test_no_scalp_or_sinus_piece_is_inside_the_real_arterial_label(chris_vessels):
     """Bright scalp fat and the sinuses are bright in a TOF but are not arteries."""
     seg = chris_vessels["segmentation"]

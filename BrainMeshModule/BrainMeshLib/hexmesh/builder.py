@@ -70,7 +70,7 @@ from BrainMeshLib.flow.network import _piece_integrals
 from BrainMeshLib.hexmesh.bezier import SegmentCurve, fit_segment_for_sweep, rotation_minimizing_frames
 from BrainMeshLib.hexmesh.junctions import (CONTRACT_RADII, _End, _junction_ends, _junction_tubes, _optimize_junction,
                                             _place_ends, _tubes_quality, contract_short_segments, merge_connections,
-                                            trim_terminal_hooks)
+                                            split_multifurcations, trim_terminal_hooks)
 from BrainMeshLib.hexmesh.quality import MIN_SCALED_JACOBIAN, hex_volumes, scaled_jacobian
 from BrainMeshLib.hexmesh.templates import _merge_points, _rotate, _section_points, _signed_volume, _unit, disk_template
 from BrainMeshLib.vessels.graph import VesselGraph
@@ -79,6 +79,8 @@ H_CAP = 2.5
 SEARCH_SHIFT = (0.0, 1.0, 2.0, 3.0, 4.0)
 SEARCH_SEP = (1.0, 1.5, 2.0, 3.0)
 OPTIMIZE_TRIES = 3
+#: rounds of splitting the multifurcations no placement meshes
+MAX_SPLIT_ROUNDS = 2
 INLET, OUTLET, LUMEN_WALL, OUTER_WALL, WALL_END, OPEN = 1, 2, 3, 4, 5, 6
 BOUNDARY_NAMES = {INLET: "inlet", OUTLET: "outlet", LUMEN_WALL: "lumen_wall", OUTER_WALL: "outer_wall",
                   WALL_END: "wall_end", OPEN: "open_junction"}
@@ -227,61 +229,76 @@ def build_hexmesh(graph: VesselGraph, options: Optional[HexMeshOptions] = None,
     node_ids = cKDTree(orig_xyz).query(np.array([n.position for n in graph.nodes]))[1] \
         if len(graph.nodes) else np.zeros(0, int)
     graph, members, groups, absorbed = contract_short_segments(graph, members, opt.contract_radii)
-    node_groups = [[int(node_ids[j]) for j in grp] for grp in groups]
-    node_ids = np.array([grp[0] for grp in node_groups], dtype=int)
     tpl, quads, region = disk_template(opt.core_cells, opt.ring_layers, opt.wall_layers, opt.wall_fraction)
     upper = np.flatnonzero(tpl[quads].mean(axis=1)[:, 1] > 0)
-    segs = graph.segments
-    notes: List[str] = []
 
-    # 1. curves
-    curves: List[Optional[SegmentCurve]] = []
-    for k, s in enumerate(segs):
-        try:
-            pts, rad = trim_terminal_hooks(s.points, s.radii, graph.nodes[s.start_node].degree == 1,
-                                           graph.nodes[s.end_node].degree == 1)
-            curves.append(fit_segment_for_sweep(pts, rad, opt.max_deviation_fraction))
-        except Exception as exc:            # a degenerate centerline: leave it out, say so
-            curves.append(None)
-            notes.append(f"segment {s.id}: no spline fit ({type(exc).__name__})")
-    progress(0.2, "centerlines fitted")
+    # a multifurcation no placement meshes is split into bifurcations and the junctions redone
+    merged_ids, split_notes = node_ids, []
+    for attempt in range(MAX_SPLIT_ROUNDS + 1):
+        segs = graph.segments
+        notes = []
+        node_groups = [[int(merged_ids[j]) for j in grp] for grp in groups]
+        node_ids = np.array([grp[0] for grp in node_groups], dtype=int)
+        # 1. curves
+        curves: List[Optional[SegmentCurve]] = []
+        for k, s in enumerate(segs):
+            try:
+                pts, rad = trim_terminal_hooks(s.points, s.radii, graph.nodes[s.start_node].degree == 1,
+                                               graph.nodes[s.end_node].degree == 1)
+                curves.append(fit_segment_for_sweep(pts, rad, opt.max_deviation_fraction))
+            except Exception as exc:            # a degenerate centerline: leave it out, say so
+                curves.append(None)
+                notes.append(f"segment {s.id}: no spline fit ({type(exc).__name__})")
+        progress(0.2, "centerlines fitted")
 
-    # 2. junctions: for each, the separation distances and half-tube shape with the best cells
-    #    (tried over a few settings; a junction only touches its own branches' separation planes)
-    junctions: Dict[int, Tuple[List[_End], List[np.ndarray], float]] = {}
-    sep: Dict[Tuple[int, bool], float] = {}
-    tried = [(f_sep, shift) for shift in SEARCH_SHIFT for f_sep in SEARCH_SEP]
-    for node in graph.nodes:
-        if node.degree < 2:
-            continue
-        ends = _junction_ends(graph, node.id, curves)
-        if ends is None:
-            notes.append(f"junction at node {node_ids[node.id]}: a branch has no curve or is a loop; not meshed")
-            continue
-        cands = []
-        for f_sep, shift in tried:
-            placed = _place_ends(ends, node.position, curves, opt.separation_factor * f_sep, shift)
-            for spread, h_base in ((opt.junction_spread, 1.0), (opt.junction_spread, 0.5), (0.3, 0.5)):
-                tubes = _junction_tubes(node.position, placed, spread, H_CAP, tpl, opt.axial_step_radii, h_base)
-                cands.append((placed, tubes, _tubes_quality(tubes, quads[upper])))
+        # 2. junctions: for each, the separation distances and half-tube shape with the best cells
+        #    (tried over a few settings; a junction only touches its own branches' separation planes)
+        junctions: Dict[int, Tuple[List[_End], List[np.ndarray], float]] = {}
+        sep: Dict[Tuple[int, bool], float] = {}
+        tried = [(f_sep, shift) for shift in SEARCH_SHIFT for f_sep in SEARCH_SEP]
+        for node in graph.nodes:
+            if node.degree < 2:
+                continue
+            ends = _junction_ends(graph, node.id, curves)
+            if ends is None:
+                notes.append(f"junction at node {node_ids[node.id]}: a branch has no curve or is a loop; not meshed")
+                continue
+            cands = []
+            for f_sep, shift in tried:
+                placed = _place_ends(ends, node.position, curves, opt.separation_factor * f_sep, shift)
+                for spread, h_base in ((opt.junction_spread, 1.0), (opt.junction_spread, 0.5), (0.3, 0.5)):
+                    tubes = _junction_tubes(node.position, placed, spread, H_CAP, tpl, opt.axial_step_radii, h_base)
+                    cands.append((placed, tubes, _tubes_quality(tubes, quads[upper])))
+                    if cands[-1][2] > 1.5 * MIN_SCALED_JACOBIAN:
+                        break
                 if cands[-1][2] > 1.5 * MIN_SCALED_JACOBIAN:
                     break
-            if cands[-1][2] > 1.5 * MIN_SCALED_JACOBIAN:
-                break
-        cands.sort(key=lambda c: -c[2])
-        best = cands[0]
-        # no placement gives well-shaped cells: optimize the inner nodes of the best few
-        for placed, tubes, q0 in cands[:OPTIMIZE_TRIES] if best[2] <= 1.5 * MIN_SCALED_JACOBIAN else []:
-            r_ref = float(np.mean([e.radius for e in placed[1]]))
-            tubes = _optimize_junction(tubes, quads[upper], r_ref, placed[1])
-            q = _tubes_quality(tubes, quads[upper])
-            if q > best[2]:
-                best = (placed, tubes, q)
-            if best[2] > MIN_SCALED_JACOBIAN:
-                break
-        junctions[node.id] = best
-        for e in best[0][1]:
-            sep[(e.seg, e.at_start)] = e.sep_mm
+            cands.sort(key=lambda c: -c[2])
+            best = cands[0]
+            # no placement gives well-shaped cells: optimize the inner nodes of the best few
+            for placed, tubes, q0 in cands[:OPTIMIZE_TRIES] if best[2] <= 1.5 * MIN_SCALED_JACOBIAN else []:
+                r_ref = float(np.mean([e.radius for e in placed[1]]))
+                tubes = _optimize_junction(tubes, quads[upper], r_ref, placed[1])
+                q = _tubes_quality(tubes, quads[upper])
+                if q > best[2]:
+                    best = (placed, tubes, q)
+                if best[2] > MIN_SCALED_JACOBIAN:
+                    break
+            junctions[node.id] = best
+            for e in best[0][1]:
+                sep[(e.seg, e.at_start)] = e.sep_mm
+
+        bad = [nid for nid, best in junctions.items()
+               if best[2] <= MIN_SCALED_JACOBIAN and graph.nodes[nid].degree >= 4]
+        if not bad or attempt == MAX_SPLIT_ROUNDS:
+            break
+        n_before = len(graph.nodes)
+        graph, members, groups, absorbed = split_multifurcations(graph, bad, members, groups, absorbed)
+        if len(graph.nodes) == n_before:
+            break
+        split_notes.append(f"{len(graph.nodes) - n_before} multifurcations split into bifurcations for meshing")
+        progress(0.2, "multifurcations split")
+    notes = split_notes + notes
 
     # stubs taken whole by their junction
     stub_of = {e.seg: node_id for node_id, ((_, ends, _, _, _), _, _) in junctions.items() for e in ends if e.whole}
@@ -578,7 +595,14 @@ def _assemble(graph, b: _Builder, seg_block, junction_block, junctions, curves, 
     big = [n.id for n in original.nodes if n.degree >= 3]
     kept = [nid for nid in junction_block if junction_block[nid] not in bad_blocks]
     segments_meshed += sum(len(absorbed[nid]) for nid in kept)
-    junctions_meshed = sum(1 for nid in kept for j in node_groups[nid] if original.nodes[j].degree >= 3)
+    # a junction of the caller's graph is meshed when every block standing for it is kept (a
+    # split multifurcation has two)
+    owners: Dict[int, List[int]] = {}
+    for nid in junction_block:
+        for j in node_groups[nid]:
+            owners.setdefault(j, []).append(nid)
+    kept_set = set(kept)
+    junctions_meshed = sum(1 for j in big if owners.get(j) and all(nid in kept_set for nid in owners[j]))
     return HexMeshResult(grid=grid, boundary=boundary, segments_meshed=segments_meshed, segments_total=n_original or len(segs),
                          junctions_meshed=junctions_meshed, junctions_total=len(big), lumen_volume_mm3=lumen,
                          tube_volume_mm3=tube, tube_sum_volume_mm3=tube_sum, separation_mm=b.separation_mm,

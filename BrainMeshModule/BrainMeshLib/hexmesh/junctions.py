@@ -389,3 +389,74 @@ def _optimize_junction(tubes: List[np.ndarray], quads: np.ndarray, radius_mm: fl
     fixed_u[inv[fixed]] = True
     new = improve_hex_quality(uniq, np.vstack(hexes), fixed_u, radius_mm)
     return [new[inv[s0:s0 + m * p]].reshape(m, p, 3) for s0, m, p in slices]
+
+
+#: a multifurcation that cannot be meshed is split: the two closest branches move this many
+#: of their radii away along their mean direction, onto a new bifurcation
+SPLIT_RADII = 2.5
+
+
+def split_multifurcations(graph: VesselGraph, node_ids_to_split, members, groups, absorbed):
+    """Split junctions of degree >= 4 into a bifurcation chain (one step per call and node).
+
+    At each node the two branches whose directions are closest leave it for a new node
+    SPLIT_RADII of their largest radius away along their mean direction, cut back to it; a
+    new segment (radius by Murray's law from the two, capped at the node's largest) joins
+    the old node to the new one. Branches too short to be cut are left, and the next pair
+    is tried. Returns (graph, members, groups, absorbed) with the bookkeeping of
+    :func:`contract_short_segments` extended (the new node stands for the same input nodes,
+    the new segment for no input segment).
+    """
+    nodes = [Node(n.id, n.position.copy(), system=n.system, radius_mm=n.radius_mm) for n in graph.nodes]
+    segs = list(graph.segments)
+    members, groups, absorbed = list(members), [list(g) for g in groups], [list(a) for a in absorbed]
+    next_id = max((s.id for s in segs), default=-1) + 1
+    for nid in node_ids_to_split:
+        inc = [k for k, s in enumerate(segs) if nid in (s.start_node, s.end_node) and s.start_node != s.end_node]
+        if len(inc) < 4:
+            continue
+        dirs, oriented = {}, {}
+        for k in inc:
+            s = segs[k]
+            p, r = (s.points, s.radii) if s.start_node == nid else (s.points[::-1], s.radii[::-1])
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+            reach = min(2.0 * float(r.max()), arc[-1])
+            q = p[min(np.searchsorted(arc, reach), len(p) - 1)]
+            dirs[k] = _unit(q - p[0])
+            oriented[k] = (p, r, arc)
+        pairs = sorted(((float(dirs[a] @ dirs[b]), a, b) for i, a in enumerate(inc) for b in inc[i + 1:]), reverse=True)
+        for _, a, b in pairs:
+            ra, rb = float(oriented[a][1].max()), float(oriented[b][1].max())
+            d = SPLIT_RADII * max(ra, rb)
+            if oriented[a][2][-1] < 2.0 * d or oriented[b][2][-1] < 2.0 * d:
+                continue
+            mean_dir = _unit(dirs[a] + dirs[b])
+            new_pos = nodes[nid].position + d * mean_dir
+            new = len(nodes)
+            nodes.append(Node(new, new_pos, system=nodes[nid].system, radius_mm=max(ra, rb)))
+            groups.append(list(groups[nid]))
+            absorbed.append([])
+            for k in (a, b):
+                p, r, arc = oriented[k]
+                keep = arc > d
+                p2, r2 = np.vstack([new_pos[None], p[keep]]), np.concatenate([[r[keep][0]], r[keep]])
+                s = segs[k]
+                far = s.end_node if s.start_node == nid else s.start_node
+                if s.start_node != nid:
+                    p2, r2 = p2[::-1], r2[::-1]
+                    start, end = far, new
+                else:
+                    start, end = new, far
+                m = segment_metrics(p2, r2)
+                segs[k] = Segment(s.id, start, end, p2, r2, system=s.system, name=s.name, cell_id=s.cell_id, **m)
+            r_link = min((ra ** 3 + rb ** 3) ** (1 / 3), max(float(nodes[nid].radius_mm), ra, rb))
+            t = np.linspace(0.0, 1.0, 6)[:, None]
+            p3 = nodes[nid].position + t * (new_pos - nodes[nid].position)
+            r3 = np.full(len(p3), r_link)
+            segs.append(Segment(next_id, nid, new, p3, r3, system=nodes[nid].system,
+                                name=segs[a].name if segs[a].name == segs[b].name else "",
+                                **segment_metrics(p3, r3)))
+            members.append([])
+            next_id += 1
+            break
+    return VesselGraph(nodes, segs), members, groups, absorbed

@@ -285,6 +285,8 @@ def _vessel_outputs(labels, systems, out_dir: Path, progress: Progress, summary_
                                      for vt in ("artery", "vein")},
                "centerline_joins": joins,
                "anatomy": {"frame": (frame or HeadFrame()).source, "notes": naming.notes,
+                           "flow_inlets": ("the named inlets " + ", ".join(sorted(naming.inlets)) if naming.inlets
+                                           else "no inlet named: the flow takes the inferior terminals by size"),
                            "inlets": {k: [round(float(v), 3) for v in graph.nodes[n].position]
                                       for k, n in sorted(naming.inlets.items())},
                            "named_branches": {nm: [int(graph.segments[k].id) for k, v in enumerate(naming.names) if v == nm]
