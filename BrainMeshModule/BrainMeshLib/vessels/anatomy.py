@@ -318,8 +318,8 @@ def name_arteries(graph: VesselGraph, frame: Optional[HeadFrame] = None) -> Nami
             continue
         k = graph.incident_segments(n)[0]
         c = net.cluster[n]
-        if net.direction(k, c, reach_mm=10.0)[2] < 0.2:
-            continue
+        if net.direction(k, c, reach_mm=10.0)[2] < -0.2:
+            continue            # it runs down: no artery enters the head that way
         cands.append(n)
     cands.sort(key=lambda n: -_inlet_radius(net, n))
 
@@ -472,13 +472,16 @@ def name_arteries(graph: VesselGraph, frame: Optional[HeadFrame] = None) -> Nami
                 break
 
     # ---- vertebrals and basilar
+    term_post = np.mean([net.cq[t[0]][1] for t in termini.values()]) if termini else None
     rest = [n for n in cands if n not in ica.values()]
     post = []
     for n in rest:
         qn = net.node_q[n]
         if abs(qn[0] - mid) > 25.0 or _inlet_radius(net, n) < max(0.3 * r_ica, 0.5):
             continue
-        if ica_post is not None and qn[1] < ica_post + 3.0:
+        if term_post is not None and qn[1] < term_post + 3.0:
+            continue            # the basilar and vertebrals run behind the ICA termini
+        if term_post is None and ica_post is not None and qn[1] < ica_post - 5.0:
             continue
         post.append(n)
     basilar_start = None          # (cluster, incoming segment or None, inlet node)
