@@ -187,3 +187,17 @@ def test_the_report_lists_the_named_arteries_with_their_flow():
     ica = arteries["L_ICA"]
     assert ica["flow_ml_min"] == pytest.approx(0.36 * 717.0, rel=1e-6), ica
     assert ica["length_mm"] > 10 and 1.5 < ica["mean_radius_mm"] < 3.0, ica
+
+
+@pytest.mark.parametrize("drop", [("R_ICA",), ("basilar",)])
+def test_an_inlet_outside_the_field_of_view_leaves_no_wrong_name(drop):
+    """One ICA (or the basilar) missing, as in an asymmetric field of view: the arteries it
+    fed may stay unnamed, but no segment gets a wrong name and the rest of the circle is named."""
+    for seed in (0, 1):
+        g, truth = renamed(truth_segments(seed), drop=drop)
+        res = name_arteries(g)
+        wrong = [(t, n) for n, t in zip(res.names, truth) if n in CIRCLE_OF_WILLIS and n != t]
+        assert not wrong, f"seed {seed} without {drop}: wrong names (truth, given): {wrong}"
+        share, _ = agreement(res.names, truth)
+        assert share >= 0.7, f"seed {seed} without {drop}: only {share:.2f} of the circle named"
+        assert drop[0] not in res.inlets and ("L_ICA" in res.inlets)

@@ -323,82 +323,66 @@ def name_arteries(graph: VesselGraph, frame: Optional[HeadFrame] = None) -> Nami
         cands.append(n)
     cands.sort(key=lambda n: -_inlet_radius(net, n))
 
-    # ---- internal carotids: the thickest pair on either side
-    best, best_score = None, 0.0
+    def side(sgn_tag):
+        return 1.0 if sgn_tag == "L" else -1.0
+
+    # ---- internal carotids: the thickest pair on either side whose trunks both reach a
+    #      terminus (M1 and A1); else one ICA with a terminus (the other outside the field of
+    #      view), the midline then being the frame's
+    pairs = []
     for i, a in enumerate(cands):
         for b in cands[i + 1:]:
             qa, qb = net.node_q[a], net.node_q[b]
             if not 12.0 <= abs(qa[0] - qb[0]) <= 70.0 or abs(qa[1] - qb[1]) > 25.0 or abs(qa[2] - qb[2]) > 35.0:
                 continue
-            score = _inlet_radius(net, a) + _inlet_radius(net, b)
-            if score > best_score:
-                best, best_score = (a, b), score
+            if qa[0] < qb[0]:
+                a, b = b, a
+            pairs.append((_inlet_radius(net, a) + _inlet_radius(net, b), a, b))
+    pairs.sort(key=lambda t: -t[0])
+    r_all = max([_inlet_radius(net, n) for n in cands] or [1.0])
     ica: Dict[str, int] = {}
-    if best is not None:
-        a, b = best
-        if net.node_q[a][0] < net.node_q[b][0]:
-            a, b = b, a
-        ica = {"L": a, "R": b}
+    traced: Dict[str, tuple] = {}
+    mid = 0.0
+    for _, a, b in pairs[:6]:
+        m = 0.5 * (net.node_q[a][0] + net.node_q[b][0])
+        r_ref = max(_inlet_radius(net, a), _inlet_radius(net, b))
+        ta, tb = _trace_ica(net, a, 1.0, m, r_ref), _trace_ica(net, b, -1.0, m, r_ref)
+        if ta[2] is None or tb[2] is None:
+            continue
+        ql, qr = net.cq[ta[1]], net.cq[tb[1]]
+        # the two termini lie side by side, well apart (a basilar tip is no ICA terminus)
+        if ql[0] - qr[0] >= 16.0 and abs(ql[1] - qr[1]) <= 10.0 and min(ql[0] - m, m - qr[0]) >= 6.0:
+            ica, traced, mid = {"L": a, "R": b}, {"L": ta, "R": tb}, m
+            break
+    if not ica:
+        for n in cands[:4]:
+            x = net.node_q[n][0]
+            if abs(x) < 8.0:
+                continue
+            t = _trace_ica(net, n, float(np.sign(x)), 0.0, _inlet_radius(net, n))
+            if t[2] is not None:
+                tag = "L" if x > 0 else "R"
+                ica, traced = {tag: n}, {tag: t}
+                out.notes.append(f"one internal carotid ({tag}_ICA); the other is outside the field of view or not traced")
+                break
+    if not ica and pairs:
+        _, a, b = pairs[0]
         mid = 0.5 * (net.node_q[a][0] + net.node_q[b][0])
-    else:
-        mid = 0.0
-        if cands:
-            n = cands[0]
-            if abs(net.node_q[n][0]) >= 8.0:
-                ica = {"L" if net.node_q[n][0] > 0 else "R": n}
+        ica = {"L": a, "R": b}
+        traced = {t: _trace_ica(net, n, side(t), mid, r_all) for t, n in ica.items()}
     if not ica:
         out.notes.append("no internal carotid found (no thick inferior terminal either side of the midline)")
-    r_ica = max([_inlet_radius(net, n) for n in ica.values()] or [1.0])
     ica_post = np.mean([net.node_q[n][1] for n in ica.values()]) if ica else None
-
-    def side(sgn_tag):
-        return 1.0 if sgn_tag == "L" else -1.0
+    r_ica = max([_inlet_radius(net, n) for n in ica.values()] or [1.0])
 
     # ---- ICA trunks and termini
     termini: Dict[str, Tuple[int, Optional[int], Optional[int]]] = {}
     ica_clusters: Dict[str, List[int]] = {}
     for tag, n in ica.items():
-        sgn = side(tag)
-        k0 = graph.incident_segments(n)[0]
+        path, term, hit = traced[tag]
         c0 = net.cluster[n]
-
-        def reaches_midline(e, cur):
-            def near(c2, k_in, exits, length):
-                return True if abs(net.cq[c2][0] - mid) < 8.0 else None
-            if abs(net.cq[net.far(e, cur)][0] - mid) < 8.0:
-                return True
-            return net.walk(e, cur, near, max_mm=30.0)[2] is not None
-
-        def reaches_out(e, cur, sgn):
-            path, _, _ = net.walk(e, cur, lambda *a: None, max_mm=25.0)
-            lat = np.concatenate([net.q[k][:, 0] for k in path])
-            return np.max(sgn * (lat - mid)) >= sgn * (net.cq[cur][0] - mid) + 8.0
-
-        def stop(cur, k_in, exits, length, sgn=sgn):
-            m1 = [e for e, _ in exits if sgn * net.direction(e, cur)[0] > 0.35 and net.r[e] >= 0.3 * r_ica]
-            a1 = [e for e, _ in exits if sgn * net.direction(e, cur)[0] < -0.1
-                  and net.direction(e, cur)[1] < 0.4 and net.r[e] >= 0.25 * r_ica]
-            m1 = [e for e in m1 if reaches_out(e, cur, sgn)]
-            a1 = [e for e in a1 if e not in m1 and reaches_midline(e, cur)]
-            if m1 and a1:
-                return (max(m1, key=lambda e: net.r[e]), max(a1, key=lambda e: net.r[e]))
-            return None
-
-        def stop_no_a1(cur, k_in, exits, length, sgn=sgn):
-            # no A1: the terminus is where the trunk turns outwards into the M1
-            if length > 8.0:
-                e, _ = net.dominant(cur, k_in, exits)
-                d = net.direction(e, cur)
-                if sgn * d[0] > 0.7 and d[2] < 0.5 and reaches_out(e, cur, sgn):
-                    return (e, None)
-            return None
-
-        path, term, hit = net.walk(k0, c0, stop, max_mm=90.0)
-        if hit is None:
-            path, term, hit = net.walk(k0, c0, stop_no_a1, max_mm=90.0)
         give(path, f"{tag}_ICA")
-        for cc in (term,):
-            give(net.internal.get(cc, []), f"{tag}_ICA")
+        give(net.internal.get(term, []), f"{tag}_ICA")
         clusters = [c0]
         for k in path:
             clusters.append(net.far(k, clusters[-1]))
@@ -626,6 +610,51 @@ def name_arteries(graph: VesselGraph, frame: Optional[HeadFrame] = None) -> Nami
     out.notes.insert(0, f"named {sum(1 for v in names if v)} of {len(net.art)} arterial segments: "
                         + (", ".join(found) if found else "none"))
     return out
+
+
+def _trace_ica(net: _Net, n: int, sgn: float, mid: float, r_ica: float):
+    """Follow an ICA up from its inlet terminal *n* (side sgn: +1 left, -1 right) to its
+    terminus, the first junction with a branch running out laterally (M1, reaching 8 mm
+    further out) and one running medially and not backwards that reaches the midline (A1);
+    without an A1, the junction where the trunk turns outwards. (path, terminus cluster,
+    (M1 segment, A1 segment or None) or None)."""
+    k0 = net.g.incident_segments(n)[0]
+    c0 = net.cluster[n]
+
+    def reaches_midline(e, cur):
+        def near(c2, k_in, exits, length):
+            return True if abs(net.cq[c2][0] - mid) < 8.0 else None
+        if abs(net.cq[net.far(e, cur)][0] - mid) < 8.0:
+            return True
+        return net.walk(e, cur, near, max_mm=30.0)[2] is not None
+
+    def reaches_out(e, cur):
+        path, _, _ = net.walk(e, cur, lambda *a: None, max_mm=25.0)
+        lat = np.concatenate([net.q[k][:, 0] for k in path])
+        return np.max(sgn * (lat - mid)) >= sgn * (net.cq[cur][0] - mid) + 8.0
+
+    def stop(cur, k_in, exits, length):
+        m1 = [e for e, _ in exits if sgn * net.direction(e, cur)[0] > 0.35 and net.r[e] >= 0.3 * r_ica]
+        a1 = [e for e, _ in exits if sgn * net.direction(e, cur)[0] < -0.1
+              and net.direction(e, cur)[1] < 0.4 and net.r[e] >= 0.25 * r_ica]
+        m1 = [e for e in m1 if reaches_out(e, cur)]
+        a1 = [e for e in a1 if e not in m1 and reaches_midline(e, cur)]
+        if m1 and a1:
+            return (max(m1, key=lambda e: net.r[e]), max(a1, key=lambda e: net.r[e]))
+        return None
+
+    def stop_no_a1(cur, k_in, exits, length):
+        if length > 8.0:
+            e, _ = net.dominant(cur, k_in, exits)
+            d = net.direction(e, cur)
+            if sgn * d[0] > 0.7 and d[2] < 0.5 and reaches_out(e, cur):
+                return (e, None)
+        return None
+
+    path, term, hit = net.walk(k0, c0, stop, max_mm=90.0)
+    if hit is None:
+        path, term, hit = net.walk(k0, c0, stop_no_a1, max_mm=90.0)
+    return path, term, hit
 
 
 def _internal_path(net: _Net, c: int, a: int, b: int) -> List[int]:
