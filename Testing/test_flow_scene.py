@@ -53,7 +53,7 @@ def flow_run(phantom_dir, tmp_path_factory):
     result = run_flow(phantom_dir / "truth" / "centerlines.vtp", out)
     flow = read_tsv(out / "flow.tsv")
     dye = read_tsv(out / "dye.tsv")
-    numeric_flow = {k: np.array(v, dtype=float) for k, v in flow.items() if k != "system"}
+    numeric_flow = {k: np.array(v, dtype=float) for k, v in flow.items() if k not in ("system", "name")}
     return {"dir": out, "result": result, "flow": numeric_flow,
             "dye": {k: np.array(v, dtype=float) for k, v in dye.items()}}
 
