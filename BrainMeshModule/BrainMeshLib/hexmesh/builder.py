@@ -80,7 +80,7 @@ SEARCH_SHIFT = (0.0, 1.0, 2.0, 3.0, 4.0)
 SEARCH_SEP = (1.0, 1.5, 2.0, 3.0)
 OPTIMIZE_TRIES = 3
 #: rounds of splitting the multifurcations no placement meshes
-MAX_SPLIT_ROUNDS = 2
+MAX_SPLIT_ROUNDS = 4
 INLET, OUTLET, LUMEN_WALL, OUTER_WALL, WALL_END, OPEN = 1, 2, 3, 4, 5, 6
 BOUNDARY_NAMES = {INLET: "inlet", OUTLET: "outlet", LUMEN_WALL: "lumen_wall", OUTER_WALL: "outer_wall",
                   WALL_END: "wall_end", OPEN: "open_junction"}

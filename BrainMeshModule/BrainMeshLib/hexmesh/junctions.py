@@ -151,6 +151,12 @@ def contract_short_segments(graph: VesselGraph, members: List[List[int]], min_le
         return i
 
     contracted = set()
+    # a triangle of short segments between three junctions (a centerline artefact where
+    # vessels run side by side) is one junction: all three are absorbed
+    for tri in _short_triangles(graph, CYCLE_RADII):
+        for k in tri:
+            parent[find(segs[k].start_node)] = find(segs[k].end_node)
+            contracted.add(k)
     cand = []
     for k, s in enumerate(segs):
         if s.start_node == s.end_node or nodes[s.start_node].degree < 3 or nodes[s.end_node].degree < 3:
@@ -200,6 +206,38 @@ def contract_short_segments(graph: VesselGraph, members: List[List[int]], min_le
                                 tortuosity=m["tortuosity"], cell_id=s.cell_id))
         new_members.append(members[k])
     return VesselGraph(new_nodes, new_segs), new_members, groups, absorbed
+
+
+#: the sides of a triangle of segments absorbed into one junction are shorter than this many radii
+CYCLE_RADII = 4.0
+
+
+def _short_triangles(graph: VesselGraph, max_radii: float) -> List[Tuple[int, int, int]]:
+    """Triangles of segments between three distinct junctions, each shorter than *max_radii*
+    times its largest radius."""
+    nodes, segs = graph.nodes, graph.segments
+    short = {}
+    for k, s in enumerate(segs):
+        a, b = s.start_node, s.end_node
+        if a == b or nodes[a].degree < 3 or nodes[b].degree < 3:
+            continue
+        if s.length_mm < max_radii * float(np.max(s.radii)):
+            short.setdefault(frozenset((a, b)), k)
+    adj: dict = {}
+    for pair in short:
+        a, b = tuple(pair)
+        adj.setdefault(a, set()).add(b)
+        adj.setdefault(b, set()).add(a)
+    tris, used = [], set()
+    for a in sorted(adj):
+        for b in sorted(adj[a]):
+            for c in sorted(adj[a] & adj.get(b, set())):
+                if a < b < c:
+                    ks = (short[frozenset((a, b))], short[frozenset((b, c))], short[frozenset((a, c))])
+                    if not used & set(ks):
+                        tris.append(ks)
+                        used.update(ks)
+    return tris
 
 
 def _junction_ends(graph: VesselGraph, node_id: int, curves) -> Optional[List[_End]]:
