@@ -310,6 +310,18 @@ def test_the_chris_mra_tree_is_meshed_without_a_manual_step(chris_run):
         f"only {r.junctions_meshed}/{r.junctions_total} bifurcations of the chris_MRA tree meshed: {r.notes[:4]}"
 
 
+def test_every_junction_of_the_chris_mra_tree_is_closed(chris_run):
+    """Issue 26: four-way junctions included (split into bifurcations where needed), no junction
+    block is left out and no boundary face is an open junction face."""
+    r = chris_run[1]["result"]
+    open_faces = int(np.sum(np.asarray(r.boundary_codes) == OPEN))
+    assert r.junctions_meshed == r.junctions_total, \
+        f"{r.junctions_meshed}/{r.junctions_total} junctions of the chris_MRA tree meshed: {r.notes[:4]}"
+    assert open_faces == 0, f"{open_faces} open junction faces: {r.notes[:4]}"
+    degrees = [n.degree for n in chris_run[0].nodes]
+    assert max(degrees) >= 4, "the chris_MRA tree has no four-way junction to mesh"
+
+
 def test_every_chris_mra_hexahedron_has_a_scaled_jacobian_above_0_2(chris_run):
     """The optimized junctions of the real tree must still hand a solver only well-shaped cells."""
     out = chris_run[2]

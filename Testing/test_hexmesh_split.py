@@ -44,3 +44,19 @@ def test_a_four_way_junction_is_meshed_and_closed():
     assert r.junctions_meshed == r.junctions_total == 1, r.notes
     assert int(np.sum(np.asarray(r.boundary_codes) == OPEN)) == 0, "an open junction face is left"
     assert float(np.min(scaled_jacobian(r.grid))) > 0.2
+
+
+def test_a_triangle_of_short_segments_between_three_junctions_becomes_one_junction():
+    """Side-by-side vessels give centerlines a small loop of three junctions; it is one junction."""
+    from BrainMeshLib.hexmesh.junctions import contract_short_segments
+    a, b, c = np.array([0.0, 0, 0]), np.array([2.0, 0, 0]), np.array([1.0, 1.7, 0])
+    segs = [{"points": np.linspace(p, q, 5), "radii": 0.7} for p, q in ((a, b), (b, c), (c, a))]
+    for p, d in ((a, (-1, -1, 0)), (b, (1, -1, 0)), (c, (0, 1, 0))):
+        segs.append({"points": np.linspace(p, p + 15.0 * np.array(d, float) / np.linalg.norm(d), 10), "radii": 0.7})
+    g = VesselGraph.from_polydata(polydata_from_segments(segs))
+    members = [[s.id] for s in g.segments]
+    out, m2, groups, absorbed = contract_short_segments(g, members)
+    junctions = [n for n in out.nodes if n.degree >= 3]
+    assert len(junctions) == 1 and junctions[0].degree == 3, [n.degree for n in out.nodes]
+    assert sorted(sum(absorbed, [])) == [0, 1, 2], absorbed
+    assert len(out.segments) == 3

@@ -27,7 +27,11 @@ fold the swept section (curvature x radius >= 0.6).
 
 Real trees (TOF-MRA centerlines) add three difficulties, handled before giving up on a block:
 two junctions closer than 1.5 radii leave no room for two separation planes, so the short
-segment between them is absorbed into one multifurcation block (:func:`contract_short_segments`);
+segment between them is absorbed into one multifurcation block (:func:`contract_short_segments`,
+which also absorbs a triangle of segments shorter than 4 radii between three junctions); a
+multifurcation (degree >= 4) no placement meshes is split into bifurcations, its two closest
+branches moved 2.5 radii out onto a new junction (:func:`split_multifurcations`), and the
+junctions are placed again;
 a branch that ends at a terminal may give its junction up to 95 % of its length (a branch
 shared by two junctions at most 45 %), and a terminal stub shorter than 1.5 radii is taken
 whole by its junction block and capped on its half-disks; a centerline that turns back on
