@@ -82,9 +82,11 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/surfaces/settling.py
   BrainMeshLib/surfaces/tree.py
   BrainMeshLib/vessels/__init__.py
+  BrainMeshLib/vessels/anatomy.py
   BrainMeshLib/vessels/branches.py
   BrainMeshLib/vessels/centerline_recovery.py
   BrainMeshLib/vessels/centerlines.py
+  BrainMeshLib/vessels/connectivity.py
   BrainMeshLib/vessels/graph.py
   BrainMeshLib/vessels/seeds.py
   BrainMeshLib/vessels/segmentation.py
