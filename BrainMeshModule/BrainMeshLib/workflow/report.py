@@ -225,7 +225,8 @@ def named_artery_rows(branch_rows: List[dict], flow_rows: Optional[List[dict]] =
 def write_report(out_dir: PathLike, t1: Optional[sitk.Image], labels: sitk.Image,
                  surfaces: Dict[str, vtk.vtkPolyData], biometrics_rows: List[dict],
                  quality_rows: List[dict], title: str = "BrainMesh report",
-                 run_quality: Optional[dict] = None, vessel_rows: Optional[List[dict]] = None) -> Path:
+                 run_quality: Optional[dict] = None, vessel_rows: Optional[List[dict]] = None,
+                 centerlines_flow: Optional[vtk.vtkPolyData] = None) -> Path:
     """Write out_dir/report.html with its pictures (report_files/*.png) next to it.
 
     Parameters
@@ -239,6 +240,8 @@ def write_report(out_dir: PathLike, t1: Optional[sitk.Image], labels: sitk.Image
     quality_rows : rows of mesh_quality.tsv (mesh measure min mean max fraction_ok).
     run_quality : optional quality record of the compartments (quality.json): shown first,
         with its flags, so that a reviewer knows where to look.
+    centerlines_flow : optional centerlines with flow (centerlines_flow.vtp): in the viewer,
+        coloured by flow.
     vessel_rows : optional rows of :func:`named_artery_rows` (the named arteries: branches,
         length, radius, flow); a "Vessels" section when given.
 
@@ -252,7 +255,7 @@ def write_report(out_dir: PathLike, t1: Optional[sitk.Image], labels: sitk.Image
     if t1 is None:
         t1 = sitk.Cast(labels, sitk.sitkFloat32) * 0.0
     slices = slice_overlays(t1, labels, pics)
-    viewer = write_viewer(pics, t1, labels, surfaces) or (
+    viewer = write_viewer(pics, t1, labels, surfaces, centerlines_flow) or (
         "<p class='note'>No interactive viewer: its NiiVue bundle was not built (scripts/viewer_bundle.sh "
         "needs npm at set-up). The pictures below are the report.</p>")
     renders = surface_renderings(surfaces, pics) if surfaces else {}

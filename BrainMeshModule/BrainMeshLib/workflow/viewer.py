@@ -21,6 +21,7 @@ import vtk
 
 from BrainMeshLib import RESOURCES
 from BrainMeshLib.core import labels as L
+from BrainMeshLib.slicer.scalars import FLOW_ARRAY
 
 #: the bundle scripts/viewer_bundle.sh builds
 BUNDLE = RESOURCES / "viewer" / "niivue.iife.js"
@@ -77,6 +78,35 @@ def _stl(surface: vtk.vtkPolyData, path: Path) -> Path:
     return path
 
 
+def _trk(lines: vtk.vtkPolyData, cell_array: str, path: Path) -> Optional[Path]:
+    """The polylines of *lines* as a TrackVis .trk file (RAS mm) with the magnitude of
+    *cell_array* as each streamline's property (a flow's sign is only the polyline's direction),
+    which NiiVue colours by (its "dps0" fibre colour); None when empty."""
+    values = lines.GetCellData().GetArray(cell_array)
+    if values is None or lines.GetNumberOfCells() == 0:
+        return None
+    header = bytearray(1000)
+    header[0:6] = b"TRACK\0"
+    np.frombuffer(header, np.float32, 3, 12)[:] = 1.0            # voxel size 1 mm: voxmm = mm
+    np.frombuffer(header, np.int16, 1, 238)[:] = 1               # one property per streamline
+    header[240:240 + len(cell_array[:19])] = cell_array[:19].encode("ascii")
+    np.frombuffer(header, np.float32, 16, 440)[:] = np.eye(4, dtype=np.float32).ravel()   # vox_to_ras
+    header[948:952] = b"RAS\0"
+    np.frombuffer(header, np.int32, 1, 988)[:] = lines.GetNumberOfCells()
+    np.frombuffer(header, np.int32, 1, 992)[:] = 2
+    np.frombuffer(header, np.int32, 1, 996)[:] = 1000
+    body = []
+    pts = np.array([lines.GetPoint(i) for i in range(lines.GetNumberOfPoints())], np.float32)
+    pts[:, :2] *= -1.0                                           # LPS -> RAS
+    for c in range(lines.GetNumberOfCells()):
+        ids = lines.GetCell(c).GetPointIds()
+        track = pts[[ids.GetId(k) for k in range(ids.GetNumberOfIds())]] + 0.5   # TrackVis voxmm: corner at -0.5
+        body += [np.int32(len(track)).tobytes(), track.astype("<f4").tobytes(),
+                 np.float32(abs(values.GetTuple1(c))).tobytes()]
+    path.write_bytes(bytes(header) + b"".join(body))
+    return path
+
+
 def _label_colormap() -> dict:
     """NiiVue's label colour map of docs/DESIGN.md's labels (index 0 transparent)."""
     top = max(lbl.value for lbl in L.LABELS)
@@ -88,9 +118,11 @@ def _label_colormap() -> dict:
 
 
 def write_viewer(files_dir: Path, t1: sitk.Image, labels: sitk.Image,
-                 surfaces: Dict[str, vtk.vtkPolyData]) -> Optional[str]:
+                 surfaces: Dict[str, vtk.vtkPolyData],
+                 centerlines_flow: Optional[vtk.vtkPolyData] = None) -> Optional[str]:
     """Write the viewer's script and data into *files_dir*; return its HTML section, or None
-    when the NiiVue bundle was not built."""
+    when the NiiVue bundle was not built. *centerlines_flow*: the flow stage's centerlines
+    (cell data :data:`FLOW_ARRAY`, mL/min), drawn as tubes coloured by flow with a colour bar."""
     if not BUNDLE.is_file():
         return None
     files_dir = Path(files_dir)
@@ -105,10 +137,16 @@ def write_viewer(files_dir: Path, t1: sitk.Image, labels: sitk.Image,
                 "meshes": [{"name": n, "url": _data_url(_stl(surfaces[n], tmp / f"{n}.stl")),
                             "rgba255": list(L.BY_NAME[n].color) + [255] if n in L.BY_NAME else [200, 200, 200, 255],
                             "opacity": OPACITY.get(n, 1.0)} for n in names],
-                "colormap": _label_colormap()}
+                "colormap": _label_colormap(), "flow": None}
+        trk = _trk(centerlines_flow, FLOW_ARRAY, tmp / "flow.trk") if centerlines_flow is not None else None
+        if trk is not None:
+            data["flow"] = _data_url(trk)
     (files_dir / "viewer_data.js").write_text("window.BRAINMESH_VIEWER = " + json.dumps(data) + ";\n", encoding="utf-8")
     boxes = "".join(f"<label><input type='checkbox' class='mesh' data-index='{i}' checked> {n}</label> "
                     for i, n in enumerate(names))
+    if data["flow"] is not None:
+        boxes += (f"<label><input type='checkbox' class='mesh' data-index='{len(names)}' checked> centerlines by "
+                  "flow (mL/min, colour bar)</label>")
     return f"""<section id="viewer">
 <h2>Interactive viewer</h2>
 <p class="controls"><button id="teaching" type="button">Teaching view</button>
@@ -134,7 +172,20 @@ _SCRIPT = """
   slices.volumes[1].setColormapLabel(D.colormap);
   slices.updateGLVolume();
   slices.setSliceType(slices.sliceTypeAxial);
-  await render.loadMeshes(D.meshes.map(m => ({url: m.url, name: m.name + ".stl", rgba255: m.rgba255, opacity: m.opacity})));
+  const meshes = D.meshes.map(m => ({url: m.url, name: m.name + ".stl", rgba255: m.rgba255, opacity: m.opacity}));
+  if (D.flow) {
+    meshes.push({url: D.flow, name: "flow.trk"});
+  }
+  await render.loadMeshes(meshes);
+  if (D.flow) {   // each centerline a tube coloured by its flow (mL/min), with a colour bar
+    const tract = render.meshes[render.meshes.length - 1];
+    render.setMeshProperty(tract.id, "fiberRadius", 0.8);
+    render.setMeshProperty(tract.id, "fiberDither", 0.0);
+    render.setMeshProperty(tract.id, "colormap", "warm");
+    render.setMeshProperty(tract.id, "fiberColor", "DPS0");
+    render.opts.isColorbar = true;
+    render.drawScene();
+  }
   render.setSliceType(render.sliceTypeRender);
   const axis = () => Number(document.getElementById("plane").value);
   const sliceTypes = [slices.sliceTypeAxial, slices.sliceTypeCoronal, slices.sliceTypeSagittal];
