@@ -553,7 +553,8 @@ def _merge_biometrics(out_dir: Path, progress: Progress) -> Path:
 def _report_inputs(out_dir: Path) -> List[Path]:
     layout = RunPaths(out_dir)
     files = [p for p in (layout.labels, layout.biometrics, layout.mesh_quality, layout.quality,
-                         layout.branches, layout.flow, layout.centerlines_flow) if p.is_file()]
+                         layout.branches, layout.flow, layout.centerlines_flow, layout.on_t1("T2"))
+             if p.is_file()]
     return files + sorted(layout.surfaces_dir.glob("*.vtp"))
 
 
@@ -574,11 +575,12 @@ def _write_run_report(out_dir: Path, t1_path: Path, progress: Progress) -> List[
     rows = lambda path: read_table_tsv(path).rows() if path.is_file() else []  # noqa: E731
     quality = layout.quality
     flow = read_mesh(layout.centerlines_flow) if layout.centerlines_flow.is_file() else None
+    t2 = sitk.ReadImage(str(layout.on_t1("T2")), sitk.sitkFloat32) if layout.on_t1("T2").is_file() else None
     html = write_report(out_dir, sitk.ReadImage(str(t1_path), sitk.sitkFloat32), labels, surfaces,
                         rows(layout.biometrics), rows(layout.mesh_quality),
                         run_quality=json.loads(quality.read_text(encoding="utf-8")) if quality.is_file() else None,
                         vessel_rows=named_artery_rows(rows(layout.branches), rows(layout.flow)),
-                        centerlines_flow=flow)
+                        centerlines_flow=flow, t2=t2)
     progress(1.0, f"wrote {html}")
     return [html] + sorted(layout.report_files.glob("*"))
 

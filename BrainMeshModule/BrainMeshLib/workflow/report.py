@@ -226,7 +226,7 @@ def write_report(out_dir: PathLike, t1: Optional[sitk.Image], labels: sitk.Image
                  surfaces: Dict[str, vtk.vtkPolyData], biometrics_rows: List[dict],
                  quality_rows: List[dict], title: str = "BrainMesh report",
                  run_quality: Optional[dict] = None, vessel_rows: Optional[List[dict]] = None,
-                 centerlines_flow: Optional[vtk.vtkPolyData] = None) -> Path:
+                 centerlines_flow: Optional[vtk.vtkPolyData] = None, t2: Optional[sitk.Image] = None) -> Path:
     """Write out_dir/report.html with its pictures (report_files/*.png) next to it.
 
     Parameters
@@ -242,6 +242,7 @@ def write_report(out_dir: PathLike, t1: Optional[sitk.Image], labels: sitk.Image
         with its flags, so that a reviewer knows where to look.
     centerlines_flow : optional centerlines with flow (centerlines_flow.vtp): in the viewer,
         coloured by flow.
+    t2 : optional T2 on the T1's grid: the viewer's other background.
     vessel_rows : optional rows of :func:`named_artery_rows` (the named arteries: branches,
         length, radius, flow); a "Vessels" section when given.
 
@@ -255,7 +256,7 @@ def write_report(out_dir: PathLike, t1: Optional[sitk.Image], labels: sitk.Image
     if t1 is None:
         t1 = sitk.Cast(labels, sitk.sitkFloat32) * 0.0
     slices = slice_overlays(t1, labels, pics)
-    viewer = write_viewer(pics, t1, labels, surfaces, centerlines_flow) or (
+    viewer = write_viewer(pics, t1, labels, surfaces, centerlines_flow, t2) or (
         "<p class='note'>No interactive viewer: its NiiVue bundle was not built (scripts/viewer_bundle.sh "
         "needs npm at set-up). The pictures below are the report.</p>")
     renders = surface_renderings(surfaces, pics) if surfaces else {}

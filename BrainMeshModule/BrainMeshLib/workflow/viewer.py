@@ -1,4 +1,5 @@
-"""The report's interactive viewer: NiiVue (WebGL2) with the T1, its labels and the surfaces, offline.
+"""The report's interactive viewer: NiiVue (WebGL2) with the T1 (or T2), its labels, the surfaces and
+the centerlines by flow, offline.
 
 NiiVue (Taylor et al., npm @niivue/niivue, BSD-2-Clause) is bundled at set-up into one classic
 script (scripts/viewer_bundle.sh; a browser runs no ES module from file://), copied beside the
@@ -119,10 +120,12 @@ def _label_colormap() -> dict:
 
 def write_viewer(files_dir: Path, t1: sitk.Image, labels: sitk.Image,
                  surfaces: Dict[str, vtk.vtkPolyData],
-                 centerlines_flow: Optional[vtk.vtkPolyData] = None) -> Optional[str]:
+                 centerlines_flow: Optional[vtk.vtkPolyData] = None,
+                 t2: Optional[sitk.Image] = None) -> Optional[str]:
     """Write the viewer's script and data into *files_dir*; return its HTML section, or None
     when the NiiVue bundle was not built. *centerlines_flow*: the flow stage's centerlines
-    (cell data :data:`FLOW_ARRAY`, mL/min), drawn as tubes coloured by flow with a colour bar."""
+    (cell data :data:`FLOW_ARRAY`, mL/min), drawn as tubes coloured by flow with a colour bar.
+    *t2*: the T2 on the T1's grid (registration/T2_on_T1), offered as the other background."""
     if not BUNDLE.is_file():
         return None
     files_dir = Path(files_dir)
@@ -133,11 +136,14 @@ def write_viewer(files_dir: Path, t1: sitk.Image, labels: sitk.Image,
         tmp = Path(tmp)
         sitk.WriteImage(_t1_for_viewer(t1), str(tmp / "t1.nii.gz"))
         sitk.WriteImage(sitk.Cast(labels, sitk.sitkUInt8), str(tmp / "labels.nii.gz"))
+        if t2 is not None:
+            sitk.WriteImage(_t1_for_viewer(t2), str(tmp / "t2.nii.gz"))
         data = {"t1": _data_url(tmp / "t1.nii.gz"), "labels": _data_url(tmp / "labels.nii.gz"),
                 "meshes": [{"name": n, "url": _data_url(_stl(surfaces[n], tmp / f"{n}.stl")),
                             "rgba255": list(L.BY_NAME[n].color) + [255] if n in L.BY_NAME else [200, 200, 200, 255],
                             "opacity": OPACITY.get(n, 1.0)} for n in names],
-                "colormap": _label_colormap(), "flow": None}
+                "colormap": _label_colormap(), "flow": None,
+                "t2": _data_url(tmp / "t2.nii.gz") if t2 is not None else None}
         trk = _trk(centerlines_flow, FLOW_ARRAY, tmp / "flow.trk") if centerlines_flow is not None else None
         if trk is not None:
             data["flow"] = _data_url(trk)
@@ -152,7 +158,8 @@ def write_viewer(files_dir: Path, t1: sitk.Image, labels: sitk.Image,
 <p class="controls"><button id="teaching" type="button">Teaching view</button>
 <label><input type="checkbox" id="overlay" checked> labels over the T1</label>
 <label>slice <input type="range" id="slice" min="0" max="1000" value="500"></label>
-<select id="plane"><option value="0">axial</option><option value="1">coronal</option><option value="2">sagittal</option></select></p>
+<select id="plane"><option value="0">axial</option><option value="1">coronal</option><option value="2">sagittal</option></select>
+{"<select id='background'><option value='0'>T1</option><option value='1'>T2</option></select>" if t2 is not None else ""}</p>
 <div class="views"><div class="view"><canvas id="slices"></canvas></div><div class="view"><canvas id="render"></canvas></div></div>
 <p class="controls">Surfaces: {boxes}</p>
 <script src="report_files/niivue.iife.js"></script>
@@ -168,8 +175,12 @@ _SCRIPT = """
   const render = new niivue.Niivue({backColor: [1, 1, 1, 1], show3Dcrosshair: false});
   await slices.attachTo("slices");
   await render.attachTo("render");
-  await slices.loadVolumes([{url: D.t1, name: "t1.nii.gz"}, {url: D.labels, name: "labels.nii.gz", opacity: 0.5}]);
-  slices.volumes[1].setColormapLabel(D.colormap);
+  const volumes = [{url: D.t1, name: "t1.nii.gz"}];
+  if (D.t2) volumes.push({url: D.t2, name: "t2.nii.gz", opacity: 0.0});
+  volumes.push({url: D.labels, name: "labels.nii.gz", opacity: 0.5});
+  await slices.loadVolumes(volumes);
+  const overlay = slices.volumes.length - 1;
+  slices.volumes[overlay].setColormapLabel(D.colormap);
   slices.updateGLVolume();
   slices.setSliceType(slices.sliceTypeAxial);
   const meshes = D.meshes.map(m => ({url: m.url, name: m.name + ".stl", rgba255: m.rgba255, opacity: m.opacity}));
@@ -198,7 +209,11 @@ _SCRIPT = """
   document.getElementById("slice").addEventListener("input", place);
   document.getElementById("plane").addEventListener("change", () => { slices.setSliceType(sliceTypes[axis()]); place(); });
   document.getElementById("overlay").addEventListener("change", e => {
-    slices.setOpacity(1, e.target.checked ? 0.5 : 0.0);
+    slices.setOpacity(overlay, e.target.checked ? 0.5 : 0.0);
+  });
+  const background = document.getElementById("background");
+  if (background) background.addEventListener("change", e => {   // the T2 drawn over the T1, or not
+    slices.setOpacity(1, Number(e.target.value) === 1 ? 1.0 : 0.0);
   });
   document.querySelectorAll("input.mesh").forEach(box => box.addEventListener("change", e => {
     const m = render.meshes[Number(e.target.dataset.index)];
