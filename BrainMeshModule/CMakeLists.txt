@@ -36,6 +36,7 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/io/vtkio.py
   BrainMeshLib/phantom/__init__.py
   BrainMeshLib/phantom/anatomy.py
+  BrainMeshLib/phantom/bids.py
   BrainMeshLib/phantom/mri.py
   BrainMeshLib/phantom/vessels.py
   BrainMeshLib/phantom/writer.py
@@ -94,8 +95,13 @@ set(MODULE_PYTHON_SCRIPTS
   BrainMeshLib/volume_mesh/quality.py
   BrainMeshLib/volume_mesh/tetrahedra.py
   BrainMeshLib/workflow/__init__.py
+  BrainMeshLib/workflow/bids_layout.py
   BrainMeshLib/workflow/biometrics.py
   BrainMeshLib/workflow/cache.py
+  BrainMeshLib/workflow/cohort.py
+  BrainMeshLib/workflow/group.py
+  BrainMeshLib/workflow/lock.py
+  BrainMeshLib/workflow/participant.py
   BrainMeshLib/workflow/pipeline.py
   BrainMeshLib/workflow/report.py
   BrainMeshLib/workflow/vessel_stage.py

@@ -76,6 +76,7 @@ def test_the_install_list_covers_every_package_the_cores_import_and_never_slicer
     assert not listed & {"numpy", "scipy", "vtk", "simpleitk", "vmtk"}, f"the list names Slicer's own: {listed}"
     distributions = packages_distributions()
     optional = {"vmtk", "mmgpy"}   # SlicerVMTK inside Slicer; mmgpy only on request (volume_mesh.improve_quality)
+    optional |= {"bids", "dask", "distributed", "psutil"}   # brainmesh bids only: the modules run no cohort
     host = {"numpy", "scipy", "SimpleITK", "vtk", "vtkmodules"}
     imported = set()
     for core in (ROOT / "BrainMeshModule" / "BrainMeshLib",):

@@ -8,6 +8,7 @@ modified; outputs are written atomically. Stage code is imported lazily so that
 
 import argparse
 import os
+import re
 import sys
 import traceback
 from pathlib import Path, PurePosixPath
@@ -44,6 +45,20 @@ def _fraction(text: str) -> float:
     if not 0 <= value <= 1:
         raise argparse.ArgumentTypeError(f"{text!r} must be between 0 and 1")
     return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at least 1")
+    return value
+
+
+#: --ignore of brainmesh bids: BIDS suffix -> the participant's input role
+_BIDS_IGNORE = {"T2w": "T2", "angio": "MRA", "mrv": "MRV"}
 
 
 def _check_outputs_apart(out_dir: Path, inputs: List[Optional[str]]) -> None:
@@ -141,6 +156,34 @@ def cmd_update(args, progress: Progress) -> None:
     out = Path(args.out)
     _check_outputs_apart(out, [args.labels, args.vessel_labels])
     run_update(out, labels=args.labels, vessel_labels=args.vessel_labels, progress=progress, skip=tuple(args.skip))
+
+
+def cmd_bids(args, progress: Progress) -> int:
+    """The BIDS App: participant level (Dask) or group level; exit 1 unless every participant is ok."""
+    from BrainMeshLib.workflow.bids_layout import discover
+    bids_dir, out = Path(args.bids_dir), Path(args.output_dir)
+    if out.exists() and bids_dir.exists() and out.resolve() == bids_dir.resolve():
+        raise InputError("OUTPUT_DIR: is BIDS_DIR; derivatives go to their own folder (e.g. BIDS_DIR/derivatives/brainmesh)")
+    if out.exists() and not out.is_dir():
+        raise InputError(f"OUTPUT_DIR {out}: exists and is not a folder")
+    if args.scheduler and not re.match(r"^([a-z]+://)?[^\s:/]+(:\d+)?$", args.scheduler):
+        raise InputError(f"--scheduler {args.scheduler!r}: not a scheduler address (tcp://host:port)")
+    ignore = [_BIDS_IGNORE[i] for i in args.ignore]
+    participants = discover(bids_dir, args.participant_label, args.session_label, ignore=ignore, output_dir=out)
+    if args.analysis_level == "group":
+        from BrainMeshLib.workflow.group import merge_participants, participants_with_outputs, write_group
+        if not args.participant_label and not args.session_label:
+            participants = merge_participants(participants, participants_with_outputs(out))
+        rows = write_group(out, participants, progress=progress)["rows"]
+        return 0 if all(r["status"] == "ok" for r in rows) else 1
+    from BrainMeshLib.workflow.cohort import run_participants
+    statuses = run_participants(bids_dir, out, participants, workers=args.workers, scheduler=args.scheduler,
+                                progress=progress, max_voxels=args.max_voxels, retries=args.retries)
+    failed = [s for s in statuses if s["status"] != "ok"]
+    progress(1.0, f"{len(statuses) - len(failed)} of {len(statuses)} participants ok"
+             + (f"; failed: {', '.join(p['participant_id'] + (' ses-' + p['session'] if p.get('session') else '') for p in failed)}"
+                if failed else ""))
+    return 1 if failed else 0
 
 
 def cmd_demo(args, progress: Progress) -> None:
@@ -282,6 +325,32 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a downstream stage to leave out (repeatable; the Vessel module's switches)")
     p.set_defaults(func=cmd_update)
 
+    p = sub.add_parser("bids", parents=[common], help="BIDS App: many participants on Dask, then a group report",
+                       description="BIDS-App conventions. participant: finds sub-*/[ses-*/]anat/*_T1w, _T2w, _angio "
+                                   "(TOF), _acq-mrv_angio (MRV) and *_ct (recorded, not used yet), runs every stage "
+                                   "of each participant as one Dask task (a local cluster, or --scheduler) and writes "
+                                   "BIDS derivatives into OUTPUT_DIR (docs/DESIGN.md, 'BIDS derivatives'); a "
+                                   "participant's failure is recorded and the others go on. group: OUTPUT_DIR/group/ "
+                                   "(group.tsv, report.html) from the participants' outputs. Exit 0 when every "
+                                   "participant is ok, 1 otherwise.")
+    p.add_argument("bids_dir", metavar="BIDS_DIR", help="the BIDS dataset (read only)")
+    p.add_argument("output_dir", metavar="OUTPUT_DIR", help="the derivatives folder (shared by parallel runs)")
+    p.add_argument("analysis_level", choices=["participant", "group"], help="participant or group")
+    p.add_argument("--participant-label", nargs="+", action="extend", default=[], metavar="L",
+                   help="only these subjects (labels without 'sub-'; default all)")
+    p.add_argument("--session-label", nargs="+", action="extend", default=[], metavar="S",
+                   help="only these sessions (labels without 'ses-'; default all)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_positive_int, default=None,
+                       help="size of the local Dask cluster (processes of one thread; default from the cores and memory)")
+    where.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="an existing Dask scheduler (tcp://host:port) instead of a local cluster")
+    p.add_argument("--ignore", nargs="+", action="extend", default=[], choices=sorted(_BIDS_IGNORE),
+                   help="leave these inputs out (T2w, angio = TOF, mrv)")
+    p.add_argument("--retries", type=int, default=1, help="retries of a task that raised (default 1; a lost "
+                                                          "worker's task is rescheduled by the scheduler)")
+    p.set_defaults(func=cmd_bids)
+
     p = sub.add_parser("demo", parents=[common], help="phantom + run: the README's first command",
                        description=f"Write the digital head phantom into {_OUT.phantom_dir} and run every stage on it "
                                    "into OUT; the phantom's truth/ makes the results' accuracy measurable.")
@@ -330,7 +399,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             thread_count()
         except ValueError as exc:
             raise InputError(str(exc)) from None
-        args.func(args, progress)
+        code = args.func(args, progress)
     except InputError as exc:
         print(f"brainmesh {args.command}: error: {exc}", file=sys.stderr)
         return 2
@@ -353,7 +422,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             os.environ.pop("BRAINMESH_MAX_VOXELS", None)
         else:
             os.environ["BRAINMESH_MAX_VOXELS"] = saved_limit
-    return 0
+    return int(code or 0)
 
 
 if __name__ == "__main__":

@@ -300,6 +300,11 @@ class RunPaths:
         return self.cache_dir / "stages.json"
 
     @property
+    def lock(self):
+        """.brainmesh/lock: the owner (pid, host) of the run writing the folder now; one writer at a time."""
+        return self.cache_dir / "lock"
+
+    @property
     def run_inputs(self):
         """.brainmesh/inputs.json: the run's input paths (the review loop rebuilds report and scene)."""
         return self.cache_dir / "inputs.json"

@@ -32,6 +32,7 @@ from BrainMeshLib.volume_mesh.quality import mesh_quality, surface_quality, writ
 from BrainMeshLib.volume_mesh.tetrahedra import mesh_notes, tetrahedralize
 from BrainMeshLib.workflow.biometrics import volume_biometrics, write_biometrics_tsv
 from BrainMeshLib.workflow.cache import file_digest, StageCache
+from BrainMeshLib.workflow.lock import folder_lock
 from BrainMeshLib.workflow.report import write_report
 from BrainMeshLib.workflow.vessel_stage import run_flow, run_hexmesh, run_vessels, run_vessels_from_labels
 
@@ -211,6 +212,12 @@ def run_all(out_dir: Path, t1, t2=None, mra=None, mrv=None, progress: Optional[P
     if "MRA" in given:   # the vessel stage's VMTK, before hours of the other stages
         require_vmtk()
     out_dir.mkdir(parents=True, exist_ok=True)
+    with folder_lock(out_dir, what="brainmesh run"):   # one writer per folder
+        return _run_all_stages(out_dir, given, progress, aseg, ribbon)
+
+
+def _run_all_stages(out_dir: Path, given: dict, progress: Progress, aseg, ribbon) -> dict:
+    """:func:`run_all` once its inputs are validated and the folder is locked."""
     given = _readable_copies(given, out_dir)
     cache = StageCache(out_dir)
     t1_path = given["T1"]
@@ -432,72 +439,73 @@ def run_update(out_dir: Path, labels=None, vessel_labels=None, progress: Optiona
         raise InputError(f"--out: {out_dir} holds no compartments (labels.nii.gz) to update: run brainmesh first")
     if vessel_labels is not None and not current_vessels.is_file():
         raise InputError(f"--out: {out_dir} holds no vessels (vessel_labels.nii.gz) to update: run brainmesh first")
-    grid_path = current_path if current_path.is_file() else current_vessels
-    grid = sitk.ReadImage(str(grid_path), sitk.sitkUInt8)
-    # every edited input is read and checked before anything is written
-    compartments = (_edited_labels(labels, grid, "--labels", [v for v in L.BY_VALUE if 0 < v < L.ARTERIES])
-                    if labels is not None else None)
-    vessels = (_edited_labels(vessel_labels, grid, "--vessel-labels", [L.ARTERIES, L.VEINS])
-               if vessel_labels is not None else None)
-    cache = StageCache(out_dir)
-    given = _read_run_inputs(out_dir)
-    has_compartments, has_vessels = current_path.is_file(), layout.centerlines.is_file() or vessels is not None
-    plan = (["compartments"] if compartments is not None else []) + (["vessels"] if vessels is not None else [])
-    plan += [s for s in _downstream_plan(has_vessels, "T1" in given, has_compartments) if s not in skip]
-    step = {stage: (i / len(plan), (i + 1) / len(plan)) for i, stage in enumerate(plan)}
-    seconds = {}
+    with folder_lock(out_dir, what="brainmesh update"):   # one writer per folder
+        grid_path = current_path if current_path.is_file() else current_vessels
+        grid = sitk.ReadImage(str(grid_path), sitk.sitkUInt8)
+        # every edited input is read and checked before anything is written
+        compartments = (_edited_labels(labels, grid, "--labels", [v for v in L.BY_VALUE if 0 < v < L.ARTERIES])
+                        if labels is not None else None)
+        vessels = (_edited_labels(vessel_labels, grid, "--vessel-labels", [L.ARTERIES, L.VEINS])
+                   if vessel_labels is not None else None)
+        cache = StageCache(out_dir)
+        given = _read_run_inputs(out_dir)
+        has_compartments, has_vessels = current_path.is_file(), layout.centerlines.is_file() or vessels is not None
+        plan = (["compartments"] if compartments is not None else []) + (["vessels"] if vessels is not None else [])
+        plan += [s for s in _downstream_plan(has_vessels, "T1" in given, has_compartments) if s not in skip]
+        step = {stage: (i / len(plan), (i + 1) / len(plan)) for i, stage in enumerate(plan)}
+        seconds = {}
 
-    def sub(stage):
-        return progress.sub(stage, *step[stage])
+        def sub(stage):
+            return progress.sub(stage, *step[stage])
 
-    def unchanged(stage, image, path):
-        """The edit equals the reviewer's last edit of this stage, or the file when that is the
-        stage's recorded result."""
-        edit = sitk.GetArrayFromImage(image)   # copies: a view of a temporary image would dangle
-        last = layout.edited(path.name)
-        if last.is_file() and np.array_equal(edit, sitk.GetArrayFromImage(sitk.ReadImage(str(last), sitk.sitkUInt8))):
-            return True
-        recorded = cache.records.get(stage, {}).get("outputs", {}).get(path.name)
-        return (np.array_equal(edit, sitk.GetArrayFromImage(sitk.ReadImage(str(path), sitk.sitkUInt8)))
-                and recorded in (None, file_digest(path)))
+        def unchanged(stage, image, path):
+            """The edit equals the reviewer's last edit of this stage, or the file when that is the
+            stage's recorded result."""
+            edit = sitk.GetArrayFromImage(image)   # copies: a view of a temporary image would dangle
+            last = layout.edited(path.name)
+            if last.is_file() and np.array_equal(edit, sitk.GetArrayFromImage(sitk.ReadImage(str(last), sitk.sitkUInt8))):
+                return True
+            recorded = cache.records.get(stage, {}).get("outputs", {}).get(path.name)
+            return (np.array_equal(edit, sitk.GetArrayFromImage(sitk.ReadImage(str(path), sitk.sitkUInt8)))
+                    and recorded in (None, file_digest(path)))
 
-    if compartments is not None:
-        started = time.perf_counter()
-        sub("compartments")(0.0, "taking the edited compartments")
-        if unchanged("compartments", compartments, current_path):
-            cache.log.append(("compartments", "unchanged"))
-        else:  # also a labels.nii.gz edited in place: its stage record follows the edit
-            outputs = [write_image(compartments, current_path),
-                       write_label_seg_nrrd(compartments, layout.compartments_seg)]
-            rows = volume_biometrics(compartments)
-            outputs.append(write_biometrics_tsv(rows, layout.volume_biometrics))
-            if not layout.surface_biometrics.is_file():  # a folder of `brainmesh compartments`
-                outputs.append(write_biometrics_tsv(rows, layout.biometrics))
-            cache.adopt("compartments", outputs)
-            write_image(compartments, layout.edited(layout.labels.name))
-            cache.log.append(("compartments", "edited"))
-            seconds["compartments"] = time.perf_counter() - started
-    if has_compartments and not layout.volume_biometrics.is_file():  # folders written stage by stage
-        write_biometrics_tsv(volume_biometrics(sitk.ReadImage(str(current_path), sitk.sitkUInt8)),
-                             layout.volume_biometrics)
-    if vessels is not None:
-        started = time.perf_counter()
-        p = sub("vessels")
-        if unchanged("vessels", vessels, current_vessels):
-            cache.log.append(("vessels", "unchanged"))
-            p(1.0, "the vessels are as they were")
-        else:
-            edited = write_image(vessels, layout.edited(layout.vessel_labels.name))
-            cache.adopt("vessels", _written(run_vessels_from_labels(edited, out_dir, reference=grid_path,
-                                                                    progress=p)))
-            cache.log.append(("vessels", "edited"))
-            seconds["vessels"] = time.perf_counter() - started
-    seconds.update(_run_downstream(cache, out_dir, given, sub, vessels=has_vessels,
-                                   compartments=has_compartments, skip=skip))
-    ran = [s for s, what in cache.log if what in ("ran", "edited")]
-    paths = {rel: out_dir / rel for s in ran for rel in cache.records.get(s, {}).get("outputs", {})}
-    progress(1.0, f"updated {out_dir}: {', '.join(ran) or 'nothing changed'}")
-    return {"log": cache.log, "seconds": seconds, "paths": paths}
+        if compartments is not None:
+            started = time.perf_counter()
+            sub("compartments")(0.0, "taking the edited compartments")
+            if unchanged("compartments", compartments, current_path):
+                cache.log.append(("compartments", "unchanged"))
+            else:  # also a labels.nii.gz edited in place: its stage record follows the edit
+                outputs = [write_image(compartments, current_path),
+                           write_label_seg_nrrd(compartments, layout.compartments_seg)]
+                rows = volume_biometrics(compartments)
+                outputs.append(write_biometrics_tsv(rows, layout.volume_biometrics))
+                if not layout.surface_biometrics.is_file():  # a folder of `brainmesh compartments`
+                    outputs.append(write_biometrics_tsv(rows, layout.biometrics))
+                cache.adopt("compartments", outputs)
+                write_image(compartments, layout.edited(layout.labels.name))
+                cache.log.append(("compartments", "edited"))
+                seconds["compartments"] = time.perf_counter() - started
+        if has_compartments and not layout.volume_biometrics.is_file():  # folders written stage by stage
+            write_biometrics_tsv(volume_biometrics(sitk.ReadImage(str(current_path), sitk.sitkUInt8)),
+                                 layout.volume_biometrics)
+        if vessels is not None:
+            started = time.perf_counter()
+            p = sub("vessels")
+            if unchanged("vessels", vessels, current_vessels):
+                cache.log.append(("vessels", "unchanged"))
+                p(1.0, "the vessels are as they were")
+            else:
+                edited = write_image(vessels, layout.edited(layout.vessel_labels.name))
+                cache.adopt("vessels", _written(run_vessels_from_labels(edited, out_dir, reference=grid_path,
+                                                                        progress=p)))
+                cache.log.append(("vessels", "edited"))
+                seconds["vessels"] = time.perf_counter() - started
+        seconds.update(_run_downstream(cache, out_dir, given, sub, vessels=has_vessels,
+                                       compartments=has_compartments, skip=skip))
+        ran = [s for s, what in cache.log if what in ("ran", "edited")]
+        paths = {rel: out_dir / rel for s in ran for rel in cache.records.get(s, {}).get("outputs", {})}
+        progress(1.0, f"updated {out_dir}: {', '.join(ran) or 'nothing changed'}")
+        return {"log": cache.log, "seconds": seconds, "paths": paths}
 
 def _merge_biometrics(out_dir: Path, progress: Progress) -> Path:
     """biometrics.tsv = volume rows (compartments and, when present, vessels) + surface rows."""

@@ -1,0 +1,232 @@
+"""brainmesh bids without a cluster: discovery, derivative names, the group table's outliers, the folder lock,
+and the command line's refusals (quick: empty files, tables written by hand)."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from BrainMeshLib.cli import main
+from BrainMeshLib.core.errors import InputError
+from BrainMeshLib.core.run_paths import RunPaths
+from BrainMeshLib.workflow import group as G
+from BrainMeshLib.workflow.bids_layout import (DerivativeNames, Participant, dataset_description, discover,
+                                               dseg_table)
+from BrainMeshLib.workflow.lock import FolderLocked, folder_lock, read_owner
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _touch(root: Path, *rels: str) -> None:
+    for rel in rels:
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_bytes(b"")
+
+
+@pytest.fixture()
+def dataset(tmp_path) -> Path:
+    root = tmp_path / "bids"
+    _touch(root, "sub-01/ses-a/anat/sub-01_ses-a_T1w.nii.gz", "sub-01/ses-a/anat/sub-01_ses-a_T2w.nii.gz",
+           "sub-01/ses-a/anat/sub-01_ses-a_acq-tof_angio.nii.gz", "sub-01/ses-a/anat/sub-01_ses-a_acq-mrv_angio.nii.gz",
+           "sub-01/ses-b/anat/sub-01_ses-b_T1w.nii.gz", "sub-01/ses-b/anat/sub-01_ses-b_angio.nii.gz",
+           "sub-01/ses-b/anat/sub-01_ses-b_acq-venous_angio.json",
+           "sub-02/ses-a/anat/sub-02_ses-a_run-2_T1w.nii.gz", "sub-02/ses-a/anat/sub-02_ses-a_run-1_T1w.nii.gz",
+           "sub-02/ses-a/anat/sub-02_ses-a_ct.nii.gz", "sub-02/ses-a/func/sub-02_ses-a_task-rest_bold.nii.gz",
+           "sub-03/ses-a/anat/sub-03_ses-a_T2w.nii", "derivatives/brainmesh/sub-01/anat/sub-01_T1w.nii.gz")
+    (root / "dataset_description.json").write_text(json.dumps({"Name": "toy", "BIDSVersion": "1.9.0",
+                                                               "DatasetDOI": "10.0/toy"}))
+    return root
+
+
+def test_discovery_finds_each_role_by_its_bids_name(dataset):
+    """T1w, T2w, TOF (angio, acq-tof or none), MRV (acq-mrv / acq-venous angio), CT; sessions apart;
+    another run of a role recorded as ignored; func/ and derivatives/ left alone."""
+    found = {(p.label, p.session): p for p in discover(dataset)}
+    assert sorted(found) == [("01", "a"), ("01", "b"), ("02", "a"), ("03", "a")]
+    a = found[("01", "a")].inputs
+    assert {k: v.name for k, v in a.items()} == {
+        "T1": "sub-01_ses-a_T1w.nii.gz", "T2": "sub-01_ses-a_T2w.nii.gz",
+        "MRA": "sub-01_ses-a_acq-tof_angio.nii.gz", "MRV": "sub-01_ses-a_acq-mrv_angio.nii.gz"}
+    assert found[("01", "b")].inputs["MRA"].name == "sub-01_ses-b_angio.nii.gz"
+    assert "MRV" not in found[("01", "b")].inputs, "a sidecar .json is not an image"
+    two = found[("02", "a")]
+    assert two.inputs["T1"].name == "sub-02_ses-a_run-1_T1w.nii.gz", "the lowest run is taken"
+    assert two.inputs["CT"].name == "sub-02_ses-a_ct.nii.gz"
+    assert any("run-2_T1w" in i for i in two.ignored) and any("CT found, not used" in i for i in two.ignored)
+    assert "T1" not in found[("03", "a")].inputs, "a subject without T1w is listed (it fails as a participant)"
+    assert found[("01", "a")].key == "sub-01_ses-a"
+
+
+def test_discovery_filters_labels_and_refuses_unknown_ones(dataset):
+    assert [(p.label, p.session) for p in discover(dataset, ["sub-02", "03"])] == [("02", "a"), ("03", "a")]
+    assert [p.session for p in discover(dataset, ["01"], ["b"])] == ["b"]
+    assert "MRA" not in discover(dataset, ["01"], ["a"], ignore=["MRA"])[0].inputs
+    with pytest.raises(InputError, match="07"):
+        discover(dataset, ["07"])
+    with pytest.raises(InputError, match="session"):
+        discover(dataset, session_labels=["zz"])
+    with pytest.raises(InputError, match="letters and digits"):
+        discover(dataset, ["0_1"])
+    with pytest.raises(InputError, match="dataset_description"):
+        discover(dataset / "sub-01")
+
+
+def test_derivative_names_follow_bids(tmp_path):
+    n = DerivativeNames(tmp_path, "01", "a")
+    base = tmp_path / "sub-01" / "ses-a"
+    assert n.dseg == base / "anat" / "sub-01_ses-a_space-T1w_dseg.nii.gz"
+    assert n.dseg_tsv.name == "sub-01_ses-a_space-T1w_dseg.tsv"
+    assert n.xfm("T2") == base / "anat" / "sub-01_ses-a_from-T2w_to-T1w_mode-image_xfm.tfm"
+    assert n.surface("grey_matter").name == "sub-01_ses-a_space-T1w_label-GM_surf.vtp"
+    assert n.run_dir == base / "brainmesh" and n.status.name == "sub-01_ses-a_status.json"
+    assert DerivativeNames(tmp_path, "02").xfm("MRV") == tmp_path / "sub-02" / "anat" / "sub-02_from-MRV_to-T1w_mode-image_xfm.tfm"
+    targets = [dst for _, dst in n.copies()]
+    assert len(set(targets)) == len(targets), "two results under one derivative name"
+    for dst in targets:   # every BIDS entity is key-value with an alphanumeric value
+        stem = dst.name.split(".")[0]
+        for part in stem.split("_")[:-1]:
+            key, _, value = part.partition("-")
+            assert key and value.isalnum(), f"{dst.name}: entity {part!r}"
+
+
+def test_dseg_table_and_dataset_description(dataset):
+    rows = [line.split("\t") for line in dseg_table([0, 4, 1, 9]).splitlines()]
+    assert rows == [["index", "name", "abbreviation", "color"], ["1", "scalp", "Scalp", "#f1d691"],
+                    ["4", "grey_matter", "GM", "#5a5a5a"], ["9", "arteries", "Art", "#dc1e1e"]]
+    d = dataset_description(dataset)
+    assert d["DatasetType"] == "derivative" and d["GeneratedBy"][0]["Name"] == "BrainMesh"
+    assert d["GeneratedBy"][0]["Version"] and d["SourceDatasets"][0]["DOI"] == "10.0/toy"
+
+
+def test_robust_z_flags_only_what_lies_beyond_three_mads():
+    values = [100.0, 101.0, 99.0, 100.5, 99.5, 130.0]
+    z = G.robust_z(values)
+    assert abs(z[5]) > G.OUTLIER_Z and all(abs(v) < 1.5 for v in z[:5])
+    assert G.robust_z([5.0, 5.0, 5.0]) == [0.0, 0.0, 0.0], "no spread, no outlier"
+    z = G.robust_z([5.0, 5.0, 5.0, 9.0])   # MAD 0: the mean absolute deviation takes over
+    assert abs(z[3]) > G.OUTLIER_Z and z[0] == 0.0
+    assert math.isnan(G.robust_z([1.0, math.nan])[1])
+
+
+def _fake_participant(out: Path, label: str, gm_ml: float, status: str = "ok") -> Participant:
+    n = DerivativeNames(out, label)
+    n.folder.mkdir(parents=True, exist_ok=True)
+    n.status.write_text(json.dumps({"participant_id": f"sub-{label}", "status": status,
+                                    "reason": "" if status == "ok" else "T1: not a head"}))
+    if status == "ok":
+        n.biometrics.write_text(
+            "structure\tquantity\tvalue\tunit\treference_low\treference_high\tstatus\n"
+            f"grey_matter\tvolume\t{gm_ml}\tml\t710\t980\tin-range\n"
+            "scalp\tsurface_area\t600\tcm2\t300\t900\tin-range\n"
+            "skull\tsurface_area\t800\tcm2\t\t\tno-reference\n")
+    return Participant(label)
+
+
+def test_group_table_marks_failures_and_outliers(tmp_path):
+    """One row per participant; status, reason; the gross outlier flagged; surface areas without a
+    reference left out; a participant never run is failed; the report links every report."""
+    people = [_fake_participant(tmp_path, f"0{i}", v) for i, v in enumerate([800, 810, 790, 805, 1400], 1)]
+    people.append(_fake_participant(tmp_path, "06", 0, status="failed"))
+    people.append(Participant("07"))
+    written = G.write_group(tmp_path, people)
+    lines = [line.split("\t") for line in written["table"].read_text().splitlines()]
+    head = lines[0]
+    assert head[:5] == ["participant_id", "status", "reason", "outlier", "outlier_measures"]
+    assert "grey_matter_volume_ml" in head and "scalp_surface_area_cm2" in head
+    assert "skull_surface_area_cm2" not in head
+    rows = {r[0]: dict(zip(head, r)) for r in lines[1:]}
+    assert [rows[f"sub-0{i}"]["outlier"] for i in range(1, 6)] == ["no", "no", "no", "no", "yes"]
+    assert "grey_matter_volume_ml" in rows["sub-05"]["outlier_measures"]
+    assert rows["sub-06"]["status"] == "failed" and rows["sub-06"]["reason"] == "T1: not a head"
+    assert rows["sub-07"]["reason"] == "no participant-level output"
+    assert rows["sub-06"]["grey_matter_volume_ml"] == "n/a"
+    page = written["report"].read_text()
+    assert "http" not in page.replace("http-equiv", ""), "the group report needs no network"
+    assert page.count("<circle") == 10 and "literature 710-980" in page
+    assert json.loads(written["sidecar"].read_text())["grey_matter_volume_ml"]["Units"] == "ml"
+
+
+def test_an_unfinished_participant_counts_as_failed(tmp_path):
+    n = DerivativeNames(tmp_path, "01")
+    n.folder.mkdir(parents=True)
+    n.status.write_text(json.dumps({"participant_id": "sub-01", "status": "running", "pid": 999999999,
+                                    "host": os.uname().nodename}))
+    row = G.write_group(tmp_path, [Participant("01")])["rows"][0]
+    assert row["status"] == "failed" and row["reason"].startswith("interrupted")
+
+
+def test_the_lock_keeps_a_second_run_out_and_names_the_owner(tmp_path):
+    with folder_lock(tmp_path, what="first run"):
+        owner = read_owner(RunPaths(tmp_path).lock)
+        assert owner["pid"] == os.getpid() and owner["what"] == "first run"
+        with folder_lock(tmp_path):      # re-entrant in the owner's process
+            pass
+        assert RunPaths(tmp_path).lock.is_file()
+        other = subprocess.run([sys.executable, "-c", (
+            "import sys; from BrainMeshLib.workflow.lock import folder_lock, FolderLocked\n"
+            "try:\n    with folder_lock(sys.argv[1], wait_s=0.3): print('got it')\n"
+            "except FolderLocked as e: print('refused:', e)"), str(tmp_path)],
+            capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT / "BrainMeshModule")))
+        assert other.stdout.startswith("refused:") and "first run" in other.stdout and str(os.getpid()) in other.stdout
+    assert not RunPaths(tmp_path).lock.exists(), "the lock goes with its owner"
+
+
+def test_a_stale_lock_of_a_dead_process_is_taken_over(tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    lock = RunPaths(tmp_path).lock
+    lock.parent.mkdir(parents=True)
+    lock.write_text(json.dumps({"pid": dead.pid, "host": os.uname().nodename, "started": "", "what": "killed run"}))
+    with folder_lock(tmp_path):
+        assert read_owner(lock)["pid"] == os.getpid()
+    foreign = {"pid": os.getpid(), "host": "another-host", "started": "", "what": "remote run"}
+    lock.write_text(json.dumps(foreign))
+    t0 = time.monotonic()
+    with pytest.raises(FolderLocked, match="another-host.*remove"):
+        with folder_lock(tmp_path, wait_s=0.5):
+            pass
+    assert time.monotonic() - t0 >= 0.5 and read_owner(lock) == foreign, "another host's lock is never taken"
+
+
+def test_run_refuses_a_folder_another_run_writes(tmp_path, capsys):
+    """brainmesh run on a folder locked by a live process: one line naming it, exit 2, nothing written."""
+    from BrainMeshLib.core.progress import silent
+    from BrainMeshLib.phantom.writer import write_phantom
+    write_phantom(tmp_path / "ph", seed=0, spacing_mm=4.0, progress=silent())
+    out = tmp_path / "out"
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; from BrainMeshLib.workflow.lock import folder_lock\n"
+        "with folder_lock(sys.argv[1], what='the other run'):\n    print('held', flush=True); time.sleep(60)"),
+        str(out)], stdout=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT / "BrainMeshModule")))
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        code = main(["run", "--quiet", "--t1", str(tmp_path / "ph" / "T1.nii.gz"), "--out", str(out)])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1, err
+        assert "the other run" in err[0] and f"pid {holder.pid}" in err[0]
+        assert sorted(p.name for p in out.rglob("*")) == [".brainmesh", "lock"], "the refused run wrote nothing"
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["{bids}", "{out}", "participant", "--participant-label", "09"], "09"),
+    (["{bids}", "{bids}", "participant"], "is BIDS_DIR"),
+    (["{bids}/nope", "{out}", "group"], "not a folder"),
+    (["{bids}", "{out}", "participant", "--scheduler", "tcp://a b"], "scheduler"),
+    (["{bids}", "{out}", "participant", "--workers", "0"], "at least 1"),
+    (["{bids}", "{out}", "cohort"], "invalid choice"),
+    (["{bids}", "{out}", "participant", "--workers", "2", "--scheduler", "tcp://h:1"], "not allowed with"),
+])
+def test_bids_refuses_bad_command_lines_with_one_line(dataset, tmp_path, capsys, argv, needle):
+    args = [a.format(bids=dataset, out=tmp_path / "out") for a in argv]
+    assert main(["bids", "--quiet"] + args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "out").exists(), "nothing written on bad input"
