@@ -95,7 +95,7 @@ def participant_task(spec: dict) -> dict:
     read_end, write_end = os.pipe()
     log_path = names.folder / f"{names.prefix}_log.txt"
     with open(log_path, "ab") as log:
-        log.write(f"=== {time.strftime('%Y-%m-%dT%H:%M:%S')} pid {os.getpid()}\n".encode())
+        log.write(f"=== brainmesh attempt {time.strftime('%Y-%m-%dT%H:%M:%S')} worker pid {os.getpid()}\n".encode())
         log.flush()
         proc = subprocess.Popen([sys.executable, "-m", "BrainMeshLib.workflow.participant", json.dumps(spec),
                                  str(write_end)], env=_child_env(), pass_fds=(write_end,), stdout=log,

@@ -93,17 +93,18 @@ def write_status(names: DerivativeNames, status: dict) -> Path:
 
 
 def run_participant(participant: Participant, output_dir: Path, progress: Progress,
-                    lock_wait_s: float = LOCK_WAIT_S) -> dict:
+                    lock_wait_s: float = LOCK_WAIT_S, extra: Optional[dict] = None) -> dict:
     """Run *participant* into *output_dir* and return its status record (also written to
     ``<prefix>_status.json``): status "ok" or "failed", reason, stages ran and reused, seconds,
     peak_rss_mb (this process), the inputs found and those ignored.
 
     A failure of the participant (bad input, an internal error) is recorded, never raised;
     :class:`FolderLocked` is raised (the folder belongs to another live run: nothing is written).
+    *extra*: more fields of the record (the cohort's worker pid).
     """
     names = DerivativeNames(output_dir, participant.label, participant.session)
     status = dict(participant.to_json(), status="running", reason="", host=socket.gethostname(),
-                  pid=os.getpid(), started=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+                  pid=os.getpid(), started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), **(extra or {}))
     t0 = time.perf_counter()
     with folder_lock(names.run_dir, what=f"brainmesh bids {participant.key}", wait_s=lock_wait_s):
         write_status(names, status)
@@ -173,7 +174,8 @@ def main(argv: List[str]) -> int:
     emit = _emitter(fd, participant.key)
     try:
         status = run_participant(participant, Path(spec["output_dir"]), Progress(callback=emit, quiet=True),
-                                 lock_wait_s=float(spec.get("lock_wait_s", LOCK_WAIT_S)))
+                                 lock_wait_s=float(spec.get("lock_wait_s", LOCK_WAIT_S)),
+                                 extra={"worker_pid": spec.get("parent_pid")})
         code = 0 if status["status"] == "ok" else 1
     except FolderLocked as exc:
         status = dict(participant.to_json(), status="failed", reason=str(exc), kind="locked")
