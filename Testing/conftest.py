@@ -72,6 +72,7 @@ def segmented_phantom(phantom_dir):
 #: modules that run whole stages on phantom or real heads (minutes each): marked "e2e" and left
 #: out of the quick lane (`bash scripts/test.sh --quick`)
 E2E_MODULES = {
+    "test_bids_cluster",
     "test_centerlines", "test_compartments", "test_compartments_real", "test_freesurfer_run", "test_hexmesh",
     "test_learned_brain", "test_mesh_1mm", "test_mesh_segmented", "test_real_heads_15mm", "test_registration",
     "test_report", "test_run_pipeline", "test_sinuses", "test_slicer_logic", "test_slicer_review",

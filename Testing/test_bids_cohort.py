@@ -193,23 +193,31 @@ def test_a_stale_lock_of_a_dead_process_is_taken_over(tmp_path):
     assert time.monotonic() - t0 >= 0.5 and read_owner(lock) == foreign, "another host's lock is never taken"
 
 
-def test_run_refuses_a_folder_another_run_writes(tmp_path, capsys):
-    """brainmesh run on a folder locked by a live process: one line naming it, exit 2, nothing written."""
-    from BrainMeshLib.core.progress import silent
-    from BrainMeshLib.phantom.writer import write_phantom
-    write_phantom(tmp_path / "ph", seed=0, spacing_mm=4.0, progress=silent())
+def test_a_second_run_on_a_locked_folder_stops_with_one_line(tmp_path, capsys):
+    """brainmesh update on a folder a live process writes: one line naming it, exit 2, nothing changed."""
+    import numpy as np
+    import SimpleITK as sitk
     out = tmp_path / "out"
+    arr = np.zeros((8, 8, 8), np.uint8)
+    arr[2:6, 2:6, 2:6] = 4
+    out.mkdir()
+    sitk.WriteImage(sitk.GetImageFromArray(arr), str(out / "labels.nii.gz"))
+    arr[3, 3, 3] = 5
+    sitk.WriteImage(sitk.GetImageFromArray(arr), str(tmp_path / "edited.nii.gz"))
+    before = (out / "labels.nii.gz").read_bytes()
     holder = subprocess.Popen([sys.executable, "-c", (
         "import sys, time; from BrainMeshLib.workflow.lock import folder_lock\n"
         "with folder_lock(sys.argv[1], what='the other run'):\n    print('held', flush=True); time.sleep(60)"),
         str(out)], stdout=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT / "BrainMeshModule")))
     try:
         assert holder.stdout.readline().strip() == "held"
-        code = main(["run", "--quiet", "--t1", str(tmp_path / "ph" / "T1.nii.gz"), "--out", str(out)])
+        code = main(["update", "--quiet", "--out", str(out), "--labels", str(tmp_path / "edited.nii.gz")])
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1, err
         assert "the other run" in err[0] and f"pid {holder.pid}" in err[0]
-        assert sorted(p.name for p in out.rglob("*")) == [".brainmesh", "lock"], "the refused run wrote nothing"
+        assert (out / "labels.nii.gz").read_bytes() == before
+        assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == [".brainmesh", ".brainmesh/lock",
+                                                                           "labels.nii.gz"]
     finally:
         holder.kill()
         holder.wait()
@@ -230,3 +238,39 @@ def test_bids_refuses_bad_command_lines_with_one_line(dataset, tmp_path, capsys,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0], err
     assert not (tmp_path / "out").exists(), "nothing written on bad input"
+
+
+def test_export_copies_under_bids_names_only_what_changed(tmp_path):
+    """dseg = compartments with the vessels over them; copies byte for byte; the report's pictures found
+    from its new place; a second export rewrites nothing; a result gone takes its derivative along."""
+    import numpy as np
+    import SimpleITK as sitk
+    from BrainMeshLib.workflow.participant import export_derivatives
+    n = DerivativeNames(tmp_path, "01", "a")
+    run = RunPaths(n.run_dir)
+    arr = np.zeros((6, 6, 6), np.uint8)
+    arr[1:5, 1:5, 1:5] = 4
+    arr[2:4, 2:4, 2:4] = 5
+    vessels = np.zeros_like(arr)
+    vessels[3, 3, 3] = 9
+    for a, path in ((arr, run.labels), (vessels, run.vessel_labels)):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        sitk.WriteImage(sitk.GetImageFromArray(a), str(path))
+    run.transform("T2").parent.mkdir(parents=True)
+    run.transform("T2").write_text("#Insight Transform File V1.0\n")
+    run.surface("grey_matter").parent.mkdir(parents=True)
+    run.surface("grey_matter").write_bytes(b"vtp bytes")
+    run.report.write_text("<img src='report_files/render_head.png'>")
+    written = export_derivatives(n)
+    dseg = sitk.GetArrayFromImage(sitk.ReadImage(str(n.dseg)))
+    assert dseg[3, 3, 3] == 9 and dseg[2, 2, 2] == 5 and dseg[1, 1, 1] == 4 and dseg[0, 0, 0] == 0
+    assert [r.split("\t")[0] for r in n.dseg_tsv.read_text().splitlines()[1:]] == ["4", "5", "9"]
+    assert n.xfm("T2").read_text() == run.transform("T2").read_text()
+    assert n.surface("grey_matter").read_bytes() == b"vtp bytes"
+    assert n.report.read_text() == "<img src='brainmesh/report_files/render_head.png'>"
+    assert set(written) >= {n.dseg, n.dseg_tsv, n.xfm("T2"), n.surface("grey_matter"), n.report}
+    assert export_derivatives(n) == [], "nothing changed, nothing rewritten"
+    run.surface("grey_matter").unlink()
+    export_derivatives(n)
+    assert not n.surface("grey_matter").exists()
+    assert not list(tmp_path.rglob(".tmp-*")) and not list(tmp_path.rglob(".new-*"))

@@ -192,12 +192,12 @@ def run_participants(bids_dir: Path, output_dir: Path, participants: List[Partic
     from distributed import as_completed
     progress = progress or silent()
     output_dir = Path(output_dir)
-    output_dir.mkdir(parents=True, exist_ok=True)
-    write_dataset_description(output_dir, bids_dir)
-    client, cluster, resources = _connect(scheduler, len(participants), workers)
+    client, cluster, resources = _connect(scheduler, len(participants), workers)   # before anything is written
     board = _ProgressBoard([p.key for p in participants], progress)
     results: Dict[str, dict] = {}
     try:
+        output_dir.mkdir(parents=True, exist_ok=True)
+        write_dataset_description(output_dir, bids_dir)
         n_workers = len(client.scheduler_info().get("workers", {}))
         progress(0.0, f"{len(participants)} participants on {n_workers} workers ({client.scheduler.address})"
                  + ("" if resources else f"; the workers advertise no '{RESOURCE}' resource"))

@@ -173,7 +173,7 @@ def main(argv: List[str]) -> int:
     participant = Participant.from_json(spec["participant"])
     emit = _emitter(fd, participant.key)
     try:
-        status = run_participant(participant, Path(spec["output_dir"]), Progress(callback=emit, quiet=True),
+        status = run_participant(participant, Path(spec["output_dir"]), Progress(callback=emit, quiet=True, stage="run"),
                                  lock_wait_s=float(spec.get("lock_wait_s", LOCK_WAIT_S)),
                                  extra={"worker_pid": spec.get("parent_pid")})
         code = 0 if status["status"] == "ok" else 1
