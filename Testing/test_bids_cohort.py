@@ -113,7 +113,7 @@ def test_robust_z_flags_only_what_lies_beyond_three_mads():
     assert math.isnan(G.robust_z([1.0, math.nan])[1])
 
 
-def _fake_participant(out: Path, label: str, gm_ml: float, status: str = "ok") -> Participant:
+def _fake_participant(out: Path, label: str, gm_ml: float, status: str = "ok", all_csf_ml: float = 300) -> Participant:
     n = DerivativeNames(out, label)
     n.folder.mkdir(parents=True, exist_ok=True)
     n.status.write_text(json.dumps({"participant_id": f"sub-{label}", "status": status,
@@ -123,14 +123,17 @@ def _fake_participant(out: Path, label: str, gm_ml: float, status: str = "ok") -
             "structure\tquantity\tvalue\tunit\treference_low\treference_high\tstatus\n"
             f"grey_matter\tvolume\t{gm_ml}\tml\t710\t980\tin-range\n"
             "scalp\tsurface_area\t600\tcm2\t300\t900\tin-range\n"
-            "skull\tsurface_area\t800\tcm2\t\t\tno-reference\n")
+            "skull\tsurface_area\t800\tcm2\t\t\tno-reference\n"
+            f"csf\tvolume\t{100 + int(label)}\tml\t15\t45\tout-of-range\n"
+            f"all_csf\tvolume\t{all_csf_ml}\tml\t\t\tno-reference\n")
     return Participant(label)
 
 
 def test_group_table_marks_failures_and_outliers(tmp_path):
     """One row per participant; status, reason; the gross outlier flagged; surface areas without a
     reference left out; a participant never run is failed; the report links every report."""
-    people = [_fake_participant(tmp_path, f"0{i}", v) for i, v in enumerate([800, 810, 790, 805, 1400], 1)]
+    people = [_fake_participant(tmp_path, f"0{i}", v, all_csf_ml=500 if i == 4 else 300 + i)
+              for i, v in enumerate([800, 810, 790, 805, 1400], 1)]
     people.append(_fake_participant(tmp_path, "06", 0, status="failed"))
     people.append(Participant("07"))
     written = G.write_group(tmp_path, people)
@@ -140,14 +143,16 @@ def test_group_table_marks_failures_and_outliers(tmp_path):
     assert "grey_matter_volume_ml" in head and "scalp_surface_area_cm2" in head
     assert "skull_surface_area_cm2" not in head
     rows = {r[0]: dict(zip(head, r)) for r in lines[1:]}
-    assert [rows[f"sub-0{i}"]["outlier"] for i in range(1, 6)] == ["no", "no", "no", "no", "yes"]
-    assert "grey_matter_volume_ml" in rows["sub-05"]["outlier_measures"]
+    assert [rows[f"sub-0{i}"]["outlier"] for i in range(1, 6)] == ["no", "no", "no", "yes", "yes"]
+    assert rows["sub-05"]["outlier_measures"].startswith("grey_matter_volume_ml (z=+")
+    assert rows["sub-04"]["outlier_measures"].startswith("all_csf_volume_ml (z=+"), "csf_volume_ml is not all_csf's"
     assert rows["sub-06"]["status"] == "failed" and rows["sub-06"]["reason"] == "T1: not a head"
     assert rows["sub-07"]["reason"] == "no participant-level output"
     assert rows["sub-06"]["grey_matter_volume_ml"] == "n/a"
     page = written["report"].read_text()
     assert "http" not in page.replace("http-equiv", ""), "the group report needs no network"
-    assert page.count("<circle") == 10 and "literature 710-980" in page
+    assert page.count("<circle") == 5 * 4 and "literature 710-980" in page
+    assert page.count("class='out'") == 2 and page.count("fill='#d33'") == 2, "exactly the two outliers marked"
     assert json.loads(written["sidecar"].read_text())["grey_matter_volume_ml"]["Units"] == "ml"
 
 
@@ -274,3 +279,23 @@ def test_export_copies_under_bids_names_only_what_changed(tmp_path):
     export_derivatives(n)
     assert not n.surface("grey_matter").exists()
     assert not list(tmp_path.rglob(".tmp-*")) and not list(tmp_path.rglob(".new-*"))
+
+
+def test_a_participant_that_fails_is_recorded_by_its_own_process(tmp_path):
+    """participant_task without a cluster: the participant's process refuses a noise T1, its status
+    says why, its log holds the attempt, nothing else is written."""
+    import numpy as np
+    import SimpleITK as sitk
+    from BrainMeshLib.workflow.cohort import participant_spec, participant_task
+    t1 = tmp_path / "bids" / "sub-09" / "anat" / "sub-09_T1w.nii.gz"
+    t1.parent.mkdir(parents=True)
+    noise = sitk.GetImageFromArray(np.random.default_rng(0).uniform(0, 100, (40, 48, 40)).astype(np.float32))
+    noise.SetSpacing((4.0, 4.0, 4.0))
+    sitk.WriteImage(noise, str(t1))
+    out = tmp_path / "out"
+    status = participant_task(participant_spec(Participant("09", inputs={"T1": t1}), out))
+    assert status["status"] == "failed" and status["kind"] == "input" and status["reason"].startswith("T1:")
+    n = DerivativeNames(out, "09")
+    assert json.loads(n.status.read_text())["reason"] == status["reason"]
+    assert "=== brainmesh attempt" in (n.folder / "sub-09_log.txt").read_text()
+    assert not RunPaths(n.run_dir).lock.exists() and not (n.folder / "anat").exists()

@@ -99,7 +99,7 @@ def participant_task(spec: dict) -> dict:
         log.flush()
         proc = subprocess.Popen([sys.executable, "-m", "BrainMeshLib.workflow.participant", json.dumps(spec),
                                  str(write_end)], env=_child_env(), pass_fds=(write_end,), stdout=log,
-                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
     os.close(write_end)
     result = None
     with os.fdopen(read_end, "r", encoding="utf-8") as lines:

@@ -111,10 +111,11 @@ def collect(output_dir: Path, participants: List[Participant]) -> Tuple[List[dic
             for r, z in zip(ok_rows, zs):
                 r.setdefault("_z", {})[col] = z
                 if not math.isnan(z) and abs(z) > OUTLIER_Z:
-                    flagged[id(r)].append(f"{col} (z={z:+.1f})")
+                    flagged[id(r)].append((col, z))
     for r in ok_rows:
         r["outlier"] = ("yes" if flagged[id(r)] else "no") if len(ok_rows) >= MIN_COHORT else ""
-        r["outlier_measures"] = "; ".join(flagged[id(r)])
+        r["outlier_measures"] = "; ".join(f"{col} (z={z:+.1f})" for col, z in flagged[id(r)])
+        r["_flagged"] = {col for col, _ in flagged[id(r)]}
     return rows, columns
 
 
@@ -159,7 +160,7 @@ def sidecar(columns: Dict[str, dict]) -> dict:
 def _strip_svg(col: str, c: dict, rows: List[dict]) -> str:
     """One biometric over the cohort: a dot per participant over its literature range."""
     pts = [(r["participant_id"] + (f" ses-{r['session']}" if r["session"] else ""), r["_values"][col],
-            col in r.get("outlier_measures", "")) for r in rows if not math.isnan(r["_values"].get(col, math.nan))]
+            col in r.get("_flagged", ())) for r in rows if not math.isnan(r["_values"].get(col, math.nan))]
     if not pts:
         return ""
     lo = min([v for _, v, _ in pts] + ([] if math.isnan(c["low"]) else [c["low"]]))
@@ -203,7 +204,7 @@ def report_html(rows: List[dict], columns: Dict[str, dict], group_dir: Path) -> 
             text = html.escape(_cell(r, c, columns))
             if c == "participant_id" and r["status"] == "ok" and r["_names"].report.is_file():
                 text = f"<a href='{rel(r['_names'].report)}'>{text}</a>"
-            cls = " class='out'" if c in columns and c in r.get("outlier_measures", "") else ""
+            cls = " class='out'" if c in r.get("_flagged", ()) else ""
             out.append(f"<td{cls}>{text}</td>")
         out.append("</tr>")
     out.append("</table><h2>Pictures</h2>")

@@ -13,6 +13,7 @@ import json
 import os
 import resource
 import shutil
+import signal
 import socket
 import sys
 import threading
@@ -133,11 +134,14 @@ def run_participant(participant: Participant, output_dir: Path, progress: Progre
 # ---------------------------------------------------------------- the participant's process
 
 def _watch_parent(parent: int) -> None:
-    """Stop this process when its parent (the cohort's worker) is gone: a killed worker leaves no
-    orphan writing beside the retried task (which waits for the lock, then takes it over)."""
+    """Stop this process and its children (the mesher's) when its parent, the cohort's worker, is
+    gone: a killed worker leaves no orphan writing beside the retried task (which waits for the
+    lock, then takes it over). The cohort starts this process as the leader of its own group."""
     def watch():
         while os.getppid() == parent:
             time.sleep(0.5)
+        if os.getpgrp() == os.getpid():
+            os.killpg(os.getpid(), signal.SIGKILL)
         os._exit(75)
     threading.Thread(target=watch, daemon=True, name="parent-watch").start()
 
