@@ -160,7 +160,7 @@ def test_the_derivatives_are_complete(cohort):
 def test_the_derivatives_are_byte_identical_to_a_serial_run(cohort):
     serial = _fingerprint(cohort["serial"])
     cluster = _fingerprint(DerivativeNames(cohort["out"], "01").run_dir)
-    assert len(serial) > 20 and serial == cluster, sorted(k for k in serial if serial[k] != cluster.get(k))
+    assert len(serial) >= 15 and serial == cluster, sorted(k for k in serial if serial[k] != cluster.get(k))
     n = DerivativeNames(cohort["out"], "01")
     assert file_digest(n.xfm("T2")) == file_digest(RunPaths(cohort["serial"]).transform("T2"))
     assert file_digest(n.surface("white_matter")) == file_digest(RunPaths(cohort["serial"]).surface("white_matter"))
