@@ -3,9 +3,9 @@
 Two runs on the same folder (``brainmesh run`` twice, two cohort workers given the same
 subject, a retried task beside its orphaned first attempt) would interleave their stage
 records and outputs; the second waits for the first or stops with a line naming the owner.
-The lock (``.brainmesh/lock``) is a file created exclusively (``O_CREAT | O_EXCL``, atomic on local and NFS file
-systems); a lock left by a process that died on this host is taken over, one of another host
-is never (its pid cannot be checked from here). The lock is re-entrant within a process.
+The lock (``.brainmesh/lock``) is a file created exclusively (``O_CREAT | O_EXCL``, atomic on
+local and NFS file systems); a lock left by a process that died on this host is taken over, one
+of another host never is (its pid cannot be checked from here). It is re-entrant in a process.
 """
 
 import contextlib
