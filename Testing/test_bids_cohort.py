@@ -37,7 +37,8 @@ def dataset(tmp_path) -> Path:
            "sub-01/ses-b/anat/sub-01_ses-b_acq-venous_angio.json",
            "sub-02/ses-a/anat/sub-02_ses-a_run-2_T1w.nii.gz", "sub-02/ses-a/anat/sub-02_ses-a_run-1_T1w.nii.gz",
            "sub-02/ses-a/anat/sub-02_ses-a_ct.nii.gz", "sub-02/ses-a/func/sub-02_ses-a_task-rest_bold.nii.gz",
-           "sub-03/ses-a/anat/sub-03_ses-a_T2w.nii", "derivatives/brainmesh/sub-01/anat/sub-01_T1w.nii.gz")
+           "sub-03/ses-a/anat/sub-03_ses-a_T2w.nii", "derivatives/brainmesh/sub-01/anat/sub-01_T1w.nii.gz",
+           "out/sub-01/anat/sub-01_T1w.nii.gz", "old/sub-02/ses-a/anat/sub-02_ses-a_T2w.nii.gz")
     (root / "dataset_description.json").write_text(json.dumps({"Name": "toy", "BIDSVersion": "1.9.0",
                                                                "DatasetDOI": "10.0/toy"}))
     return root
@@ -46,7 +47,7 @@ def dataset(tmp_path) -> Path:
 def test_discovery_finds_each_role_by_its_bids_name(dataset):
     """T1w, T2w, TOF (angio, acq-tof or none), MRV (acq-mrv / acq-venous angio), CT; sessions apart;
     another run of a role recorded as ignored; func/ and derivatives/ left alone."""
-    found = {(p.label, p.session): p for p in discover(dataset)}
+    found = {(p.label, p.session): p for p in discover(dataset, output_dir=dataset / "out")}
     assert sorted(found) == [("01", "a"), ("01", "b"), ("02", "a"), ("03", "a")]
     a = found[("01", "a")].inputs
     assert {k: v.name for k, v in a.items()} == {
@@ -59,6 +60,7 @@ def test_discovery_finds_each_role_by_its_bids_name(dataset):
     assert two.inputs["CT"].name == "sub-02_ses-a_ct.nii.gz"
     assert any("run-2_T1w" in i for i in two.ignored) and any("CT found, not used" in i for i in two.ignored)
     assert "T1" not in found[("03", "a")].inputs, "a subject without T1w is listed (it fails as a participant)"
+    assert "T2" not in two.inputs, "a BIDS name outside the subject's folder is not the subject's"
     assert found[("01", "a")].key == "sub-01_ses-a"
 
 

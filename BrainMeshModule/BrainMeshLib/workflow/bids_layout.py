@@ -140,8 +140,10 @@ def discover(bids_dir: Path, participant_labels: Sequence[str] = (), session_lab
         files = layout.get(subject=sub, extension=list(_IMAGE_EXT))
         by_session: Dict[Optional[str], List] = {}
         for f in files:
-            ent = f.get_entities()
-            by_session.setdefault(ent.get("session"), []).append((ent, Path(f.path)))
+            ent, path = f.get_entities(), Path(f.path)
+            if path.relative_to(bids_dir).parts[0] != f"sub-{sub}":
+                continue       # a BIDS name outside the subject's folder (a stray copy, another derivative)
+            by_session.setdefault(ent.get("session"), []).append((ent, path))
         for ses in sorted(by_session, key=lambda s: s or ""):
             if sessions and ses not in sessions:
                 continue
