@@ -191,7 +191,9 @@ def test_a_stale_lock_of_a_dead_process_is_taken_over(tmp_path):
     lock.write_text(json.dumps({"pid": dead.pid, "host": os.uname().nodename, "started": "", "what": "killed run"}))
     with folder_lock(tmp_path):
         assert read_owner(lock)["pid"] == os.getpid()
+    assert not lock.parent.exists(), "the lock's folder goes with the lock when nothing else is in it"
     foreign = {"pid": os.getpid(), "host": "another-host", "started": "", "what": "remote run"}
+    lock.parent.mkdir(parents=True)
     lock.write_text(json.dumps(foreign))
     t0 = time.monotonic()
     with pytest.raises(FolderLocked, match="another-host.*remove"):
@@ -295,9 +297,15 @@ def test_a_participant_that_fails_is_recorded_by_its_own_process(tmp_path):
     noise.SetSpacing((4.0, 4.0, 4.0))
     sitk.WriteImage(noise, str(t1))
     out = tmp_path / "out"
-    status = participant_task(participant_spec(Participant("09", inputs={"T1": t1}), out))
-    assert status["status"] == "failed" and status["kind"] == "input" and status["reason"].startswith("T1:")
     n = DerivativeNames(out, "09")
+    left = [n.run_dir / ".tmp-4242-labels.nii.gz", n.folder / "mesh" / ".tmp-4242-x_surf.vtp"]
+    for p in left:    # what an attempt killed mid-write leaves
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"half")
+    status = participant_task(participant_spec(Participant("09", inputs={"T1": t1}), out))
+    assert not any(p.exists() for p in left), "a killed attempt's temporary files are cleared"
+    assert status["status"] == "failed" and status["kind"] == "input" and status["reason"].startswith("T1:")
     assert json.loads(n.status.read_text())["reason"] == status["reason"]
     assert "=== brainmesh attempt" in (n.folder / "sub-09_log.txt").read_text()
     assert not RunPaths(n.run_dir).lock.exists() and not (n.folder / "anat").exists()
+    assert sorted(p.name for p in n.folder.iterdir()) == ["brainmesh", "mesh", "sub-09_log.txt", "sub-09_status.json"]

@@ -131,3 +131,7 @@ def folder_lock(folder: Path, what: str = "brainmesh", wait_s: float = 0.0,
         _held.pop(key, None)
         if (read_owner(lock) or {}).get("pid") == os.getpid():
             lock.unlink(missing_ok=True)
+            try:                        # a run refused before it wrote anything leaves no folder behind
+                lock.parent.rmdir()
+            except OSError:
+                pass

@@ -89,6 +89,15 @@ def export_derivatives(names: DerivativeNames) -> List[Path]:
     return written
 
 
+def _remove_leftovers(names: DerivativeNames) -> None:
+    """Temporary files of an attempt that was killed while writing (core/atomic.py's names; the
+    lock is held, so no live writer owns them)."""
+    for pattern in (".tmp-*", ".new-*"):
+        for p in names.folder.rglob(pattern):
+            if p.is_file():
+                p.unlink()
+
+
 def write_status(names: DerivativeNames, status: dict) -> Path:
     return write_text(names.status, json.dumps(status, indent=1, sort_keys=True, default=str) + "\n")
 
@@ -108,6 +117,7 @@ def run_participant(participant: Participant, output_dir: Path, progress: Progre
                   pid=os.getpid(), started=time.strftime("%Y-%m-%dT%H:%M:%S%z"), **(extra or {}))
     t0 = time.perf_counter()
     with folder_lock(names.run_dir, what=f"brainmesh bids {participant.key}", wait_s=lock_wait_s):
+        _remove_leftovers(names)
         write_status(names, status)
         try:
             if "T1" not in participant.inputs:
