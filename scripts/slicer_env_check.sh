@@ -39,10 +39,11 @@ if [ ! -f "$STAMP" ] || [ "$(cat "$STAMP")" != "$WANT" ]; then
 fi
 
 say "checking that Slicer's versions did not move and the set is consistent"
-# the project itself was installed without its dependencies: its own missing vmtk and mmgpy are expected;
+# the project itself was installed without its dependencies: its own missing vmtk and mmgpy are expected,
+# and dask and pybids (brainmesh bids only: the modules run no cohort);
 # so are the requirements of the data-only packages of slicer-requirements-nodeps.txt (never imported)
 bare="$(grep -v -E '^\s*(#|$)' "$ROOT/Resources/slicer-requirements-nodeps.txt" | sed -E 's/[<>=!~ ].*//' | paste -sd '|' -)"
-broken="$("$VENV/bin/python" -m pip check 2>&1 | grep -v -E "^(brainmesh [^ ]+ requires (vmtk|mmgpy),|(${bare}) [^ ]+ requires |No broken requirements)" || true)"
+broken="$("$VENV/bin/python" -m pip check 2>&1 | grep -v -E "^(brainmesh [^ ]+ requires (vmtk|mmgpy|dask|pybids),|(${bare}) [^ ]+ requires |No broken requirements)" || true)"
 if [ -n "$broken" ]; then say "pip check: $broken"; exit 1; fi
 "$VENV/bin/python" - "${HOST_PINS[@]}" <<'PYEOF'
 import sys
