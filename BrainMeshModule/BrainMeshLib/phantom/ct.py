@@ -6,17 +6,17 @@ grey matter 40, blood 45; the phantom's skull is one bone, its HU between those 
 tables and the diploe (1300); its scalp, a mix of skin, galea and subcutaneous fat, -40. Noise: Gaussian (reconstructed CT noise is near
 Gaussian), 12 HU at the default noise of 3 %, scaled with it. No bias field: a CT has none.
 
-Partial volume as in :mod:`.mri`: the fine labels mapped to HU, blurred by the box of the CT
-voxel, resampled through the truth transform.
+Partial volume as in :mod:`.mri` (:func:`~BrainMeshLib.phantom.mri.partial_volume_image`): the
+fine labels mapped to HU, blurred by the box of the CT voxel, resampled through the truth transform.
 """
 
 import numpy as np
 import SimpleITK as sitk
-from scipy import ndimage
 
 from BrainMeshLib.core.labels import (ARTERIES, CSF, FOURTH_VENTRICLE, GREY_MATTER, LATERAL_VENTRICLES, SCALP,
                                       SKULL, THIRD_VENTRICLE, VEINS, WHITE_MATTER)
 from BrainMeshLib.phantom.anatomy import Grid
+from BrainMeshLib.phantom.mri import partial_volume_image
 
 #: label -> Hounsfield units
 CT_HU = {0: -1000.0, SCALP: -40.0, SKULL: 1300.0, CSF: 8.0, GREY_MATTER: 40.0, WHITE_MATTER: 28.0,
@@ -40,20 +40,7 @@ def simulate_ct(fine_labels: np.ndarray, fine: Grid, target: Grid, t1_to_target:
     lut = np.full(256, CT_HU[0], np.float32)
     for value, hu in CT_HU.items():
         lut[value] = hu
-    img = lut[fine_labels]
-    var = np.array(target.spacing) ** 2 / 12.0
-    sigma_vox = np.sqrt(var) / np.array(fine.spacing)
-    if np.any(sigma_vox > 0.05):
-        img = ndimage.gaussian_filter(img, sigma=tuple(sigma_vox[::-1]), truncate=3.0, mode="nearest")
-    src = fine.to_image(img)
-    del img
-    inverse = np.linalg.inv(t1_to_target)
-    tx = sitk.AffineTransform(3)
-    tx.SetMatrix(inverse[:3, :3].ravel().tolist())
-    tx.SetTranslation(inverse[:3, 3].tolist())
-    out = sitk.Resample(src, target.reference_image(sitk.sitkFloat32), tx, sitk.sitkLinear,
-                        float(CT_HU[0]), sitk.sitkFloat32)
-    arr = sitk.GetArrayFromImage(out)
+    arr = partial_volume_image(lut, fine_labels, fine, target, t1_to_target)
     if noise > 0:
         arr += (NOISE_HU_AT_DEFAULT * noise / 0.03) * rng.standard_normal(arr.shape, dtype=np.float32)
     return target.to_image(np.clip(np.rint(arr), PADDING_HU, 3071).astype(np.int16))

@@ -106,6 +106,27 @@ def reference_signal(modality: str) -> float:
     return fresh_blood(modality)
 
 
+def partial_volume_image(lut: np.ndarray, fine_labels: np.ndarray, fine: Grid, target: Grid,
+                         t1_to_target: np.ndarray) -> np.ndarray:
+    """float32 [z, y, x] array on *target*: *lut* of the fine labels, blurred by the box of the
+    target voxel (the fine labels are point samples: variance s^2 / 12 per axis) and resampled
+    through the 4x4 rigid *t1_to_target* (linear; ``lut[0]`` outside the fine grid)."""
+    img = lut[fine_labels]
+    var = np.array(target.spacing) ** 2 / 12.0
+    sigma_vox = np.sqrt(np.maximum(var, 0.0)) / np.array(fine.spacing)
+    if np.any(sigma_vox > 0.05):
+        img = ndimage.gaussian_filter(img, sigma=tuple(sigma_vox[::-1]), truncate=3.0, mode="nearest")
+    src = fine.to_image(img)
+    del img
+    inverse = np.linalg.inv(t1_to_target)
+    tx = sitk.AffineTransform(3)
+    tx.SetMatrix(inverse[:3, :3].ravel().tolist())
+    tx.SetTranslation(inverse[:3, 3].tolist())
+    out = sitk.Resample(src, target.reference_image(sitk.sitkFloat32), tx, sitk.sitkLinear,
+                        float(lut[0]), sitk.sitkFloat32)
+    return sitk.GetArrayFromImage(out)
+
+
 def simulate(modality: str, fine_labels: np.ndarray, fine: Grid, target: Grid,
              t1_to_target: np.ndarray, graph_tubes, sss_mask, rng: np.random.Generator,
              noise: float, bias: float) -> sitk.Image:
@@ -126,23 +147,7 @@ def simulate(modality: str, fine_labels: np.ndarray, fine: Grid, target: Grid,
     """
     ref = reference_signal(modality)
     lut = tissue_table(modality) * (1000.0 / ref)
-    img = lut[fine_labels]
-    # partial volume of tissue: the fine labels are point samples, so blur by the box of the
-    # target voxel (variance s^2 / 12 per axis)
-    var = np.array(target.spacing) ** 2 / 12.0
-    sigma_vox = np.sqrt(np.maximum(var, 0.0)) / np.array(fine.spacing)
-    if np.any(sigma_vox > 0.05):
-        img = ndimage.gaussian_filter(img, sigma=tuple(sigma_vox[::-1]), truncate=3.0, mode="nearest")
-    src = fine.to_image(img)
-    del img
-    inverse = np.linalg.inv(t1_to_target)
-    tx = sitk.AffineTransform(3)
-    tx.SetMatrix(inverse[:3, :3].ravel().tolist())
-    tx.SetTranslation(inverse[:3, 3].tolist())
-    out = sitk.Resample(src, target.reference_image(sitk.sitkFloat32), tx, sitk.sitkLinear,
-                        float(lut[0]), sitk.sitkFloat32)
-    del src
-    arr = sitk.GetArrayFromImage(out)
+    arr = partial_volume_image(lut, fine_labels, fine, target, t1_to_target)
     # vessels: analytic lumen fraction on the target grid
     s_art, s_vein, s_sss = (v * 1000.0 / ref for v in vessel_signals(modality))
     h = float(np.prod(target.spacing) ** (1 / 3))

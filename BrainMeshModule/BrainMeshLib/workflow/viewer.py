@@ -22,6 +22,7 @@ import vtk
 
 from BrainMeshLib import RESOURCES
 from BrainMeshLib.core import labels as L
+from BrainMeshLib.io.vtkio import ras_lps_flip
 from BrainMeshLib.slicer.scalars import FLOW_ARRAY
 
 #: the bundle scripts/viewer_bundle.sh builds
@@ -64,16 +65,10 @@ def _stl(surface: vtk.vtkPolyData, path: Path) -> Path:
         dec.SetTargetReduction(1.0 - MAX_TRIANGLES / n)
         dec.Update()
         poly = dec.GetOutput()
-    # LPS (ITK, BrainMesh) -> RAS (NIfTI world, which NiiVue draws in)
-    flip = vtk.vtkTransform()
-    flip.Scale(-1.0, -1.0, 1.0)
-    tf = vtk.vtkTransformPolyDataFilter()
-    tf.SetInputData(poly)
-    tf.SetTransform(flip)
-    tf.Update()
     writer = vtk.vtkSTLWriter()
     writer.SetFileTypeToBinary()
-    writer.SetInputData(tf.GetOutput())
+    # LPS (ITK, BrainMesh) -> RAS (NIfTI world, which NiiVue draws in)
+    writer.SetInputData(ras_lps_flip(poly))
     writer.SetFileName(str(path))
     writer.Write()
     return path
