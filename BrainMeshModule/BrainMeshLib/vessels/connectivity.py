@@ -22,7 +22,7 @@ import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 
@@ -42,19 +42,13 @@ class _Net:
 
     def components(self) -> List[List[int]]:
         """Branch indices per connected piece, longest first."""
-        parent = list(range(len(self.nodes)))
-
-        def find(i):
-            while parent[i] != i:
-                parent[i] = parent[parent[i]]
-                i = parent[i]
-            return i
-
-        for _, _, s, e in self.br:
-            parent[find(s)] = find(e)
+        n = len(self.nodes)
+        ends = np.array([(s, e) for _, _, s, e in self.br], dtype=np.int64).reshape(-1, 2)
+        _, piece = connected_components(coo_matrix((np.ones(len(ends)), (ends[:, 0], ends[:, 1])), shape=(n, n)),
+                                        directed=False)
         comps: Dict[int, List[int]] = {}
         for k, (_, _, s, _) in enumerate(self.br):
-            comps.setdefault(find(s), []).append(k)
+            comps.setdefault(int(piece[s]), []).append(k)
         return sorted(comps.values(), key=lambda c: -self.length(c))
 
     def polyline(self, k: int) -> np.ndarray:
