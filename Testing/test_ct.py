@@ -57,8 +57,7 @@ def test_the_phantom_ct_holds_hounsfield_units_of_head_tissues(phantom):
 def test_the_bone_of_the_ct_lands_on_the_true_skull_of_the_t1_grid(phantom):
     """With the true transform, the bone drawn on the 1.5 mm T1 grid from the 1.1 x 1.1 x 1.5 mm
     CT matches the true skull (Dice >= 0.98) and the head its outline (>= 0.99): the edges lie
-    at the half-maximum, between the CT's voxels (a fixed 250 HU threshold cut on the CT grid
-    made the skull 0.6 mm too thick: Dice 0.95 after the cavity and shell rules)."""
+    at the half-maximum, between the CT's voxels (docs/ct.md)."""
     bone, head, covered = bone_on_grid(phantom["ct"], phantom["t1"], phantom["to_ct"])
     lab = sitk.GetArrayFromImage(phantom["truth"])
     assert covered.mean() > 0.99

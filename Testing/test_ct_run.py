@@ -29,8 +29,8 @@ def ct_run(phantom_dir, tmp_path_factory):
 
 def test_the_ct_registers_to_the_t1_within_a_fifth_of_a_millimetre(ct_run):
     """A skull from a CT is only as good as its registration: over the head's voxels the found
-    transform is within 0.2 mm of the truth on average, 0.4 mm at worst (the raw HU range put
-    air, soft tissue and bone in three bins: 0.48 mm mean, 0.83 mm worst)."""
+    transform is within 0.2 mm of the truth on average, 0.4 mm at worst (through the CT's
+    soft-tissue window; docs/ct.md)."""
     found = sitk.ReadTransform(str(ct_run["layout"].transform("CT")))
     true = true_transform(ct_run["phantom"], "CT")
     truth = sitk.ReadImage(str(ct_run["phantom"] / "truth" / "labels.nii.gz"))
